@@ -1,0 +1,62 @@
+# quickseg_ros: everything a user or CI needs, from a fresh machine with Python 3.11 and
+# registry access. Each target is incremental: a second run rebuilds only what changed.
+#
+#   make demo   run the main job on the embedded sample recording
+#   make test   run the test suite
+#
+# Both create or update the project-local virtual environment $(VENV).
+
+PYTHON ?= python3
+VENV ?= .venv
+VENV_ABS := $(abspath $(VENV))
+STAMPS := $(VENV)/.quickseg-stamps
+BUILD := build
+# The wheels' CMake configs and the ament index live in the venv.
+export AMENT_PREFIX_PATH := $(VENV_ABS)
+# Keep test and demo traffic on this machine.
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+
+MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/cmake/*.cmake msg_defs/msg/*.msg msg_defs/srv/*.srv)
+
+.PHONY: all env demo test bench clean distclean
+
+all: env
+
+env: $(STAMPS)/quickseg_ros
+
+$(STAMPS)/deps: requirements.txt
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV)/bin/python -m pip install --quiet -r requirements.txt
+	@mkdir -p $(STAMPS) && touch $@
+
+$(STAMPS)/quickseg_msgs: $(STAMPS)/deps $(MSG_SOURCES)
+	@mkdir -p $(BUILD)
+	cmake -S msg_defs -B $(BUILD)/quickseg_msgs -DCMAKE_BUILD_TYPE=Release \
+	  -DCMAKE_PREFIX_PATH=$(VENV_ABS) -DCMAKE_INSTALL_PREFIX=$(VENV_ABS) \
+	  -DPython3_EXECUTABLE=$(VENV_ABS)/bin/python -DBUILD_TESTING=OFF > $(BUILD)/quickseg_msgs.configure.log \
+	  || { cat $(BUILD)/quickseg_msgs.configure.log; exit 1; }
+	cmake --build $(BUILD)/quickseg_msgs -j2 > $(BUILD)/quickseg_msgs.build.log \
+	  || { tail -50 $(BUILD)/quickseg_msgs.build.log; exit 1; }
+	cmake --install $(BUILD)/quickseg_msgs > /dev/null
+	$(VENV)/bin/python -c "import quickseg_msgs.msg, quickseg_msgs.srv"
+	@touch $@
+
+$(STAMPS)/quickseg_ros: $(STAMPS)/quickseg_msgs setup.py setup.cfg package.xml
+	$(VENV)/bin/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	@touch $@
+
+demo: env
+	$(VENV)/bin/quickseg_demo $(DEMO_ARGS)
+
+test: env
+	$(VENV)/bin/python -m pytest test $(PYTEST_ARGS)
+
+bench: env
+	$(VENV)/bin/python bench/run_all.py
+
+clean:
+	rm -rf $(BUILD)
+
+distclean: clean
+	rm -rf $(VENV)

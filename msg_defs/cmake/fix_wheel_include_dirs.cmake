@@ -1,0 +1,36 @@
+# The ROS 2 Jazzy wheels on PyPI were built in a manylinux container, and the
+# *__rosidl_generator_py targets they export still name that container's Python
+# and NumPy include directories (/opt/python/cpXY-cpXY/...). CMake refuses to
+# generate with a non-existent include directory, so point each such entry at
+# this machine's Python or NumPy headers instead. On a normal Jazzy install every path
+# exists and this function changes nothing.
+function(quickseg_fix_imported_python_include_dirs)
+  find_package(Python3 REQUIRED COMPONENTS Interpreter Development.Module NumPy)
+  get_directory_property(_targets IMPORTED_TARGETS)
+  foreach(_target IN LISTS _targets)
+    get_target_property(_dirs ${_target} INTERFACE_INCLUDE_DIRECTORIES)
+    if(NOT _dirs)
+      continue()
+    endif()
+    set(_fixed "")
+    set(_changed FALSE)
+    foreach(_dir IN LISTS _dirs)
+      if(_dir MATCHES "^\\$<" OR EXISTS "${_dir}")
+        list(APPEND _fixed "${_dir}")
+      elseif(_dir MATCHES "/numpy/(_?core/)?include$")
+        list(APPEND _fixed ${Python3_NumPy_INCLUDE_DIRS})
+        set(_changed TRUE)
+      elseif(_dir MATCHES "/include/python3")
+        list(APPEND _fixed ${Python3_INCLUDE_DIRS})
+        set(_changed TRUE)
+      else()
+        message(FATAL_ERROR "${_target} names a missing include directory '${_dir}'")
+      endif()
+    endforeach()
+    if(_changed)
+      list(REMOVE_DUPLICATES _fixed)
+      set_target_properties(${_target} PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_fixed}")
+      message(STATUS "quickseg_msgs: ${_target}: replaced wheel-build include dirs: ${_fixed}")
+    endif()
+  endforeach()
+endfunction()

@@ -1,0 +1,23 @@
+"""Where the package's installed files are: config/ YAML files and the shipped data."""
+from __future__ import annotations
+
+from pathlib import Path
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+SOURCE_ROOT = PACKAGE_DIR.parent
+
+
+def config_file(name: str) -> Path:
+    """config/<name> from the source tree (a checkout or editable install), else from the
+    installed share folder (a colcon install)."""
+    candidates = [SOURCE_ROOT / "config" / name]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory("quickseg_ros")) / "config" / name)
+    except Exception:  # not in an ament index (or no AMENT_PREFIX_PATH): source tree only
+        pass
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"config file '{name}' not found in {', '.join(str(c.parent) for c in candidates)}")

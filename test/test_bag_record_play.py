@@ -1,0 +1,71 @@
+"""Record camera topics from the live graph into rosbag2 bags, play them back, bit for bit."""
+import numpy as np
+import pytest
+import yaml
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CameraInfo, Image
+
+from conftest import wait_until
+from quickseg_ros.bag_io import bag_topics, open_reader, read_messages
+from quickseg_ros.image_conversion import image_msg_to_array
+from quickseg_ros.nodes.camera_driver import CameraDriver
+from quickseg_ros.ros_helpers import reliable_qos
+from rclpy.parameter import Parameter
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_record_then_play_reproduces_the_frames_bit_for_bit(ros, processes, image_folder, tmp_path, storage):
+    folder, frames = image_folder
+    bag = tmp_path / f"bag_{storage}"
+    recorder = processes.start("bag_record", "-o", str(bag), "-s", storage, "/cam1/image_raw", "/cam1/camera_info")
+    cam = ros.add(CameraDriver("cam1_driver", context=ros.context, parameter_overrides=[
+        Parameter("camera_name", value="cam1"), Parameter("source_type", value="folder"),
+        Parameter("source", value=str(folder)), Parameter("rate_hz", value=20.0),
+        Parameter("wait_for_subscribers_s", value=20.0)]))
+    assert wait_until(cam.finished.is_set, timeout=40)
+    wait_until(lambda: False, timeout=1.0)  # let the last frames reach the recorder
+    output = processes.stop(recorder)
+    assert recorder.returncode == 0, output
+    assert f"wrote 24 messages to {bag}" in output, output
+
+    # The bag holds every frame, exactly as published, with full type information.
+    assert bag_topics(bag) == {"/cam1/image_raw": ("sensor_msgs/msg/Image", 12),
+                               "/cam1/camera_info": ("sensor_msgs/msg/CameraInfo", 12)}
+    recorded = [m.data for m in read_messages(bag, ["/cam1/image_raw"])]
+    for data, expected in zip(recorded, frames):
+        np.testing.assert_array_equal(image_msg_to_array(deserialize_message(data, Image)), expected[:, :, ::-1])
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["version"] == 9 and metadata["storage_identifier"] == storage
+    topics = {t["topic_metadata"]["name"]: t["topic_metadata"] for t in metadata["topics_with_message_count"]}
+    assert topics["/cam1/image_raw"]["type_description_hash"].startswith("RIHS01_")
+    reader = open_reader(bag)
+    try:
+        definitions = {c.topic: c.msgdef.data for c in reader.connections}
+    finally:
+        reader.close()
+    assert "uint32 height" in definitions["/cam1/image_raw"] and "MSG: std_msgs/Header" in definitions["/cam1/image_raw"]
+
+    # Played back into the graph, a subscriber receives the same bytes in the same order.
+    received, infos = [], []
+    listener = ros.node("replay_listener")
+    listener.create_subscription(Image, "/cam1/image_raw", received.append, reliable_qos(100), raw=True)
+    listener.create_subscription(CameraInfo, "/cam1/camera_info", infos.append, reliable_qos(100), raw=True)
+    player = processes.start("bag_play", str(bag), "--rate", "4", "--wait-for-subscribers", "20")
+    assert wait_until(lambda: len(received) == 12 and len(infos) == 12, timeout=40), (len(received), len(infos))
+    output = processes.stop(player, timeout=30)
+    assert received == recorded
+    assert infos == [m.data for m in read_messages(bag, ["/cam1/camera_info"])]
+
+
+def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
+    existing = tmp_path / "exists"
+    existing.mkdir()
+    process = processes.start("bag_record", "-o", str(existing), "/x")
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 2 and "already exists; choose a new output path" in output
+    process = processes.start("bag_record", "-o", str(tmp_path / "new"), "-s", "zip", "/x")
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 2 and "invalid choice: 'zip'" in output
+    process = processes.start("bag_play", str(tmp_path / "missing"))
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 2 and "does not exist" in output
