@@ -22,7 +22,7 @@ from pathlib import Path
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
 from .paths import config_file
@@ -48,7 +48,8 @@ class CameraMonitor(Node):
         self.tallies = {camera: CameraTally() for camera in cameras}
         for camera in cameras:
             self.create_subscription(Image, f"/{camera}/image_raw",
-                                     lambda msg, c=camera: self._on_image(c, msg), qos_profile_sensor_data)
+                                     lambda msg, c=camera: self._on_image(c, msg),
+                                     QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
 
     def _on_image(self, camera: str, msg: Image) -> None:
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9

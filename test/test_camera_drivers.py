@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import UInt32
 
@@ -17,6 +17,9 @@ from quickseg_ros.recording import SAMPLE_RECORDING
 from quickseg_ros.ros_helpers import reliable_qos
 
 CAMERAS = [f"cam{k}" for k in range(5)]
+# Best effort like the drivers' sensor-data QoS, but a deep history: a listener that keeps
+# every frame even when this busy test process is slow to take them.
+KEEP_EVERY_FRAME = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 def driver(ros, camera, **params):
@@ -24,7 +27,7 @@ def driver(ros, camera, **params):
     return ros.add(CameraDriver(f"{camera}_driver", context=ros.context, parameter_overrides=overrides))
 
 
-def collect(ros, camera, msg_type=Image, suffix="image_raw", qos=qos_profile_sensor_data, raw=False):
+def collect(ros, camera, msg_type=Image, suffix="image_raw", qos=KEEP_EVERY_FRAME, raw=False):
     received = []
     ros.node(f"listener_{camera}_{suffix}").create_subscription(
         msg_type, f"/{camera}/{suffix}", received.append, qos, raw=raw)

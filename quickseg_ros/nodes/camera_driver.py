@@ -140,8 +140,15 @@ class CameraDriver(Node):
                 return
         if self.image_pub.get_subscription_count() == 0:
             self.get_logger().warning(f"no subscriber after {self.wait_for_subscribers_s:g} s; publishing anyway")
-        else:
-            self._stop.wait(0.2)  # discovery is two-way: give the subscriber time to match us too
+            return
+        # Listeners of camera_info usually subscribe at the same moment: give them a second.
+        info_deadline = min(deadline, time.monotonic() + 1.0)
+        while self.info_pub.get_subscription_count() == 0 and time.monotonic() < info_deadline:
+            if self._stop.wait(0.05):
+                return
+        # Discovery is two-way: the subscriber may not have matched us yet, and best-effort
+        # frames sent before that are lost.
+        self._stop.wait(0.5)
 
     def _run(self) -> None:
         logger = self.get_logger()
