@@ -37,6 +37,7 @@ setup(
             "bag_record = quickseg_ros.nodes.bag_record:main",
             "bag_play = quickseg_ros.nodes.bag_play:main",
             "quickseg_demo = quickseg_ros.demo:main",
+            "train_tutor = quickseg_ros.tutor_training:main",
         ],
     },
 )

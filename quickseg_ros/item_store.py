@@ -3,7 +3,7 @@
 Layout of a store folder (file names come from class and record ids only, never labels)::
 
     items.sqlite3                          index: classes (label -> id) and records
-    files/<class_id:05d>/<record_id:08d>_image.png   the camera image (lossless PNG, RGB)
+    files/<class_id:05d>/<record_id:08d>_image.jpg   the camera image (JPEG quality 95, RGB)
     files/<class_id:05d>/<record_id:08d>_mask.png    the fused mask (PNG, 0/255)
 
 A record is written files first, each atomically (temp file, fsync, rename, fsync of the
@@ -50,14 +50,20 @@ SCHEMA_VERSION = 1
 DB_NAME = "items.sqlite3"
 FILES_DIR = "files"
 TEMP_SUFFIX = ".tmp"
-_FILE_PATTERN = re.compile(r"^(\d{8,})_(image|mask)\.png$")
+_FILE_PATTERN = re.compile(r"^(\d{8,})_(image\.jpg|mask\.png)$")
 _CLASS_DIR_PATTERN = re.compile(r"^\d{5,}$")
-# Images are PNG: lossless, so a record loads exactly as the tutor annotated it. Measured on
-# this project's 640x480 renderings (OpenCV 5.1): PNG decodes in ~5.5 ms, JPEG q95 in ~1 ms,
-# but 4800 PNGs still load in seconds with a thread pool, and JPEG blocks would smear the
-# item edges that clutter synthesis cuts along the mask. Level 1 is the fastest to write;
-# higher levels save ~10 % of disk and decode no faster.
+_RECORD_COLUMNS = ("class_id, camera, stamp, fusion_rule, mask_box, tutor_box, final_box, mask_score,"
+                   " box_score, height, width, image_size, image_crc, mask_size, mask_crc")
+# Images are JPEG quality 95, masks lossless PNG. Measured on a 640x480 frame with sensor
+# noise (OpenCV 5.1, one core): PNG ~390 kB, decodes in 6 ms; JPEG q95 ~40 kB, 1 ms. Loading
+# 4800 PNG records took 22-43 s on this 2-core machine, JPEG makes it seconds (clutter
+# synthesis prefetches the whole store), and the cameras' frames were compressed before
+# anyway. Masks stay exact: they are what synthesis cuts along. PNG level 1 writes fastest;
+# higher levels save <10 % of disk and decode no faster.
 _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+_JPEG_PARAMS = [cv2.IMWRITE_JPEG_QUALITY, 95]
+# OpenCV >= 4.10 decodes straight to RGB (one copy less); Jazzy's system OpenCV 4.6 does not.
+_READ_RGB = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)
 
 
 class LabelError(ValueError):
@@ -126,7 +132,7 @@ class ItemStore:
         self.files_dir = self.root / FILES_DIR
         self.db_path = self.root / DB_NAME
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        self._load_threads = load_threads or max(1, cpus or 1)
+        self.load_threads = load_threads or max(1, cpus or 1)
         self._lock = threading.RLock()  # one connection shared by all threads
         self._warned_damaged: set[int] = set()
         try:
@@ -158,6 +164,7 @@ class ItemStore:
             version = self._db.execute("PRAGMA user_version").fetchone()[0]
             if version > SCHEMA_VERSION:
                 raise StoreError(f"{self.db_path} has schema {version}; this code reads {SCHEMA_VERSION}")
+            self._new_database = version == 0
             # AUTOINCREMENT: ids of classes and records are never reused.
             for statement in (
                     "CREATE TABLE IF NOT EXISTS classes (id INTEGER PRIMARY KEY AUTOINCREMENT,"
@@ -189,6 +196,9 @@ class ItemStore:
                 for path in class_dir.iterdir():
                     match = _FILE_PATTERN.match(path.name)
                     orphan = match and (int(class_dir.name), int(match.group(1))) not in stored
+                    if orphan and self._new_database:  # a lost index must not cost the images
+                        raise StoreError(f"{self.files_dir} holds records but {self.db_path} is new: "
+                                         "restore the database or move the files away")
                     if path.name.endswith(TEMP_SUFFIX) or orphan:
                         path.unlink(missing_ok=True)
                         removed += 1
@@ -237,8 +247,10 @@ class ItemStore:
                 raise _store_error(error, self.db_path) from error
 
     def _class_id_locked(self, label: str) -> int:
-        self._db.execute("INSERT OR IGNORE INTO classes(label) VALUES (?)", (label,))
-        class_id = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()[0]
+        row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
+        if row:  # not INSERT OR IGNORE: an ignored insert still uses up an AUTOINCREMENT id
+            return row[0]
+        class_id = self._db.execute("INSERT INTO classes(label) VALUES (?)", (label,)).lastrowid
         if class_id > MAX_CLASS_ID:
             raise StoreError(f"too many classes: {label!r} would get id {class_id} > {MAX_CLASS_ID}")
         return class_id
@@ -267,8 +279,8 @@ class ItemStore:
         when the disk refuses (nothing of the record is left behind then)."""
         record = _validated(record)
         # Encoding is the slow part and needs no lock (cv2 releases the GIL).
-        image_png = _encode_png(cv2.cvtColor(record.image, cv2.COLOR_RGB2BGR))
-        mask_png = _encode_png(record.mask)
+        image_jpeg = _encode(cv2.cvtColor(record.image, cv2.COLOR_RGB2BGR), ".jpg", _JPEG_PARAMS)
+        mask_png = _encode(record.mask, ".png", _PNG_PARAMS)
         written: list[Path] = []
         target = self.root
         try:
@@ -285,18 +297,18 @@ class ItemStore:
                 image_path, mask_path = self._paths(class_id, record_id)
                 target = image_path.parent
                 self._make_class_dir(target)
-                for path, data in ((image_path, image_png), (mask_path, mask_png)):
+                for path, data in ((image_path, image_jpeg), (mask_path, mask_png)):
                     target = path
                     written.append(path)
                     _write_file_atomically(path, data)
                 target = self.db_path
                 height, width = record.mask.shape
                 self._db.execute(
-                    "INSERT INTO records VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    f"INSERT INTO records (id, {_RECORD_COLUMNS}) VALUES ({', '.join('?' * 16)})",
                     (record_id, class_id, record.camera, record.stamp, record.fusion_rule,
                      _box_text(record.mask_box), _box_text(record.tutor_box), _box_text(record.final_box),
                      record.mask_score, record.box_score, height, width,
-                     len(image_png), zlib.crc32(image_png), len(mask_png), zlib.crc32(mask_png)))
+                     len(image_jpeg), zlib.crc32(image_jpeg), len(mask_png), zlib.crc32(mask_png)))
         except BaseException as error:
             for path in written:
                 with contextlib.suppress(OSError):
@@ -313,7 +325,7 @@ class ItemStore:
 
     def _paths(self, class_id: int, record_id: int) -> tuple[Path, Path]:
         class_dir = self.files_dir / f"{class_id:05d}"
-        return class_dir / f"{record_id:08d}_image.png", class_dir / f"{record_id:08d}_mask.png"
+        return class_dir / f"{record_id:08d}_image.jpg", class_dir / f"{record_id:08d}_mask.png"
 
     # ---------------------------------------------------------------- reading
 
@@ -335,12 +347,12 @@ class ItemStore:
             raise ValueError(f"max_size must be a positive integer or None, got {max_size!r}")
         with self._lock:
             rows = self._db.execute(
-                "SELECT records.*, classes.label FROM records JOIN classes ON classes.id = records.class_id "
-                f"{where} ORDER BY records.id", args).fetchall()
+                f"SELECT records.id, {_RECORD_COLUMNS}, label FROM records JOIN classes ON classes.id = records.class_id"
+                f" {where} ORDER BY records.id", args).fetchall()
         if len(rows) <= 1:
             loaded = [self._load_row(row, max_size) for row in rows]
         else:  # file reads, CRC, PNG decoding and resizing all release the GIL
-            with ThreadPoolExecutor(min(self._load_threads, len(rows))) as pool:
+            with ThreadPoolExecutor(min(self.load_threads, len(rows))) as pool:
                 loaded = list(pool.map(lambda row: self._load_row(row, max_size), rows))
         return [record for record in loaded if record is not None]
 
@@ -349,8 +361,8 @@ class ItemStore:
          box_score, height, width, image_size, image_crc, mask_size, mask_crc, label) = row
         image_path, mask_path = self._paths(class_id, record_id)
         try:
-            image = _read_png(image_path, image_size, image_crc, (height, width, 3))
-            mask = _read_png(mask_path, mask_size, mask_crc, (height, width))
+            image = _read_file(image_path, image_size, image_crc, (height, width, 3), _READ_RGB)
+            mask = _read_file(mask_path, mask_size, mask_crc, (height, width), cv2.IMREAD_UNCHANGED)
         except (OSError, _DamagedFile) as problem:
             if record_id not in self._warned_damaged:  # once per record, not on every poll
                 self._warned_damaged.add(record_id)
@@ -359,7 +371,8 @@ class ItemStore:
             return None
         boxes = [_parse_box(text) for text in (mask_box, tutor_box, final_box)]
         scale = 1.0 if max_size is None else min(1.0, max_size / max(height, width))
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        if _READ_RGB == cv2.IMREAD_COLOR:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
         if scale < 1.0:
             size = (max(1, round(width * scale)), max(1, round(height * scale)))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
@@ -434,18 +447,18 @@ def _parse_box(text: str) -> Box:
     return tuple(int(v) for v in text.split())
 
 
-def _encode_png(pixels: np.ndarray) -> bytes:
-    ok, buffer = cv2.imencode(".png", pixels, _PNG_PARAMS)
+def _encode(pixels: np.ndarray, extension: str, params: list) -> bytes:
+    ok, buffer = cv2.imencode(extension, pixels, params)
     if not ok:
-        raise RecordError(f"OpenCV could not encode a {_describe(pixels)} array as PNG")
+        raise RecordError(f"OpenCV could not encode a {_describe(pixels)} array as {extension[1:].upper()}")
     return buffer.tobytes()
 
 
-def _read_png(path: Path, size: int, crc: int, shape: tuple) -> np.ndarray:
+def _read_file(path: Path, size: int, crc: int, shape: tuple, flags: int) -> np.ndarray:
     data = path.read_bytes()
     if len(data) != size or zlib.crc32(data) != crc:
         raise _DamagedFile(f"{path} has {len(data)} bytes or a checksum other than stored ({size} bytes)")
-    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if pixels is None or pixels.shape != shape or pixels.dtype != np.uint8:
         raise _DamagedFile(f"{path} does not decode to a {shape} uint8 image")
     return pixels

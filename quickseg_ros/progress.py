@@ -17,8 +17,9 @@ def format_duration(seconds: float) -> str:
 
 class Progress:
     def __init__(self, phase: str, total: Optional[float], unit: str = "items", interval_s: float = 2.0,
-                 stream: TextIO = sys.stdout):
-        self.phase, self.total, self.unit = phase, total, unit
+                 stream: TextIO = sys.stdout, show_rate: bool = True):
+        """``show_rate=False`` for a time budget (done = seconds elapsed), whose rate says nothing."""
+        self.phase, self.total, self.unit, self.show_rate = phase, total, unit, show_rate
         self.interval_s, self.stream = interval_s, stream
         self.start = time.monotonic()
         self._last_print = 0.0
@@ -29,13 +30,15 @@ class Progress:
         rate = self.done / elapsed if elapsed > 0 else 0.0
         parts = [f"[{self.phase}]"]
         if self.total:
-            parts.append(f"{self.done:g}/{self.total:g} {self.unit} ({100.0 * self.done / self.total:.0f}%)")
+            parts.append(f"{self.done:.0f}/{self.total:.0f} {self.unit} ({100.0 * self.done / self.total:.0f}%)")
         else:
-            parts.append(f"{self.done:g} {self.unit}")
-        parts.append(f"{rate:.1f} {self.unit}/s")
+            parts.append(f"{self.done:.0f} {self.unit}")
+        if self.show_rate:
+            parts.append(f"{rate:.1f} {self.unit}/s")
         if self.total and rate > 0:
             parts.append(f"ETA {format_duration((self.total - self.done) / rate)}")
-        parts.append(f"elapsed {format_duration(elapsed)}")
+        if self.show_rate:
+            parts.append(f"elapsed {format_duration(elapsed)}")
         if extra:
             parts.append(extra)
         return "  ".join(parts)

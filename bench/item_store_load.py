@@ -1,0 +1,112 @@
+"""Benchmark: how fast ItemStore.load_all brings a whole teaching session into RAM.
+
+Creates a store of ITEMS x VIEWS synthetic 640x480 records in a temp folder (smooth
+gradients, shapes and mild sensor noise, so PNG sizes are close to real camera frames),
+then times load_all at full size and scaled down. The files are still in the page cache
+right after writing, so this measures decoding, not the disk.
+
+    .venv/bin/python bench/item_store_load.py [--items 40] [--views 120] [--single-thread] [--keep DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from quickseg_ros.item_store import AnnotatedRecord, ItemStore
+
+HEIGHT, WIDTH = 480, 640
+
+
+def item_background(item: int) -> np.ndarray:
+    rng = np.random.default_rng(item)
+    y, x = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float32)
+    low, high = rng.uniform(0, 120, 3), rng.uniform(120, 255, 3)
+    t = (x / WIDTH * 0.7 + y / HEIGHT * 0.3)[..., None]
+    return (low + (high - low) * t).astype(np.uint8)
+
+
+def synthetic_record(item: int, view: int, background: np.ndarray, noise: np.ndarray) -> AnnotatedRecord:
+    rng = np.random.default_rng(item * 1000 + view)
+    image = background.copy()
+    for _ in range(6):  # clutter on the platform
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        centre = tuple(int(c) for c in rng.integers(0, (WIDTH, HEIGHT)))
+        cv2.circle(image, centre, int(rng.integers(10, 60)), colour, -1)
+    # The item: an ellipse turning with the platform.
+    angle = view * 360.0 / 120
+    axes = (int(60 + item % 5 * 15), int(40 + item % 3 * 10))
+    centre = (WIDTH // 2, HEIGHT // 2)
+    colour = tuple(int(c) for c in np.random.default_rng(item).integers(0, 256, 3))
+    cv2.ellipse(image, centre, axes, angle, 0, 360, colour, -1)
+    shift = int(rng.integers(0, noise.shape[0] - HEIGHT))
+    image = cv2.add(image, noise[shift:shift + HEIGHT])  # sensor noise, without new random numbers
+    mask = np.zeros((HEIGHT, WIDTH), np.uint8)
+    cv2.ellipse(mask, centre, axes, angle, 0, 360, 255, -1)
+    x, y, w, h = cv2.boundingRect(mask)
+    return AnnotatedRecord(image=image, mask=mask, mask_box=(x, y, w, h), tutor_box=(x - 2, y - 2, w + 4, h + 4),
+                           final_box=(x, y, w, h), fusion_rule="box_m", label=f"item_{item:02d}",
+                           camera=f"cam{view % 5}", stamp=float(view), mask_score=0.9, box_score=0.8)
+
+
+def fill_store(root: Path, items: int, views: int) -> float:
+    noise = np.random.default_rng(0).integers(0, 4, (HEIGHT * 2, WIDTH, 3), dtype=np.uint8)
+    started = time.perf_counter()
+    with ItemStore(root) as store, ThreadPoolExecutor(4) as pool:  # encoding runs outside the store's lock
+        for item in range(items):
+            background = item_background(item)
+            list(pool.map(lambda view: store.add(synthetic_record(item, view, background, noise)), range(views)))
+    return time.perf_counter() - started
+
+
+def megabytes_on_disk(root: Path) -> float:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--items", type=int, default=40)
+    parser.add_argument("--views", type=int, default=120)
+    parser.add_argument("--single-thread", action="store_true", help="also time load_all with one thread")
+    parser.add_argument("--keep", type=Path, help="fill this folder once and keep it (reruns skip the filling)")
+    args = parser.parse_args()
+    folder = args.keep or Path(tempfile.mkdtemp(prefix="item_store_bench_"))
+    records = args.items * args.views
+    try:
+        with ItemStore(folder) as store:
+            stored = len(store)
+        if stored not in (0, records):
+            raise SystemExit(f"{folder} holds {stored} records, not {records}: use another --keep folder")
+        if not stored:
+            fill_seconds = fill_store(folder, args.items, args.views)
+            print(f"filled {records} records in {fill_seconds:.1f} s ({records / fill_seconds:.0f} records/s)")
+        size = megabytes_on_disk(folder)
+        print(f"{size:.0f} MB on disk, {size / records * 1000:.0f} kB per record")
+        runs = [("load_all()", None, None), ("load_all(max_size=320)", 320, None)]
+        if args.single_thread:
+            runs.append(("load_all(), 1 thread", None, 1))
+        print(f"{'call':<26} {'threads':>7} {'records':>8} {'MB on disk':>10} {'MB in RAM':>9} "
+              f"{'seconds':>8} {'records/s':>9}")
+        for name, max_size, threads in runs:
+            with ItemStore(folder, load_threads=threads) as store:
+                started = time.perf_counter()
+                loaded = store.load_all(max_size=max_size)
+                seconds = time.perf_counter() - started
+                ram = sum(r.image.nbytes + r.mask.nbytes for r in loaded) / 1e6
+                assert len(loaded) == records, f"loaded {len(loaded)} of {records}"
+                print(f"{name:<26} {store.load_threads:>7} {len(loaded):>8} {size:>10.0f} {ram:>9.0f} "
+                      f"{seconds:>8.1f} {len(loaded) / seconds:>9.0f}")
+                del loaded
+    finally:
+        if not args.keep:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

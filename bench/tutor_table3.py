@@ -1,0 +1,129 @@
+#!/usr/bin/env python3
+"""The paper's Table III on novel items: tutor label quality per augmentation, beside the
+classic alternatives, and annotation speed. Writes bench/results/tutor.md.
+
+    python bench/tutor_table3.py [--minutes-per-row 4] [--samples 1500] [--rows all|none]
+
+Each ablation row trains a tutor from scratch on `known` items only for the same short
+budget; the shipped tutor (full budget, all augmentations) is evaluated as its own row.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from quickseg_ros.annotator import Annotator  # noqa: E402
+from quickseg_ros.fusion import mask_box  # noqa: E402
+from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
+from quickseg_ros.tutor_data import Augmentations, load_split  # noqa: E402
+from quickseg_ros.tutor_eval import (background_subtraction, composite_test_set, otsu_threshold,  # noqa: E402
+                                     rendered_test_set, score_masks)
+from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
+
+
+def tutor_segmenter(model: TutorModel, accepted: list):
+    """What enters the training set: the fused mask and final box (p_m = p_b)."""
+    annotator = Annotator(model)
+
+    def segment(sample):
+        (annotation,) = annotator.annotate([sample.image])
+        accepted.append(annotation.accepted)
+        return annotation.fused.mask > 0, annotation.final_box
+    return segment
+
+
+def annotation_speed(model: TutorModel, images, repeats: int = 6) -> float:
+    """ms per 640x480 image for mask + box + fusion + gate, five cameras' frames per batch."""
+    annotator = Annotator(model)
+    batch = list(images[:5])
+    annotator.annotate(batch)  # warm-up
+    start = time.perf_counter()
+    for _ in range(repeats):
+        annotator.annotate(batch)
+    return 1000 * (time.perf_counter() - start) / (repeats * len(batch))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    parser.add_argument("--minutes-per-row", type=float, default=4.0)
+    parser.add_argument("--samples", type=int, default=1500)
+    parser.add_argument("--rows", choices=["all", "none"], default="all", help="'none': shipped tutor and baselines only")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "tutor.md")
+    options = parser.parse_args()
+    torch.manual_seed(0)
+
+    rendered = rendered_test_set(options.data)
+    composites = composite_test_set(options.data)
+    rows = []
+
+    def evaluate(name, segment, budget, accepted=None):
+        r = score_masks(rendered, segment)
+        c = score_masks(composites, segment)
+        gate = f"{100 * np.mean(accepted):.0f}%" if accepted else "-"
+        rows.append((name, budget, *r, *c, gate))
+        print(f"{name:<28} rendered mask {r[0]:5.1f} box {r[1]:5.1f} | composites mask {c[0]:5.1f} box {c[1]:5.1f}",
+              flush=True)
+
+    evaluate("background subtraction", lambda s: (m := background_subtraction(s.image, s.empty), mask_box(m)),
+             "-")
+    evaluate("Otsu threshold", lambda s: (m := otsu_threshold(s.image), mask_box(m)), "-")
+    if options.rows == "all":
+        split = load_split(options.data)
+        for name, augmentations in Augmentations.ablation_rows():
+            sampler = build_sampler(options.data, split["known"], (320, 240), augmentations)
+            network, stats = train(sampler, options.minutes_per_row, options.samples, log=lambda *_: None)
+            model = TutorModel(network, (320, 240), {})
+            accepted = []
+            evaluate(f"tutor, {name}", tutor_segmenter(model, accepted),
+                     f"{options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
+    speed_ms = float("nan")
+    if SHIPPED_TUTOR.exists():
+        shipped = TutorModel.load(SHIPPED_TUTOR)
+        meta = shipped.metadata
+        accepted = []
+        evaluate("shipped tutor (all augmentations)", tutor_segmenter(shipped, accepted),
+                 f"{meta.get('training_data', {}).get('minutes', '?')} min, {meta.get('images_seen', '?')} images",
+                 accepted)
+        speed_ms = annotation_speed(shipped, [s.image for s in rendered[::37]])
+
+    options.out.parent.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Tutor label quality on novel items (the paper's Table III)", "",
+        f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
+        f"torch {torch.__version__}. Produced by `python bench/tutor_table3.py`.", "",
+        f"Test sets (novel items only, never used in training): **rendered** = {len(rendered)} rendered turntable "
+        f"views of the 4 novel rendered items (exact masks); **composites** = {len(composites)} cut-outs of the other "
+        "16 novel items' photos on empty platforms (exact masks). Mask mIoU: mean IoU of the mask thresholded at "
+        "0.5 and fused with the box (p_m = p_b, what enters the training set); box mIoU: mean IoU of the final "
+        "box against the exact box; passed the gate: share of images the quality gate accepts (scores count "
+        "every image, rejected ones too). Tutor rows are trained on `known` items only.", "",
+        "| method | training budget | rendered mask mIoU | rendered box mIoU | composites mask mIoU | "
+        "composites box mIoU | passed the gate |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    lines += [f"| {n} | {b} | {rm:.1f} | {rb:.1f} | {cm:.1f} | {cb:.1f} | {g} |" for n, b, rm, rb, cm, cb, g in rows]
+    lines += ["", "Background subtraction compares each image with the empty platform: exact for the composites; "
+              "for the rendered views it is made by inpainting a generous region around the item, which tells the "
+              "baseline where the item is (it favours the baseline).", ""]
+    if speed_ms == speed_ms:
+        lines += [f"Annotation speed (mask + box + fusion + gate, batches of 5 camera frames, 640x480): "
+                  f"**{speed_ms:.0f} ms per image = {1000 / speed_ms:.1f} images/s** against the 6 images/s the cell "
+                  "needs (5 cameras x 12 views per 10 s revolution).", ""]
+    options.out.write_text("\n".join(lines))
+    (options.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "annotation_ms": speed_ms}, indent=1))
+    print(f"wrote {options.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+"""Networks: ResNet backbones (no torchvision), the paper's segmentation head, the tutor.
+
+The head follows Kumar & Behera: Feature Smoothing Blocks (1x1 conv, BN, ReLU) on the
+conv2_x..conv5_x features, Feature Interpolator Blocks (bilinear upsampling to the conv2_x
+resolution, no deconvolution) and a Context Extraction Block (concatenation), then a last
+smoothing block. The tutor puts two class-agnostic heads on it: a foreground mask and a
+CenterNet-style box head (centre heatmap, size, offset) that finds every instance.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, cin: int, planes: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = None
+        if stride != 1 or cin != planes:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, planes, 1, stride, bias=False), nn.BatchNorm2d(planes))
+
+    def forward(self, x):
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        return F.relu(self.bn2(self.conv2(out)) + identity, inplace=True)
+
+
+class Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, cin: int, planes: int, stride: int = 1):
+        super().__init__()
+        out = planes * 4
+        self.conv1 = nn.Conv2d(cin, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, out, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(out)
+        self.downsample = None
+        if stride != 1 or cin != out:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, out, 1, stride, bias=False), nn.BatchNorm2d(out))
+
+    def forward(self, x):
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        out = F.relu(self.bn2(self.conv2(out)), inplace=True)
+        return F.relu(self.bn3(self.conv3(out)) + identity, inplace=True)
+
+
+BACKBONES = {
+    # name: (block, blocks per stage, base width)
+    "resnet18": (BasicBlock, (2, 2, 2, 2), 64),
+    "resnet18_half": (BasicBlock, (2, 2, 2, 2), 32),
+    "resnet34": (BasicBlock, (3, 4, 6, 3), 64),
+    "resnet50": (Bottleneck, (3, 4, 6, 3), 64),
+}
+
+
+class ResNet(nn.Module):
+    """Returns the conv2_x .. conv5_x feature maps (strides 4, 8, 16, 32)."""
+
+    def __init__(self, name: str = "resnet18_half"):
+        super().__init__()
+        if name not in BACKBONES:
+            raise ValueError(f"unknown backbone '{name}'; choose one of {', '.join(BACKBONES)}")
+        block, layers, width = BACKBONES[name]
+        self.name = name
+        self.stem = nn.Sequential(nn.Conv2d(3, width, 7, 2, 3, bias=False), nn.BatchNorm2d(width),
+                                  nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
+        stages, cin = [], width
+        for index, count in enumerate(layers):
+            planes = width * 2 ** index
+            blocks = []
+            for b in range(count):
+                blocks.append(block(cin, planes, stride=2 if (b == 0 and index > 0) else 1))
+                cin = planes * block.expansion
+            stages.append(nn.Sequential(*blocks))
+        self.stages = nn.ModuleList(stages)
+        self.out_channels = [width * 2 ** i * block.expansion for i in range(4)]
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x):
+        x = self.stem(x)
+        features = []
+        for stage in self.stages:
+            x = stage(x)
+            features.append(x)
+        return features
+
+
+def smoothing_block(cin: int, cout: int) -> nn.Sequential:
+    """Feature Smoothing Block: 1x1 convolution, batch norm, ReLU."""
+    return nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class PaperHead(nn.Module):
+    """FSB on each backbone stage -> FIB (bilinear upsampling to stride 4) -> CEB (concat) -> FSB."""
+
+    def __init__(self, in_channels: list[int], channels: int = 64):
+        super().__init__()
+        self.smooth = nn.ModuleList(smoothing_block(c, channels) for c in in_channels)
+        self.merge = smoothing_block(channels * len(in_channels), channels)
+        self.out_channels = channels
+
+    def forward(self, features):
+        size = features[0].shape[-2:]
+        interpolated = [block(f) if i == 0 else F.interpolate(block(f), size=size, mode="bilinear",
+                                                               align_corners=False)
+                        for i, (block, f) in enumerate(zip(self.smooth, features))]
+        return self.merge(torch.cat(interpolated, dim=1))
+
+
+IMAGE_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+IMAGE_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+
+def normalise(images_uint8: torch.Tensor) -> torch.Tensor:
+    """(N, H, W, 3) uint8 RGB -> (N, 3, H, W) float, normalised."""
+    x = images_uint8.permute(0, 3, 1, 2).float().div_(255.0)
+    return (x - IMAGE_MEAN) / IMAGE_STD
+
+
+class Tutor(nn.Module):
+    """Class-agnostic mask and multi-instance box network on one shared backbone."""
+
+    STRIDE = 4
+
+    def __init__(self, backbone: str = "resnet18_half", head_channels: int = 64):
+        super().__init__()
+        self.backbone = ResNet(backbone)
+        self.head = PaperHead(self.backbone.out_channels, head_channels)
+        c = head_channels
+        self.mask_out = nn.Conv2d(c, 1, 1)
+        self.box_trunk = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c),
+                                       nn.ReLU(inplace=True))
+        self.heatmap_out = nn.Conv2d(c, 1, 1)
+        self.size_out = nn.Conv2d(c, 2, 1)  # log(width), log(height) in stride-4 cells
+        self.offset_out = nn.Conv2d(c, 2, 1)  # sub-cell centre offset
+        nn.init.constant_(self.heatmap_out.bias, -2.19)  # prior 0.1: stable focal-loss start
+
+    def forward(self, x):
+        shared = self.head(self.backbone(x))
+        boxes = self.box_trunk(shared)
+        return {"mask": self.mask_out(shared), "heatmap": self.heatmap_out(boxes),
+                "size": self.size_out(boxes), "offset": self.offset_out(boxes)}
+
+
+def decode_boxes(heatmap_logits: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, stride: int,
+                 threshold: float = 0.3, max_boxes: int = 50):
+    """Peaks of each image's centre heatmap -> list of (boxes (K, 4) x, y, w, h, scores (K,))."""
+    heat = torch.sigmoid(heatmap_logits.float())
+    peaks = heat == F.max_pool2d(heat, 3, 1, 1)
+    results = []
+    for n in range(heat.shape[0]):
+        scores = (heat[n, 0] * peaks[n, 0]).flatten()
+        k = min(max_boxes, scores.numel())
+        top, index = scores.topk(k)
+        keep = top >= threshold
+        top, index = top[keep], index[keep]
+        width = heat.shape[-1]
+        cy, cx = (index // width).float(), (index % width).float()
+        ox, oy = offset[n, 0].flatten()[index].float(), offset[n, 1].flatten()[index].float()
+        w = size[n, 0].flatten()[index].float().clamp(-4, 6).exp() * stride
+        h = size[n, 1].flatten()[index].float().clamp(-4, 6).exp() * stride
+        centre_x, centre_y = (cx + ox + 0.5) * stride, (cy + oy + 0.5) * stride
+        boxes = torch.stack([centre_x - w / 2, centre_y - h / 2, w, h], dim=1)
+        results.append((boxes, top))
+    return results

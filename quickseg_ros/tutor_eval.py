@@ -1,0 +1,111 @@
+"""Test sets and classic baselines for the tutor's labels (novel items only). Plain Python.
+
+Two sets, reported separately:
+  * rendered: the rendered turntable views of the novel items, with their exact masks (the
+    modality the cell sees). The empty-platform image that background subtraction needs is
+    made by inpainting a generous region around the item, which tells the baseline roughly
+    where the item is: if anything this favours the baseline.
+  * composites: cut-outs of the other novel items' photos pasted on empty platforms; the
+    mask is exact by construction and the empty platform is the image before pasting.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import cv2
+import numpy as np
+
+from .fusion import box_iou, mask_box
+from .tutor_data import empty_platforms, load_photo_cutouts, load_split, load_views, paste
+
+
+@dataclass
+class LabelledImage:
+    image: np.ndarray  # RGB
+    mask: np.ndarray  # bool
+    empty: np.ndarray  # RGB empty platform as the same camera sees it
+    label: str
+
+
+def rendered_test_set(data_root: Path) -> list[LabelledImage]:
+    split = load_split(data_root)
+    views = load_views(data_root, split["novel"])
+    platforms = empty_platforms(views)
+    return [LabelledImage(v.image, v.mask > 0, p, v.label) for v, p in zip(views, platforms)]
+
+
+def composite_test_set(data_root: Path, per_item: int = 8, seed: int = 11) -> list[LabelledImage]:
+    split = load_split(data_root)
+    rendered = set(p.name for p in (data_root / "rendered_dev" / "teach").iterdir())
+    photo_items = [i for i in split["novel"] if i not in rendered]
+    cutouts = load_photo_cutouts(data_root, photo_items)
+    platforms = empty_platforms(load_views(data_root, [i for i in split["novel"] if i in rendered])[::7])
+    rng = np.random.default_rng(seed)
+    images = []
+    for item, cutout in zip(photo_items, cutouts):
+        for _ in range(per_item):
+            empty = platforms[rng.integers(len(platforms))]
+            canvas = empty.copy()
+            masks: list[np.ndarray] = []
+            scale = rng.uniform(0.18, 0.4) * 480 / max(cutout.mask.shape)
+            paste(canvas, masks, cutout, scale, int(rng.uniform(0.35, 0.65) * 640), int(rng.uniform(0.4, 0.7) * 480),
+                  rng.uniform(-180, 180))
+            if masks and masks[0].sum() > 200:
+                images.append(LabelledImage(canvas, masks[0] > 0, empty, item))
+    return images
+
+
+def _largest_filled_component(binary: np.ndarray) -> np.ndarray:
+    binary = cv2.morphologyEx(binary.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary)
+    if count < 2:
+        return np.zeros(binary.shape, bool)
+    largest = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+    contours, _ = cv2.findContours(largest, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    filled = np.zeros_like(largest)
+    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+    return filled > 0
+
+
+def background_subtraction(image: np.ndarray, empty: np.ndarray) -> np.ndarray:
+    """Classic OpenCV background subtraction: |image - empty platform| in Lab, Otsu threshold,
+    morphology, largest component with holes filled."""
+    difference = cv2.absdiff(cv2.cvtColor(image, cv2.COLOR_RGB2LAB), cv2.cvtColor(empty, cv2.COLOR_RGB2LAB))
+    magnitude = cv2.GaussianBlur(difference.max(axis=2), (5, 5), 0)
+    _, binary = cv2.threshold(magnitude, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return _largest_filled_component(binary)
+
+
+def otsu_threshold(image: np.ndarray) -> np.ndarray:
+    """Colour/Otsu threshold: Otsu on grey levels, the polarity whose largest blob is nearer the
+    image centre (the item sits on the platform centre)."""
+    grey = cv2.GaussianBlur(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), (5, 5), 0)
+    _, binary = cv2.threshold(grey, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    h, w = grey.shape
+    best, best_distance = np.zeros((h, w), bool), np.inf
+    for candidate in (binary, 1 - binary):
+        blob = _largest_filled_component(candidate)
+        if blob.any() and blob.mean() < 0.5:
+            ys, xs = np.nonzero(blob)
+            distance = np.hypot(xs.mean() - w / 2, ys.mean() - h / 2)
+            if distance < best_distance:
+                best, best_distance = blob, distance
+    return best
+
+
+def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
+    union = np.logical_or(predicted, truth).sum()
+    return float(np.logical_and(predicted, truth).sum() / union) if union else 1.0
+
+
+def score_masks(test_set: list[LabelledImage], segment: Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]):
+    """Mean mask IoU and box IoU in percent; ``segment`` returns (mask, box or None)."""
+    mask_ious, box_ious = [], []
+    for sample in test_set:
+        mask, box = segment(sample)
+        mask_ious.append(iou(mask, sample.mask))
+        box_ious.append(box_iou(box, mask_box(sample.mask)) if box is not None else 0.0)
+    return 100 * float(np.mean(mask_ious)), 100 * float(np.mean(box_ious))

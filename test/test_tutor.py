@@ -1,0 +1,144 @@
+"""The tutor: box targets and decoding, training data, checkpoint safety, the shipped model."""
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from quickseg_ros.fusion import box_iou, mask_box
+from quickseg_ros.networks import Tutor, decode_boxes
+from quickseg_ros.recording import SAMPLE_RECORDING, load_recording
+from quickseg_ros.tutor import (CHECKPOINT_FORMAT, SHIPPED_TUTOR, CheckpointError, TutorModel,
+                                save_checkpoint_atomically)
+from quickseg_ros.tutor_data import Cutout, TutorSampler, centernet_targets, crop_region, paste, zoom_region
+
+
+def test_box_targets_decode_back_to_the_boxes():
+    boxes = [(10, 20, 40, 30), (100, 60, 25, 70), (200, 150, 90, 60)]
+    heat, size, offset, _ = centernet_targets(boxes, 80, 60, 4)
+    logits = torch.logit(torch.from_numpy(heat).clamp(1e-6, 1 - 1e-6))[None]
+    (decoded, scores), = decode_boxes(logits, torch.from_numpy(size)[None], torch.from_numpy(offset)[None], 4,
+                                      threshold=0.9)
+    assert len(decoded) == 3 and torch.all(scores > 0.99)
+    for box in boxes:
+        assert max(box_iou(box, tuple(int(round(v)) for v in d)) for d in decoded.tolist()) > 0.9
+
+
+def test_paste_updates_the_masks_of_what_it_covers():
+    canvas = np.zeros((50, 50, 3), np.uint8)
+    masks = []
+    red = Cutout(np.full((10, 10, 3), (255, 0, 0), np.uint8), np.ones((10, 10), np.uint8))
+    blue = Cutout(np.full((10, 10, 3), (0, 0, 255), np.uint8), np.ones((10, 10), np.uint8))
+    paste(canvas, masks, red, 1.0, 20, 20, 0.0)
+    paste(canvas, masks, blue, 1.0, 25, 25, 0.0)
+    assert len(masks) == 2
+    assert not np.logical_and(masks[0], masks[1]).any(), "an occluded pixel belongs to the top item only"
+    assert (canvas[masks[1] > 0] == (0, 0, 255)).all()
+    assert (canvas[masks[0] > 0] == (255, 0, 0)).all()
+    assert int(masks[0].sum()) + int(masks[1].sum()) == int((canvas.sum(axis=2) > 0).sum())
+
+
+def test_sampler_labels_match_the_pasted_items():
+    rng = np.random.default_rng(3)
+    cutouts = [Cutout(np.full((30, 20, 3), c, np.uint8), np.ones((30, 20), np.uint8)) for c in (60, 120, 250)]
+    background = np.zeros((480, 640, 3), np.uint8)
+    sampler = TutorSampler([], cutouts, [background], (160, 120))
+    for _ in range(20):
+        image, mask, boxes = sampler.sample(rng)
+        assert image.shape == (120, 160, 3) and mask.shape == (120, 160)
+        # The background is black and the items bright: the mask is where the image is bright
+        # (up to resampling at edges).
+        bright = image.max(axis=2) > 30
+        agreement = np.logical_and(bright, mask > 0).sum() / max(1, np.logical_or(bright, mask > 0).sum())
+        assert mask.sum() == 0 or agreement > 0.8
+        for box in boxes:
+            assert box is not None
+
+
+def test_zoom_region_keeps_the_aspect_and_centre():
+    region = zoom_region((100, 100, 40, 20), 640, 480, 2.0, 4 / 3)
+    x, y, w, h = region
+    assert abs(w / h - 4 / 3) < 0.05 and w == 80
+    assert abs((x + w / 2) - 120) <= 1 and abs((y + h / 2) - 110) <= 1
+    image = np.arange(480 * 640, dtype=np.float32).reshape(480, 640)
+    crop = crop_region(image, (-10, -10, 20, 20), 20, 20, interpolation=0)
+    assert crop[0, 0] == 0 and crop[15, 15] == image[5, 5]
+
+
+def tiny_checkpoint(path, backbone="resnet18_half"):
+    network = Tutor(backbone, 16)
+    payload = {"format": CHECKPOINT_FORMAT, "version": 1,
+               "architecture": {"network": "Tutor", "backbone": backbone, "head_channels": 16},
+               "input_size": [64, 48], "state_dict": network.state_dict(), "metadata": {"training_data": "test"}}
+    save_checkpoint_atomically(payload, path)
+    return payload
+
+
+def test_checkpoint_round_trip_and_prediction(tmp_path):
+    tiny_checkpoint(tmp_path / "t.pt")
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    model = TutorModel.load(tmp_path / "t.pt")
+    image = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    (prediction,) = model.predict([image])
+    assert prediction.mask_probability.shape == (96, 128)
+    assert prediction.boxes.ndim == 2 and prediction.boxes.shape[1] == 4
+    (annotation,) = model.annotate([image])
+    assert annotation.mask_probability.shape == (96, 128)
+
+
+def test_truncated_checkpoint_is_refused(tmp_path):
+    tiny_checkpoint(tmp_path / "t.pt")
+    data = (tmp_path / "t.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+        TutorModel.load(tmp_path / "cut.pt")
+
+
+class _Exploit:
+    def __reduce__(self):
+        return (os.system, (f"touch {_Exploit.marker}",))
+
+
+def test_checkpoint_carrying_code_is_refused_and_never_run(tmp_path):
+    _Exploit.marker = tmp_path / "pwned"
+    with open(tmp_path / "evil.pt", "wb") as f:
+        pickle.dump({"format": CHECKPOINT_FORMAT, "payload": _Exploit()}, f)
+    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+        TutorModel.load(tmp_path / "evil.pt")
+    assert not _Exploit.marker.exists()
+
+
+def test_checkpoint_of_another_kind_or_architecture_is_refused(tmp_path):
+    torch.save({"format": "something-else", "state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="is not a quickseg-tutor checkpoint"):
+        TutorModel.load(tmp_path / "other.pt")
+    payload = tiny_checkpoint(tmp_path / "t.pt")
+    payload["architecture"]["backbone"] = "resnet34"
+    torch.save(payload, tmp_path / "mismatch.pt")
+    with pytest.raises(CheckpointError, match="does not fit the tutor network"):
+        TutorModel.load(tmp_path / "mismatch.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        TutorModel.load(tmp_path / "missing.pt")
+
+
+@pytest.mark.skipif(not SHIPPED_TUTOR.exists(), reason="no shipped tutor checkpoint")
+def test_shipped_tutor_is_small_known_only_and_segments_novel_items():
+    assert SHIPPED_TUTOR.stat().st_size <= 25 * 1024 * 1024
+    model = TutorModel.load(SHIPPED_TUTOR)
+    assert model.metadata["training_data"]["items"].startswith("known only")
+    recording = load_recording(SAMPLE_RECORDING)
+    import cv2
+    ious = []
+    for item in [i for i in recording.items if i.split == "novel"]:
+        for camera in ("cam1", "cam3"):
+            path = recording.images(camera, item)[4]
+            image = cv2.imread(str(path))[:, :, ::-1].copy()
+            truth = cv2.imread(str(recording.mask(camera, item, path)), cv2.IMREAD_GRAYSCALE) > 127
+            (prediction,) = model.annotate([image])
+            predicted = prediction.mask_probability > 0.5
+            ious.append(np.logical_and(predicted, truth).sum() / np.logical_or(predicted, truth).sum())
+            assert len(prediction.boxes), f"no box for {item.label} on {camera}"
+            assert box_iou(mask_box(truth), tuple(int(v) for v in prediction.boxes[0])) > 0.5
+    assert np.mean(ious) > 0.8, ious
