@@ -18,7 +18,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/cmake/*.cmake msg_defs/msg/*.msg msg_defs/srv/*.srv)
 
-.PHONY: all env demo test bench clean distclean
+.PHONY: all env demo test bench tutor clean distclean
 
 all: env
 
@@ -53,7 +53,14 @@ test: env
 	$(VENV)/bin/python -m pytest test $(PYTEST_ARGS)
 
 bench: env
-	$(VENV)/bin/python bench/run_all.py
+	$(VENV)/bin/python bench/item_store_load.py
+	$(VENV)/bin/python bench/tutor_table3.py
+
+# Retrain the shipped tutor on `known` items only (about 45 minutes on 2 cores).
+DATA ?= ../shared/data
+tutor: env
+	$(VENV)/bin/train_tutor --data $(DATA) --minutes 40 --samples 6000 --backbone resnet18 \
+	  --out quickseg_ros/data/tutor.pt
 
 clean:
 	rm -rf $(BUILD)

@@ -1,8 +1,8 @@
 """Benchmark: how fast ItemStore.load_all brings a whole teaching session into RAM.
 
 Creates a store of ITEMS x VIEWS synthetic 640x480 records in a temp folder (smooth
-gradients, shapes and mild sensor noise, so PNG sizes are close to real camera frames),
-then times load_all at full size and scaled down. The files are still in the page cache
+gradients, shapes and mild sensor noise, so file sizes are close to real camera frames),
+then times load_all at full size and scaled down, and writes bench/results/item_store.md. The files are still in the page cache
 right after writing, so this measures decoding, not the disk.
 
     .venv/bin/python bench/item_store_load.py [--items 40] [--views 120] [--single-thread] [--keep DIR]
@@ -75,7 +75,9 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=120)
     parser.add_argument("--single-thread", action="store_true", help="also time load_all with one thread")
     parser.add_argument("--keep", type=Path, help="fill this folder once and keep it (reruns skip the filling)")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "item_store.md")
     args = parser.parse_args()
+    table = []
     folder = args.keep or Path(tempfile.mkdtemp(prefix="item_store_bench_"))
     records = args.items * args.views
     try:
@@ -102,7 +104,18 @@ def main() -> None:
                 assert len(loaded) == records, f"loaded {len(loaded)} of {records}"
                 print(f"{name:<26} {store.load_threads:>7} {len(loaded):>8} {size:>10.0f} {ram:>9.0f} "
                       f"{seconds:>8.1f} {len(loaded) / seconds:>9.0f}")
+                table.append(f"| `{name}` | {store.load_threads} | {len(loaded)} | {size:.0f} | {ram:.0f} | "
+                             f"{seconds:.1f} | {len(loaded) / seconds:.0f} |")
                 del loaded
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text("\n".join([
+            "# Item store: loading a whole teaching session into RAM", "",
+            f"{args.items} items x {args.views} views of 640x480 synthetic records (images JPEG q95, masks PNG), "
+            "files in the page cache (decoding, not the disk, is measured). Produced by "
+            "`python bench/item_store_load.py`.", "",
+            "| call | threads | records | MB on disk | MB in RAM | seconds | records/s |",
+            "|---|---|---|---|---|---|---|", *table, ""]))
+        print(f"wrote {args.out}")
     finally:
         if not args.keep:
             shutil.rmtree(folder, ignore_errors=True)

@@ -31,9 +31,9 @@ from quickseg_ros.tutor_eval import (background_subtraction, composite_test_set,
 from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
 
 
-def tutor_segmenter(model: TutorModel, accepted: list):
-    """What enters the training set: the fused mask and final box (p_m = p_b)."""
-    annotator = Annotator(model)
+def tutor_segmenter(model: TutorModel, accepted: list, mask_priority: float = 1.0, box_priority: float = 0.5):
+    """What enters the training set: the fused mask and final box (by default p_m > p_b)."""
+    annotator = Annotator(model, mask_priority, box_priority)
 
     def segment(sample):
         (annotation,) = annotator.annotate([sample.image])
@@ -58,6 +58,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--minutes-per-row", type=float, default=4.0)
     parser.add_argument("--samples", type=int, default=1500)
+    parser.add_argument("--backbone", default="resnet18", help="of the ablation rows (the shipped tutor's)")
     parser.add_argument("--rows", choices=["all", "none"], default="all", help="'none': shipped tutor and baselines only")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "tutor.md")
     options = parser.parse_args()
@@ -82,19 +83,23 @@ def main() -> None:
         split = load_split(options.data)
         for name, augmentations in Augmentations.ablation_rows():
             sampler = build_sampler(options.data, split["known"], (320, 240), augmentations)
-            network, stats = train(sampler, options.minutes_per_row, options.samples, log=lambda *_: None)
+            network, stats = train(sampler, options.minutes_per_row, options.samples, backbone=options.backbone,
+                                   log=lambda *_: None)
             model = TutorModel(network, (320, 240), {})
             accepted = []
             evaluate(f"tutor, {name}", tutor_segmenter(model, accepted),
-                     f"{options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
+                     f"{options.backbone}, {options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
     speed_ms = float("nan")
     if SHIPPED_TUTOR.exists():
         shipped = TutorModel.load(SHIPPED_TUTOR)
         meta = shipped.metadata
         accepted = []
         evaluate("shipped tutor (all augmentations)", tutor_segmenter(shipped, accepted),
-                 f"{meta.get('training_data', {}).get('minutes', '?')} min, {meta.get('images_seen', '?')} images",
+                 f"{shipped.network.backbone.name}, {meta.get('training_data', {}).get('minutes', '?')} min, "
+                 f"{meta.get('images_seen', '?')} images",
                  accepted)
+        for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
+            evaluate(f"shipped tutor, fusion rule {rule}", tutor_segmenter(shipped, [], p_m, p_b), "same")
         speed_ms = annotation_speed(shipped, [s.image for s in rendered[::37]])
 
     options.out.parent.mkdir(parents=True, exist_ok=True)
@@ -105,8 +110,8 @@ def main() -> None:
         f"Test sets (novel items only, never used in training): **rendered** = {len(rendered)} rendered turntable "
         f"views of the 4 novel rendered items (exact masks); **composites** = {len(composites)} cut-outs of the other "
         "16 novel items' photos on empty platforms (exact masks). Mask mIoU: mean IoU of the mask thresholded at "
-        "0.5 and fused with the box (p_m = p_b, what enters the training set); box mIoU: mean IoU of the final "
-        "box against the exact box; passed the gate: share of images the quality gate accepts (scores count "
+        "0.5 and fused with the box (what enters the training set; fusion rule box_m, p_m > p_b, unless the row "
+        "says otherwise); box mIoU: mean IoU of the final box against the exact box; passed the gate: share of images the quality gate accepts (scores count "
         "every image, rejected ones too). Tutor rows are trained on `known` items only.", "",
         "| method | training budget | rendered mask mIoU | rendered box mIoU | composites mask mIoU | "
         "composites box mIoU | passed the gate |",

@@ -31,7 +31,9 @@ class Annotation:
 
 
 class Annotator:
-    def __init__(self, tutor: TutorModel, mask_priority: float = 1.0, box_priority: float = 1.0,
+    # p_m > p_b (final box = the mask's box) by default: on novel items the box around the
+    # tutor's mask matches the true box far better than its box head (bench/results/tutor.md).
+    def __init__(self, tutor: TutorModel, mask_priority: float = 1.0, box_priority: float = 0.5,
                  gate: GateConfig = GateConfig(), mask_threshold: float = 0.5):
         self.tutor = tutor
         self.mask_priority, self.box_priority = mask_priority, box_priority

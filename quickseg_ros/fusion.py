@@ -101,7 +101,10 @@ def best_tutor_box(boxes: Sequence[Box], scores: Sequence[float], mask: np.ndarr
 class GateConfig:
     min_pixels: int = 100  # smaller is noise, not an item
     max_area_fraction: float = 0.5  # a mask over most of the frame is the background
-    min_box_agreement: float = 0.5  # IoU of box_m and box_b below this: the tutor contradicts itself
+    # IoU of box_m and box_b below this: the tutor contradicts itself. Not higher: its box head
+    # is the weaker half (bench/results/tutor.md), and at 0.5 the gate threw away good masks
+    # of items whose scans come in two parts (windex: IoU 0.32-0.34, mask IoU 0.78-0.87).
+    min_box_agreement: float = 0.3
     min_mask_score: float = 0.5
 
 

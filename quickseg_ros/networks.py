@@ -16,11 +16,11 @@ from torch import nn
 class BasicBlock(nn.Module):
     expansion = 1
 
-    def __init__(self, cin: int, planes: int, stride: int = 1):
+    def __init__(self, cin: int, planes: int, stride: int = 1, dilation: int = 1):
         super().__init__()
-        self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
+        self.conv1 = nn.Conv2d(cin, planes, 3, stride, dilation, dilation, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, dilation, dilation, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
         self.downsample = None
         if stride != 1 or cin != planes:
@@ -35,12 +35,12 @@ class BasicBlock(nn.Module):
 class Bottleneck(nn.Module):
     expansion = 4
 
-    def __init__(self, cin: int, planes: int, stride: int = 1):
+    def __init__(self, cin: int, planes: int, stride: int = 1, dilation: int = 1):
         super().__init__()
         out = planes * 4
         self.conv1 = nn.Conv2d(cin, planes, 1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, dilation, dilation, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
         self.conv3 = nn.Conv2d(planes, out, 1, bias=False)
         self.bn3 = nn.BatchNorm2d(out)
@@ -65,9 +65,10 @@ BACKBONES = {
 
 
 class ResNet(nn.Module):
-    """Returns the conv2_x .. conv5_x feature maps (strides 4, 8, 16, 32)."""
+    """Returns the conv2_x .. conv5_x feature maps (strides 4, 8, 16, 32; with ``dilated``,
+    conv4_x and conv5_x keep stride 8 and dilate instead, as PSPNet's backbone does)."""
 
-    def __init__(self, name: str = "resnet18_half"):
+    def __init__(self, name: str = "resnet18_half", dilated: bool = False):
         super().__init__()
         if name not in BACKBONES:
             raise ValueError(f"unknown backbone '{name}'; choose one of {', '.join(BACKBONES)}")
@@ -78,9 +79,11 @@ class ResNet(nn.Module):
         stages, cin = [], width
         for index, count in enumerate(layers):
             planes = width * 2 ** index
+            dilation = 2 ** (index - 1) if dilated and index >= 2 else 1
             blocks = []
             for b in range(count):
-                blocks.append(block(cin, planes, stride=2 if (b == 0 and index > 0) else 1))
+                stride = 2 if (b == 0 and index > 0 and dilation == 1) else 1
+                blocks.append(block(cin, planes, stride=stride, dilation=dilation))
                 cin = planes * block.expansion
             stages.append(nn.Sequential(*blocks))
         self.stages = nn.ModuleList(stages)
@@ -176,3 +179,101 @@ def decode_boxes(heatmap_logits: torch.Tensor, size: torch.Tensor, offset: torch
         boxes = torch.stack([centre_x - w / 2, centre_y - h / 2, w, h], dim=1)
         results.append((boxes, top))
     return results
+
+
+class Segmenter(nn.Module):
+    """The child: backbone + the paper's head + a per-pixel classifier over background + items.
+
+    ``num_classes`` counts background (index 0): index k is the item of class id k."""
+
+    def __init__(self, backbone: str = "resnet18", num_classes: int = 1, head_channels: int = 128):
+        super().__init__()
+        self.backbone = ResNet(backbone)
+        self.head = PaperHead(self.backbone.out_channels, head_channels)
+        self.classifier = nn.Conv2d(head_channels, num_classes, 1)
+
+    @property
+    def num_classes(self) -> int:
+        return self.classifier.out_channels
+
+    def forward(self, x):
+        logits = self.classifier(self.head(self.backbone(x)))
+        return F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)
+
+    def freeze_backbone_batchnorm(self, frozen_stages: int = 0) -> None:
+        """As the paper: the backbone's BN statistics and affine parameters stay as pretrained
+        (small CPU batches would ruin them); the head's BN learns. ``frozen_stages`` also freezes
+        the stem and that many early stages entirely (cheaper steps, fewer weights to move)."""
+        for module in self.backbone.modules():
+            if isinstance(module, nn.BatchNorm2d):
+                module.eval()
+                for p in module.parameters():
+                    p.requires_grad_(False)
+        frozen = [self.backbone.stem] + list(self.backbone.stages[:frozen_stages]) if frozen_stages else []
+        for module in frozen:
+            for p in module.parameters():
+                p.requires_grad_(False)
+        self._frozen_stages = frozen_stages
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if mode and hasattr(self, "_frozen_stages"):  # keep the backbone's BN in eval mode while training
+            for module in self.backbone.modules():
+                if isinstance(module, nn.BatchNorm2d):
+                    module.eval()
+        return self
+
+    @torch.no_grad()
+    def grow_classes(self, num_classes: int, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Widen the classifier in place: old rows and their optimiser state are kept, new rows
+        start near zero (so the new class starts learning at once without disturbing the others)."""
+        old = self.classifier
+        if num_classes <= old.out_channels:
+            return
+        new = nn.Conv2d(old.in_channels, num_classes, 1).to(old.weight.device)
+        new.weight.normal_(0.0, 0.01)
+        new.bias.fill_(float(old.bias[1:].mean()) if old.out_channels > 1 else 0.0)
+        new.weight[:old.out_channels] = old.weight
+        new.bias[:old.out_channels] = old.bias
+        if optimizer is not None:
+            for old_param, new_param in ((old.weight, new.weight), (old.bias, new.bias)):
+                state = optimizer.state.pop(old_param, None)
+                if state:
+                    grown = {}
+                    for key, value in state.items():
+                        if torch.is_tensor(value) and value.shape == old_param.shape:
+                            buffer = torch.zeros_like(new_param)
+                            buffer[:old.out_channels] = value
+                            grown[key] = buffer
+                        else:
+                            grown[key] = value
+                    optimizer.state[new_param] = grown
+                for group in optimizer.param_groups:
+                    group["params"] = [new_param if p is old_param else p for p in group["params"]]
+        self.classifier = new
+
+
+class PSPNet(nn.Module):
+    """The paper's baseline: dilated ResNet (output stride 8) + pyramid pooling (1, 2, 3, 6)."""
+
+    def __init__(self, backbone: str = "resnet50", num_classes: int = 1, bins=(1, 2, 3, 6)):
+        super().__init__()
+        self.backbone = ResNet(backbone, dilated=True)
+        channels = self.backbone.out_channels[-1]
+        reduced = channels // len(bins)
+        self.pyramid = nn.ModuleList(nn.Sequential(nn.AdaptiveAvgPool2d(b), smoothing_block(channels, reduced))
+                                     for b in bins)
+        self.bottleneck = nn.Sequential(nn.Conv2d(channels + reduced * len(bins), 512, 3, padding=1, bias=False),
+                                        nn.BatchNorm2d(512), nn.ReLU(inplace=True), nn.Dropout2d(0.1))
+        self.classifier = nn.Conv2d(512, num_classes, 1)
+
+    @property
+    def num_classes(self) -> int:
+        return self.classifier.out_channels
+
+    def forward(self, x):
+        top = self.backbone(x)[-1]
+        size = top.shape[-2:]
+        pooled = [F.interpolate(level(top), size=size, mode="bilinear", align_corners=False) for level in self.pyramid]
+        logits = self.classifier(self.bottleneck(torch.cat([top, *pooled], dim=1)))
+        return F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)

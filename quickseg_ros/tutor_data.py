@@ -50,20 +50,26 @@ def crop_to_mask(image: np.ndarray, mask: np.ndarray, margin: int = 2) -> Option
     return Cutout(image[y0:y1, x0:x1].copy(), mask[y0:y1, x0:x1].copy())
 
 
+def largest_filled_component(binary: np.ndarray, close: int = 7) -> np.ndarray:
+    """The largest blob of a binary image after a morphological closing, holes filled (bool)."""
+    binary = binary.astype(np.uint8)
+    if close:
+        binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, np.ones((close, close), np.uint8))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary)
+    if count < 2:
+        return np.zeros(binary.shape, bool)
+    largest = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+    contours, _ = cv2.findContours(largest, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    filled = np.zeros_like(largest)
+    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+    return filled > 0
+
+
 def photo_cutout(path: Path, threshold: int = 28) -> Optional[Cutout]:
     """Item photo on a black background -> cut-out: threshold, close, keep the largest blob, fill holes."""
     image = read_rgb(path)
-    bright = (image.max(axis=2) > threshold).astype(np.uint8)
-    bright = cv2.morphologyEx(bright, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(bright)
-    if count < 2:
-        return None
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    mask = (labels == largest).astype(np.uint8)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    filled = np.zeros_like(mask)
-    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
-    return crop_to_mask(image, filled)
+    mask = largest_filled_component(image.max(axis=2) > threshold)
+    return crop_to_mask(image, mask.astype(np.uint8)) if mask.any() else None
 
 
 def load_split(data_root: Path) -> dict[str, list[str]]:
@@ -233,13 +239,26 @@ class TutorSampler:
     # None to place them anywhere; missing entries count as None.
     anchors: list[Optional[tuple[int, int]]] = field(default_factory=list)
     view_fraction: float = 0.4  # real rendered views; the rest are composites
+    # Scenes like the instance detector's masked images: several copies of one item, on black.
+    masked_fraction: float = 0.15
     zoom_fraction: float = 0.5
     scene_size: tuple[int, int] = (640, 480)
     min_visible_pixels: int = 30
 
     def scene(self, rng: np.random.Generator):
         W, H = self.scene_size
-        if self.views and rng.random() < self.view_fraction:
+        draw = rng.random()
+        if draw < self.masked_fraction:
+            image = np.zeros((H, W, 3), np.uint8)
+            masks = []
+            cutout = self.cutouts[rng.integers(len(self.cutouts))]
+            target = rng.uniform(0.12, 0.35) * min(W, H)
+            cx0, cy0 = rng.uniform(0.3, 0.7) * W, rng.uniform(0.3, 0.7) * H
+            for _ in range(int(rng.integers(1, 5))):  # copies close together: they touch and overlap
+                paste(image, masks, cutout, target * rng.uniform(0.85, 1.15) / max(cutout.mask.shape),
+                      int(cx0 + rng.normal(0, target * 0.6)), int(cy0 + rng.normal(0, target * 0.6)),
+                      rng.uniform(-180, 180), squash=rng.uniform(0.6, 1.0))
+        elif self.views and draw < self.masked_fraction + self.view_fraction:
             view = self.views[rng.integers(len(self.views))]
             image = cv2.resize(view.image, (W, H), interpolation=cv2.INTER_AREA)
             masks = [cv2.resize(view.mask, (W, H), interpolation=cv2.INTER_NEAREST)]

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from .fusion import box_iou, mask_box
-from .tutor_data import empty_platforms, load_photo_cutouts, load_split, load_views, paste
+from .tutor_data import empty_platforms, largest_filled_component, load_photo_cutouts, load_split, load_views, paste
 
 
 @dataclass
@@ -59,15 +59,7 @@ def composite_test_set(data_root: Path, per_item: int = 8, seed: int = 11) -> li
 
 def _largest_filled_component(binary: np.ndarray) -> np.ndarray:
     binary = cv2.morphologyEx(binary.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(binary)
-    if count < 2:
-        return np.zeros(binary.shape, bool)
-    largest = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
-    contours, _ = cv2.findContours(largest, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    filled = np.zeros_like(largest)
-    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
-    return filled > 0
+    return largest_filled_component(binary, close=7)
 
 
 def background_subtraction(image: np.ndarray, empty: np.ndarray) -> np.ndarray:

@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 
 from .fusion import box_iou, mask_box
-from .networks import Tutor, normalise
+from .networks import BACKBONES, Tutor, normalise
+from .plots import save_curves
 from .progress import Progress, format_duration
 from .tutor import CHECKPOINT_FORMAT, TutorModel, save_checkpoint_atomically
 from .tutor_data import (Augmentations, TutorSampler, centernet_targets, empty_platforms, load_backgrounds,
@@ -116,6 +117,8 @@ def checkpoint_payload(network: Tutor, size, data_description: dict, stats: dict
         "state_dict": state,
         "metadata": {"training_data": data_description, "steps": stats["steps"],
                      "images_seen": stats["images_seen"],
+                     # every 10th step: (seconds, loss), enough to redraw the training curve
+                     "loss_history": [[float(t), float(v)] for t, v in stats["history"][::10]],
                      "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
     }
 
@@ -142,11 +145,12 @@ def main(argv=None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     parser.add_argument("--out", type=Path, default=Path("tutor.pt"))
-    parser.add_argument("--minutes", type=float, default=45.0, help="wall-clock training budget")
-    parser.add_argument("--samples", type=int, default=4000, help="training samples drawn into RAM")
+    parser.add_argument("--minutes", type=float, default=40.0, help="wall-clock training budget")
+    parser.add_argument("--samples", type=int, default=6000, help="training samples drawn into RAM")
     parser.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
-    parser.add_argument("--backbone", default="resnet18_half")
+    parser.add_argument("--backbone", default="resnet18", choices=sorted(BACKBONES))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--curve", type=Path, help="training-curve PNG (default: next to --out)")
     options = parser.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
 
@@ -160,6 +164,11 @@ def main(argv=None) -> None:
                    "samples": options.samples, "minutes": options.minutes}
     save_checkpoint_atomically(checkpoint_payload(network, options.size, description, stats), options.out)
     print(f"wrote {options.out} ({options.out.stat().st_size / 1e6:.1f} MB)")
+    curve = options.curve or options.out.with_name(options.out.stem + "_training.png")
+    save_curves(curve, {"training loss": ([t / 60 for t, _ in stats["history"]], [v for _, v in stats["history"]])},
+                "minutes", "loss (mask BCE + dice + box focal + size/offset L1)",
+                f"Tutor training on known items ({network.backbone.name}, {options.minutes:g} min)", smooth=50)
+    print(f"wrote {curve}")
     model = TutorModel.load(options.out)
     novel_views = load_views(options.data, split["novel"])
     if novel_views:

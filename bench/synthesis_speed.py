@@ -1,0 +1,73 @@
+#!/usr/bin/env python3
+"""Clutter synthesis speed per core, beside the paper's 135 / 220 / 290 ms for M = 3 / 4 / 5.
+
+    python bench/synthesis_speed.py [--scenes 200]
+
+The item bank is prefetched in RAM (as in the paper): the 8 rendered items' turntable views
+cut out along their masks; bases are the tote, bin and box photos. One process, OpenCV on
+one thread: the figure is per core. Writes bench/results/synthesis_speed.md.
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, synthesise  # noqa: E402
+from quickseg_ros.tutor_data import load_views, read_rgb  # noqa: E402
+
+PAPER_MS = {3: 135, 4: 220, 5: 290}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    parser.add_argument("--scenes", type=int, default=200)
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "synthesis_speed.md")
+    options = parser.parse_args()
+    cv2.setNumThreads(1)
+
+    items = sorted(p.name for p in (options.data / "rendered_dev" / "teach").iterdir())
+    bank = ItemBank()
+    for class_id, view in ((items.index(v.label) + 1, v) for v in load_views(options.data, items)):
+        if (item := ItemView.from_annotation(class_id, view.image, view.mask)) is not None:
+            bank.add(item)
+    bases = [read_rgb(options.data / "arc2017" / "backgrounds" / f"{name}.jpg") for name in ("tote", "bin", "box")]
+    bases = [cv2.resize(b, (640, 480), interpolation=cv2.INTER_AREA) for b in bases]
+    rng = np.random.default_rng(0)
+    rows = []
+    for grid in (3, 4, 5):
+        config = ClutterConfig(grid_sizes=(grid,), size=(640, 480))
+        for _ in range(5):
+            synthesise(bank, bases, rng, config)  # warm-up
+        removed, start = 0, time.perf_counter()
+        for _ in range(options.scenes):
+            removed += synthesise(bank, bases, rng, config).removed
+        ms = 1000 * (time.perf_counter() - start) / options.scenes
+        rows.append((grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, removed / options.scenes))
+        print(f"M={grid}: {ms:.2f} ms per scene, {PAPER_MS[grid] / ms:.0f}x the paper's {PAPER_MS[grid]} ms, "
+              f"{removed / options.scenes:.1f} objects dropped per scene", flush=True)
+
+    lines = ["# Clutter synthesis speed, one core", "",
+             f"Machine: {platform.processor() or platform.machine()}, OpenCV {cv2.__version__} on one thread, "
+             f"{options.scenes} scenes of 640x480 per grid size, item bank of {len(bank)} views of {len(items)} items in "
+             "RAM, tote/bin/box bases. Produced by `python bench/synthesis_speed.py`.", "",
+             "| grid M | ms per scene (this machine, 1 core) | paper, ms | speed-up | objects dropped per scene |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {g} | {ms:.2f} | {p} | {s:.0f}x | {d:.1f} |" for g, ms, p, s, d in rows]
+    lines += ["", "Target: at least 50x the paper's speed per core.", ""]
+    options.out.parent.mkdir(parents=True, exist_ok=True)
+    options.out.write_text("\n".join(lines))
+    print(f"wrote {options.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,200 @@
+"""The child: online training of the semantic segmentation network, its checkpoints, and
+inference. Plain Python.
+
+Class index k of the network is the item store's class id k (0 = background), so the class
+table is the store's and growing it only ever appends. Checkpoints hold the weights, the
+optimiser state and the counters, so a trainer restarted from one goes on where it stopped.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .networks import Segmenter, normalise
+from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_checkpoint, save_checkpoint_atomically
+
+CHILD_FORMAT = "quickseg-child"
+
+
+@dataclass
+class ChildConfig:
+    backbone: str = "resnet18"
+    head_channels: int = 128
+    train_size: tuple[int, int] = (320, 240)  # width, height of training images
+    batch_size: int = 4
+    learning_rate: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
+    lr_gamma: float = 0.5
+    frozen_stages: int = 1  # stem + this many backbone stages frozen (cheaper steps)
+    bf16: bool = True
+
+
+@dataclass
+class TrainerState:
+    iteration: int = 0
+    images_seen: int = 0
+    version: int = 0  # of the newest checkpoint written
+    labels: dict[int, str] = field(default_factory=dict)  # class id -> label
+
+
+class ChildTrainer:
+    def __init__(self, config: ChildConfig = ChildConfig(), labels: Optional[dict[int, str]] = None,
+                 tutor_checkpoint: Optional[Path] = None):
+        self.config = config
+        self.state = TrainerState(labels=dict(labels or {}))
+        self.model = Segmenter(config.backbone, self._num_classes(self.state.labels), config.head_channels)
+        if tutor_checkpoint is not None:
+            self._start_from_tutor(Path(tutor_checkpoint))
+        self.model.freeze_backbone_batchnorm(config.frozen_stages)
+        self.model = self.model.to(memory_format=torch.channels_last)
+        self.optimizer = self._make_optimizer()
+        self._distributed = False
+        self._forward = self.model  # the module that runs the training forward pass
+        self.model.train()
+
+    def enable_distributed(self) -> None:
+        """Replicate training across the processes of the default torch.distributed group
+        (the paper ran the child on every GPU; here gloo on CPU processes): gradients are
+        averaged, so every replica stays identical. Call after torch.distributed.init_process_group."""
+        from torch.nn.parallel import DistributedDataParallel
+
+        self._distributed = True
+        self._forward = DistributedDataParallel(self.model)
+
+    @staticmethod
+    def _num_classes(labels: dict[int, str]) -> int:
+        return max(labels, default=0) + 1
+
+    def _make_optimizer(self) -> torch.optim.SGD:
+        return torch.optim.SGD([p for p in self.model.parameters() if p.requires_grad], lr=self.config.learning_rate,
+                               momentum=self.config.momentum, weight_decay=self.config.weight_decay)
+
+    def _start_from_tutor(self, path: Path) -> None:
+        """The paper pretrains the child's backbone for class-agnostic segmentation: that is the tutor's."""
+        payload = load_checkpoint(path, TUTOR_FORMAT)
+        prefix = "backbone."
+        state = {k[len(prefix):]: v.float() if v.is_floating_point() else v
+                 for k, v in payload["state_dict"].items() if k.startswith(prefix)}
+        try:
+            self.model.backbone.load_state_dict(state, strict=True)
+        except RuntimeError as error:
+            raise CheckpointError(f"tutor '{path}' has a {payload['architecture'].get('backbone')} backbone, "
+                                  f"the child a {self.config.backbone}: {str(error).splitlines()[0]}") from None
+
+    # ---------------------------------------------------------------- classes
+    def set_labels(self, labels: dict[int, str]) -> list[int]:
+        """Adopt the store's class table (it only grows); returns the new class ids. The
+        classifier grows in place, keeping old weights and optimiser state."""
+        new_ids = sorted(set(labels) - set(self.state.labels))
+        for class_id, label in labels.items():
+            known = self.state.labels.get(class_id)
+            if known is not None and known != label:
+                raise ValueError(f"class id {class_id} is '{known}' here but '{label}' in the new table")
+        self.state.labels.update(labels)
+        grown = self._num_classes(self.state.labels) > self.model.num_classes
+        self.model.grow_classes(self._num_classes(self.state.labels), self.optimizer)
+        if grown and self._distributed:  # DDP registers parameters when wrapping: wrap the grown model again
+            self.enable_distributed()
+        return new_ids
+
+    # ---------------------------------------------------------------- training
+    def learning_rate(self) -> float:
+        steps = self.state.iteration // max(1, self.config.lr_step_iterations)
+        return self.config.learning_rate * self.config.lr_gamma ** steps
+
+    def train_step(self, images: np.ndarray, labels: np.ndarray) -> float:
+        """One SGD step on (N, H, W, 3) uint8 RGB images and (N, H, W) class-id labels."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate()
+        x = normalise(torch.from_numpy(np.ascontiguousarray(images))).contiguous(memory_format=torch.channels_last)
+        y = torch.from_numpy(np.ascontiguousarray(labels).astype(np.int64))
+        if int(y.max()) >= self.model.num_classes:
+            raise ValueError(f"label {int(y.max())} but the classifier has {self.model.num_classes} classes: "
+                             "call set_labels first")
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.bf16):
+            logits = self._forward(x)
+        loss = F.cross_entropy(logits.float(), y)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.state.iteration += 1
+        self.state.images_seen += len(images)
+        return float(loss.detach())
+
+    # ---------------------------------------------------------------- checkpoints
+    def checkpoint_payload(self) -> dict:
+        return {
+            "format": CHILD_FORMAT, "version": self.state.version,
+            "architecture": {"network": "Segmenter", "backbone": self.config.backbone,
+                             "head_channels": self.config.head_channels, "num_classes": self.model.num_classes},
+            "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()},
+            "labels": {int(k): v for k, v in self.state.labels.items()},
+            "iteration": self.state.iteration, "images_seen": self.state.images_seen,
+            "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "created": time.time(),
+        }
+
+    def save(self, directory: Path) -> Path:
+        """Write the next version atomically as child_<version>.pt; returns its path."""
+        self.state.version += 1
+        path = Path(directory) / f"child_{self.state.version:06d}.pt"
+        save_checkpoint_atomically(self.checkpoint_payload(), path)
+        return path
+
+    @classmethod
+    def resume(cls, path: Path) -> "ChildTrainer":
+        payload = load_checkpoint(path, CHILD_FORMAT)
+        try:
+            config = ChildConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})
+            trainer = cls(config, {int(k): str(v) for k, v in payload["labels"].items()})
+            trainer.model.load_state_dict(payload["state_dict"], strict=True)
+            trainer.optimizer.load_state_dict(payload["optimizer"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
+                                  f"{str(error).splitlines()[0]}") from None
+        trainer.state.iteration, trainer.state.images_seen = int(payload["iteration"]), int(payload["images_seen"])
+        trainer.state.version = int(payload["version"])
+        return trainer
+
+
+class ChildModel:
+    """Inference with a child checkpoint (or a live trainer's network)."""
+
+    def __init__(self, model: Segmenter, labels: dict[int, str], input_size: tuple[int, int], version: int = 0):
+        self.model = model.eval().to(memory_format=torch.channels_last)
+        self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
+
+    @classmethod
+    def load(cls, path: Path, input_size: Optional[tuple[int, int]] = None) -> "ChildModel":
+        payload = load_checkpoint(path, CHILD_FORMAT)
+        try:
+            arch = payload["architecture"]
+            model = Segmenter(arch["backbone"], int(arch["num_classes"]), int(arch["head_channels"]))
+            model.load_state_dict(payload["state_dict"], strict=True)
+            size = tuple(input_size or payload["config"]["train_size"])
+            labels = {int(k): str(v) for k, v in payload["labels"].items()}
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
+                                  f"{str(error).splitlines()[0]}") from None
+        return cls(model, labels, size, int(payload["version"]))
+
+    @torch.inference_mode()
+    def probabilities(self, image: np.ndarray) -> np.ndarray:
+        """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size."""
+        h, w = image.shape[:2]
+        width, height = self.input_size
+        resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+        x = normalise(torch.from_numpy(resized[None])).contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            logits = self.model(x).float()
+        logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
+        return torch.softmax(logits, dim=1)[0].numpy()

@@ -1,0 +1,256 @@
+"""Occlusion-aware clutter synthesis (Kumar & Behera, Sec. III-C). Plain Python.
+
+A base image (a tote, bin or surface photo, or a dataset image) is split into an M x M grid,
+M drawn from a configured set (default 3, 4, 5). At every cell centre a random view of a
+random class is pasted along its mask, with scale, rotation and position jitter, and the
+class label image is updated alongside. Then every object whose visible fraction (visible
+pixels / pasted pixels) is below the threshold is removed, and the scene is composed again
+without it, so its pixels show what lies beneath, in the image and in the labels. Removing
+objects only uncovers the others, so one removal pass is enough: nobody's visibility drops.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+
+from .fusion import mask_box
+
+
+@dataclass
+class ItemView:
+    """One view of an item, cropped to its mask's box: what synthesis pastes."""
+    class_id: int
+    image: np.ndarray  # RGB crop
+    mask: np.ndarray  # uint8 0/1 crop, same size
+
+    @classmethod
+    def from_annotation(cls, class_id: int, image: np.ndarray, mask: np.ndarray) -> Optional["ItemView"]:
+        box = mask_box(mask > 0)
+        if box is None:
+            return None
+        x, y, w, h = box
+        return cls(class_id, np.ascontiguousarray(image[y:y + h, x:x + w]),
+                   (mask[y:y + h, x:x + w] > 0).astype(np.uint8))
+
+
+class ItemBank:
+    """Item views by class, in RAM; grows while synthesis runs (thread-safe)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._views: dict[int, list[ItemView]] = {}
+
+    def add(self, view: ItemView) -> None:
+        with self._lock:
+            self._views.setdefault(view.class_id, []).append(view)
+
+    def class_ids(self) -> list[int]:
+        with self._lock:
+            return sorted(self._views)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return sum(len(v) for v in self._views.values())
+
+    def pick(self, rng: np.random.Generator) -> ItemView:
+        """A random view of a random class: every class equally likely, however many views it has."""
+        with self._lock:
+            classes = sorted(self._views)
+            if not classes:
+                raise LookupError("the item bank is empty: teach an item first")
+            views = self._views[classes[rng.integers(len(classes))]]
+            return views[rng.integers(len(views))]
+
+
+@dataclass(frozen=True)
+class ClutterConfig:
+    grid_sizes: tuple[int, ...] = (3, 4, 5)
+    size: tuple[int, int] = (640, 480)  # output width, height
+    scale_range: tuple[float, float] = (0.8, 1.25)  # x the size that fills a cell
+    cell_fill: float = 1.0  # an item's longer side, before jitter, in cell sizes
+    rotation_deg: float = 180.0  # rotation jitter, +-
+    position_jitter: float = 0.25  # of a cell, +-
+    min_visible_fraction: float = 0.3
+
+
+@dataclass
+class PastedObject:
+    """A placed view: its patch of the frame, clipped to the frame (all work stays in the patch)."""
+    class_id: int
+    x: int  # frame column of the patch's left edge
+    y: int  # frame row of the patch's top edge
+    mask: np.ndarray  # uint8 0/1, the pasted pixels before occlusion
+    image: np.ndarray  # RGB, valid where mask
+    pasted_pixels: int
+
+    def region(self):
+        h, w = self.mask.shape
+        return slice(self.y, self.y + h), slice(self.x, self.x + w)
+
+
+@dataclass
+class Scene:
+    image: np.ndarray  # RGB
+    class_labels: np.ndarray  # uint16, 0 = background
+    instance_labels: np.ndarray  # uint16, 0 = none, k = objects[k - 1]
+    grid_size: int
+    objects: list[PastedObject] = field(default_factory=list)  # the kept ones, bottom to top
+    removed: int = 0  # objects dropped by the visibility rule
+
+    @property
+    def class_ids(self) -> list[int]:
+        return sorted(int(c) for c in np.unique(self.class_labels) if c)
+
+
+def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_side: float,
+          angle: float) -> Optional[PastedObject]:
+    """The view scaled so its longer side is ``longer_side`` pixels, rotated, centred at (cx, cy),
+    warped straight into its patch of a width x height frame."""
+    h, w = view.mask.shape
+    scale = longer_side / max(h, w)
+    half = 0.5 * np.hypot(h, w) * scale + 1
+    x0, y0 = max(0, int(cx - half)), max(0, int(cy - half))
+    x1, y1 = min(width, int(np.ceil(cx + half))), min(height, int(np.ceil(cy + half)))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    matrix = cv2.getRotationMatrix2D((w / 2, h / 2), angle, scale)
+    matrix[:, 2] += (cx - w / 2 - x0, cy - h / 2 - y0)
+    size = (x1 - x0, y1 - y0)
+    mask = cv2.warpAffine(view.mask, matrix, size, flags=cv2.INTER_NEAREST)
+    pixels = int(np.count_nonzero(mask))
+    if pixels == 0:
+        return None
+    # Replicated borders: edge pixels take the item's own colours, not a dark halo from outside.
+    image = cv2.warpAffine(view.image, matrix, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return PastedObject(view.class_id, x0, y0, mask, image, pixels)
+
+
+def compose(base: np.ndarray, objects: Sequence[PastedObject]):
+    """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])."""
+    image = base.copy()
+    class_labels = np.zeros(base.shape[:2], np.uint16)
+    instance_labels = np.zeros(base.shape[:2], np.uint16)
+    for index, obj in enumerate(objects, start=1):
+        rows, cols = obj.region()
+        cv2.copyTo(obj.image, obj.mask, image[rows, cols])
+        cv2.copyTo(np.full(obj.mask.shape, obj.class_id, np.uint16), obj.mask, class_labels[rows, cols])
+        cv2.copyTo(np.full(obj.mask.shape, index, np.uint16), obj.mask, instance_labels[rows, cols])
+    return image, class_labels, instance_labels
+
+
+def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Generator,
+               config: ClutterConfig = ClutterConfig()) -> Scene:
+    """One cluttered scene; ``bases`` are RGB images (resized to config.size)."""
+    width, height = config.size
+    base = bases[rng.integers(len(bases))]
+    if base.shape[1] != width or base.shape[0] != height:
+        base = cv2.resize(base, (width, height), interpolation=cv2.INTER_AREA)
+    grid = int(config.grid_sizes[rng.integers(len(config.grid_sizes))])
+    cell_w, cell_h = width / grid, height / grid
+    objects = []
+    for row in range(grid):
+        for col in range(grid):
+            view = bank.pick(rng)
+            cx = (col + 0.5 + rng.uniform(-config.position_jitter, config.position_jitter)) * cell_w
+            cy = (row + 0.5 + rng.uniform(-config.position_jitter, config.position_jitter)) * cell_h
+            longer = config.cell_fill * max(cell_w, cell_h) * rng.uniform(*config.scale_range)
+            obj = place(view, width, height, cx, cy, longer, rng.uniform(-config.rotation_deg, config.rotation_deg))
+            if obj is not None:
+                objects.append(obj)
+    return drop_occluded(base, objects, config.min_visible_fraction, grid)
+
+
+def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible_fraction: float,
+                  grid_size: int = 0) -> Scene:
+    """Compose, remove every object whose visible fraction is below the threshold (all judged
+    in the full scene, together), and compose again without them."""
+    image, class_labels, instance_labels = compose(base, objects)
+    visible = np.bincount(instance_labels.ravel(), minlength=len(objects) + 1)[1:]
+    kept = [obj for obj, seen in zip(objects, visible) if seen >= min_visible_fraction * obj.pasted_pixels]
+    if len(kept) < len(objects):
+        image, class_labels, instance_labels = compose(base, kept)
+    return Scene(image, class_labels, instance_labels, grid_size, kept, len(objects) - len(kept))
+
+
+def _worker_main(inbox, scenes, stop, bases, config, seed_sequence) -> None:
+    """A synthesis process: grows its own bank from ``inbox`` and fills ``scenes`` until ``stop``."""
+    import queue as queue_module
+
+    cv2.setNumThreads(1)  # one core per worker; the trainer has the others
+    bank, rng = ItemBank(), np.random.default_rng(seed_sequence)
+    while not stop.is_set():
+        try:
+            while True:  # take every view that arrived since the last scene
+                bank.add(inbox.get(block=len(bank) == 0, timeout=0.1))
+        except queue_module.Empty:
+            pass
+        if len(bank) == 0:
+            continue
+        scene = synthesise(bank, bases, rng, config)
+        scene.objects = []  # the patches stay here; the labels say everything the trainer needs
+        while not stop.is_set():
+            try:
+                scenes.put(scene, timeout=0.1)  # bounded: a slow trainer slows synthesis, not memory
+                break
+            except queue_module.Full:
+                continue
+
+
+class ClutterWorkers:
+    """Clutter synthesis in worker processes for as long as training runs.
+
+    Views added with ``add_view`` reach every worker's bank before its next scene. Each worker
+    draws from its own spawned seed stream, so no two scenes are the same."""
+
+    def __init__(self, bases: Sequence[np.ndarray], config: ClutterConfig = ClutterConfig(), workers: int = 1,
+                 queue_size: int = 8, seed: int = 0):
+        import multiprocessing
+
+        context = multiprocessing.get_context("spawn")  # never fork a process that runs ROS or torch threads
+        self._stop = context.Event()
+        self._scenes = context.Queue(maxsize=queue_size)
+        self._inboxes = [context.Queue() for _ in range(workers)]
+        seeds = np.random.SeedSequence(seed).spawn(workers)
+        self._processes = [context.Process(target=_worker_main, name=f"clutter-{k}", daemon=True,
+                                           args=(inbox, self._scenes, self._stop, list(bases), config, seeds[k]))
+                           for k, inbox in enumerate(self._inboxes)]
+        for process in self._processes:
+            process.start()
+
+    def add_view(self, view: ItemView) -> None:
+        for inbox in self._inboxes:
+            inbox.put(view)
+
+    def get(self, timeout: Optional[float] = None) -> Scene:
+        """The next scene; raises queue.Empty after ``timeout`` seconds without one."""
+        return self._scenes.get(timeout=timeout)
+
+    def close(self) -> None:
+        import queue as queue_module
+
+        self._stop.set()
+        for process in self._processes:
+            deadline = 50
+            while process.is_alive() and deadline:
+                try:  # a worker blocked on a full queue needs room to see the stop flag
+                    self._scenes.get_nowait()
+                except queue_module.Empty:
+                    pass
+                process.join(timeout=0.1)
+                deadline -= 1
+            if process.is_alive():
+                process.terminate()
+                process.join()
+        for q in (*self._inboxes, self._scenes):
+            q.cancel_join_thread()
+            q.close()
+
+    def __enter__(self) -> "ClutterWorkers":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,105 @@
+"""Instance detection (Kumar & Behera, Sec. III-E): the child's class labels give one masked
+image per present class, the tutor finds every instance's box in those images (one batched
+pass, so the cost does not grow with the number of classes present), and each instance is its
+box intersected with its class mask. Plain Python.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from .fusion import mask_box
+
+Box = tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class DetectedInstance:
+    class_id: int
+    label: str
+    instance_id: int  # its value in Detection.instance_labels
+    score: float
+    box: Box  # x, y, width, height of its pixels
+    pixels: int
+
+
+@dataclass
+class Detection:
+    instances: list[DetectedInstance]
+    class_labels: np.ndarray  # uint16 (H, W), 0 = background
+    instance_labels: np.ndarray  # uint16 (H, W), 0 = none
+    inference_ms: float
+
+
+def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+                     min_pixels: int) -> list[tuple[np.ndarray, float]]:
+    """One class's mask -> instance masks: pixels inside boxes go to the box whose centre is
+    nearest (in units of its size), so a pixel shared by overlapping boxes belongs to one
+    instance; mask pixels outside every box form instances of their own connected components."""
+    h, w = class_mask.shape
+    owner = np.full((h, w), -1, np.int32)
+    if len(boxes):
+        ys, xs = np.nonzero(class_mask)
+        best = np.full(xs.shape, np.inf)
+        for k, (bx, by, bw, bh) in enumerate(boxes):
+            inside = (xs >= bx) & (xs < bx + bw) & (ys >= by) & (ys < by + bh)
+            distance = np.hypot((xs + 0.5 - bx - bw / 2) / max(bw, 1), (ys + 0.5 - by - bh / 2) / max(bh, 1))
+            take = inside & (distance < best)
+            best[take] = distance[take]
+            owner[ys[take], xs[take]] = k
+    instances = []
+    for k in range(len(boxes)):
+        mask = owner == k
+        if mask.sum() >= min_pixels:
+            instances.append((mask, float(scores[k])))
+    leftover = (class_mask & (owner < 0)).astype(np.uint8)
+    if leftover.any():
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(leftover)
+        for c in range(1, count):
+            if stats[c, cv2.CC_STAT_AREA] >= min_pixels:
+                instances.append((labels == c, 0.5 * float(np.max(scores, initial=0.5))))
+    return instances
+
+
+class InstanceDetector:
+    """child (image -> class probabilities) + tutor (masked images -> boxes) = instances."""
+
+    def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Callable, labels: dict[int, str],
+                 min_pixels: int = 80, box_threshold: float = 0.3):
+        """``segment``: RGB image -> (C, H, W) class probabilities (index = class id, 0 = background).
+        ``find_boxes``: list of RGB images -> list of (boxes (K, 4), scores (K,)), one batched pass."""
+        self.segment, self.find_boxes, self.labels = segment, find_boxes, labels
+        self.min_pixels, self.box_threshold = min_pixels, box_threshold
+
+    def detect(self, image: np.ndarray, target_labels: Optional[Sequence[str]] = None,
+               min_score: float = 0.0) -> Detection:
+        start = time.perf_counter()
+        probabilities = self.segment(image)
+        class_map = probabilities.argmax(axis=0).astype(np.uint16)
+        present = [int(c) for c, n in zip(*np.unique(class_map, return_counts=True)) if c and n >= self.min_pixels]
+        if target_labels:
+            wanted = set(target_labels)
+            present = [c for c in present if self.labels.get(c) in wanted]
+        masks = [class_map == c for c in present]
+        masked = [np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks]
+        box_sets = self.find_boxes(masked) if masked else []
+        instances, instance_labels = [], np.zeros(class_map.shape, np.uint16)
+        class_labels = np.zeros(class_map.shape, np.uint16)
+        next_id = 1
+        for class_id, mask, (boxes, scores) in zip(present, masks, box_sets):
+            confidence = probabilities[class_id]
+            for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, self.min_pixels):
+                score = box_score * float(confidence[pixels].mean())
+                if score < min_score:
+                    continue
+                instance_labels[pixels] = next_id
+                class_labels[pixels] = class_id
+                instances.append(DetectedInstance(class_id, self.labels.get(class_id, str(class_id)), next_id,
+                                                  score, mask_box(pixels), int(pixels.sum())))
+                next_id += 1
+        instances.sort(key=lambda i: -i.score)
+        return Detection(instances, class_labels, instance_labels, 1000 * (time.perf_counter() - start))

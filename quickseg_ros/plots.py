@@ -1,0 +1,36 @@
+"""Figures people look at (training curves), written as PNG with matplotlib's Agg backend."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display on a robot computer or in CI
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def save_curves(path: Path, series: dict[str, tuple[Sequence[float], Sequence[float]]], xlabel: str, ylabel: str,
+                title: str, smooth: int = 1) -> Path:
+    """One line per series (name -> (xs, ys)); ``smooth`` > 1 adds a running mean."""
+    figure, axes = plt.subplots(figsize=(7, 4), dpi=110)
+    for name, (xs, ys) in series.items():
+        xs, ys = list(xs), list(ys)
+        if smooth > 1 and len(ys) >= smooth:
+            axes.plot(xs, ys, alpha=0.25, linewidth=0.8)
+            mean = [sum(ys[max(0, i - smooth + 1):i + 1]) / len(ys[max(0, i - smooth + 1):i + 1])
+                    for i in range(len(ys))]
+            axes.plot(xs, mean, label=f"{name} (running mean of {smooth})", linewidth=1.6)
+        else:
+            axes.plot(xs, ys, marker="o" if len(xs) < 20 else None, label=name)
+    axes.set_xlabel(xlabel)
+    axes.set_ylabel(ylabel)
+    axes.set_title(title)
+    axes.grid(alpha=0.3)
+    axes.legend()
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path)
+    plt.close(figure)
+    return path

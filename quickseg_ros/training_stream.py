@@ -1,0 +1,65 @@
+"""The child's training batches: single-item images and synthetic scenes at 1:3. Plain Python.
+
+Single-item images come from the item store (the tutor's fused masks), scenes from clutter
+synthesis; both are brought to the training size here. Items can be added at any time and
+are in the very next batch's choices.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .clutter import Scene
+
+
+class BatchMixer:
+    def __init__(self, train_size: tuple[int, int], singles_per_scenes: tuple[int, int] = (1, 3), seed: int = 0):
+        self.train_size = train_size
+        self.pattern = [True] * singles_per_scenes[0] + [False] * singles_per_scenes[1]
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._singles: list[tuple[np.ndarray, np.ndarray]] = []
+        self._slot = 0
+
+    def add_single(self, image: np.ndarray, mask: np.ndarray, class_id: int) -> None:
+        """A tutor-labelled single-item image: its label map is class_id where the mask is set."""
+        width, height = self.train_size
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+        labels = np.where(cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST) > 0,
+                          class_id, 0).astype(np.uint16)
+        with self._lock:
+            self._singles.append((image, labels))
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._singles)
+
+    def batch(self, size: int, next_scene: Callable[[], Scene]) -> tuple[np.ndarray, np.ndarray, int]:
+        """``size`` images and labels; slots follow the single:scene pattern (1:3 by default),
+        a single slot takes a scene while no single-item image exists yet. Returns
+        (images (N, H, W, 3) uint8, labels (N, H, W) int64, singles used)."""
+        width, height = self.train_size
+        images = np.zeros((size, height, width, 3), np.uint8)
+        labels = np.zeros((size, height, width), np.int64)
+        singles = 0
+        for i in range(size):
+            with self._lock:
+                want_single = self.pattern[self._slot % len(self.pattern)] and bool(self._singles)
+                self._slot += 1
+                pick = self._singles[self._rng.integers(len(self._singles))] if want_single else None
+            if pick is not None:
+                image, label = pick
+                if self._rng.random() < 0.5:  # mirror: the cheapest augmentation that still helps
+                    image, label = image[:, ::-1], label[:, ::-1]
+                singles += 1
+            else:
+                scene = next_scene()
+                image, label = scene.image, scene.class_labels
+                if image.shape[1] != width or image.shape[0] != height:
+                    image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+                    label = cv2.resize(label, (width, height), interpolation=cv2.INTER_NEAREST)
+            images[i], labels[i] = image, label
+        return images, labels, singles

@@ -1,0 +1,100 @@
+"""Online child training: it learns, grows classes without restarting, resumes exactly."""
+import numpy as np
+import pytest
+import torch
+
+from quickseg_ros.child import ChildConfig, ChildModel, ChildTrainer
+from quickseg_ros.networks import Tutor
+from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
+
+TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
+                   learning_rate=0.05, lr_step_iterations=10_000, frozen_stages=0, bf16=False)
+COLOURS = {1: (220, 30, 30), 2: (30, 30, 220), 3: (30, 200, 30)}
+
+
+def toy_batch(rng, classes, n=4):
+    images = np.full((n, 48, 64, 3), 128, np.uint8)
+    labels = np.zeros((n, 48, 64), np.int64)
+    for i in range(n):
+        for class_id in rng.choice(classes, size=2):
+            x, y = rng.integers(0, 44), rng.integers(0, 28)
+            images[i, y:y + 20, x:x + 20] = COLOURS[int(class_id)]
+            labels[i, y:y + 20, x:x + 20] = class_id
+    return images, labels
+
+
+def miou(trainer, rng, classes):
+    model = ChildModel(trainer.model, trainer.state.labels, (64, 48))
+    ious = []
+    for _ in range(4):
+        images, labels = toy_batch(rng, classes, 1)
+        predicted = model.probabilities(images[0]).argmax(axis=0)
+        for c in classes:
+            union = np.logical_or(predicted == c, labels[0] == c).sum()
+            if union:
+                ious.append(np.logical_and(predicted == c, labels[0] == c).sum() / union)
+    trainer.model.train()
+    return float(np.mean(ious))
+
+
+def test_learns_grows_a_class_in_place_and_keeps_the_old_ones():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})
+    for _ in range(120):
+        trainer.train_step(*toy_batch(rng, [1, 2]))
+    before = miou(trainer, rng, [1, 2])
+    assert before > 0.6, before
+    old_rows = trainer.model.classifier.weight[:3].detach().clone()
+    assert trainer.set_labels({1: "red", 2: "blue", 3: "green"}) == [3]
+    assert trainer.model.num_classes == 4 and torch.equal(trainer.model.classifier.weight[:3], old_rows)
+    for _ in range(120):
+        trainer.train_step(*toy_batch(rng, [1, 2, 3]))
+    assert miou(trainer, rng, [3]) > 0.5
+    assert miou(trainer, rng, [1, 2]) > before - 0.1
+    assert trainer.state.iteration == 240 and trainer.state.images_seen == 960
+
+
+def test_resumed_trainer_continues_exactly(tmp_path):
+    torch.manual_seed(1)
+    rng = np.random.default_rng(1)
+    trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})
+    for _ in range(5):
+        trainer.train_step(*toy_batch(rng, [1, 2]))
+    path = trainer.save(tmp_path)
+    assert path.name == "child_000001.pt"
+    resumed = ChildTrainer.resume(path)
+    assert resumed.state.labels == {1: "red", 2: "blue"}
+    assert (resumed.state.iteration, resumed.state.images_seen, resumed.state.version) == (5, 20, 1)
+    batch = toy_batch(rng, [1, 2])
+    assert trainer.train_step(*batch) == pytest.approx(resumed.train_step(*batch), abs=1e-6)
+    for a, b in zip(trainer.model.parameters(), resumed.model.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
+    assert trainer.save(tmp_path).name == "child_000002.pt"
+
+
+def test_wrong_labels_and_bad_checkpoints_are_refused(tmp_path):
+    trainer = ChildTrainer(TINY, {1: "red"})
+    with pytest.raises(ValueError, match="call set_labels first"):
+        trainer.train_step(*toy_batch(np.random.default_rng(0), [2], 1))
+    with pytest.raises(ValueError, match="class id 1 is 'red' here but 'blue'"):
+        trainer.set_labels({1: "blue"})
+    path = trainer.save(tmp_path)
+    data = path.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[:len(data) // 3])
+    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+        ChildTrainer.resume(tmp_path / "cut.pt")
+    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+        ChildModel.load(tmp_path / "cut.pt")
+
+
+def test_child_backbone_starts_from_the_tutor(tmp_path):
+    tutor = Tutor("resnet18_half", 16)
+    payload = {"format": CHECKPOINT_FORMAT, "version": 1,
+               "architecture": {"network": "Tutor", "backbone": "resnet18_half", "head_channels": 16},
+               "input_size": [64, 48], "state_dict": tutor.state_dict(), "metadata": {}}
+    save_checkpoint_atomically(payload, tmp_path / "tutor.pt")
+    child = ChildTrainer(TINY, {1: "red"}, tutor_checkpoint=tmp_path / "tutor.pt")
+    assert torch.equal(child.model.backbone.stem[0].weight, tutor.backbone.stem[0].weight)
+    with pytest.raises(CheckpointError, match="has a resnet18_half backbone, the child a resnet18"):
+        ChildTrainer(ChildConfig(backbone="resnet18", head_channels=16), {1: "red"}, tutor_checkpoint=tmp_path / "tutor.pt")

@@ -1,0 +1,120 @@
+"""Occlusion-aware clutter synthesis: labels agree with pixels, the visibility rule, seeds."""
+import hashlib
+
+import cv2
+import numpy as np
+import pytest
+
+from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, PastedObject, drop_occluded, synthesise
+
+COLOURS = {1: (255, 0, 0), 2: (0, 255, 0), 3: (0, 0, 255), 4: (255, 255, 0)}
+BASE_COLOUR = (10, 20, 30)
+
+
+def solid_bank(classes=(1, 2, 3)):
+    bank = ItemBank()
+    for class_id in classes:
+        for shape in range(3):  # differently shaped views of one solid-coloured item
+            mask = np.zeros((60, 40), np.uint8)
+            cv2.ellipse(mask, (20, 30), (19 - 5 * shape, 29), 0, 0, 360, 1, -1)
+            bank.add(ItemView(class_id, np.full((60, 40, 3), COLOURS[class_id], np.uint8), mask))
+    return bank
+
+
+BASES = [np.full((240, 320, 3), BASE_COLOUR, np.uint8)]
+CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3)
+
+
+def test_every_pixel_label_matches_the_image():
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        scene = synthesise(solid_bank(), BASES, rng, CONFIG)
+        assert scene.grid_size in (3, 4, 5)
+        for class_id, colour in COLOURS.items():
+            labelled = scene.class_labels == class_id
+            coloured = np.all(scene.image == colour, axis=2)
+            np.testing.assert_array_equal(labelled, coloured, err_msg=f"class {class_id}")
+        background = scene.class_labels == 0
+        assert np.all(scene.image[background] == BASE_COLOUR)
+        # instances: each kept object owns exactly its visible pixels, of its own class
+        for k, obj in enumerate(scene.objects, start=1):
+            own = scene.instance_labels == k
+            assert own.any() and np.all(scene.class_labels[own] == obj.class_id)
+        assert scene.class_ids == sorted(set(np.unique(scene.class_labels)) - {0})
+
+
+def square(class_id, x, y, size, colour_class=None):
+    return PastedObject(class_id, x, y, np.ones((size, size), np.uint8),
+                        np.full((size, size, 3), COLOURS[colour_class or class_id], np.uint8), size * size)
+
+
+def test_an_object_hidden_below_the_threshold_is_removed_and_shows_what_lies_beneath():
+    base = np.full((50, 50, 3), BASE_COLOUR, np.uint8)
+    bottom = square(1, 0, 0, 10)  # 100 pixels
+    middle = square(2, 5, 0, 20)  # covers columns 5..9 of the bottom: 50 of its 100 pixels stay visible
+    top = square(3, 2, 0, 10)  # covers columns 2..11: the bottom keeps 20 %, the middle loses 70 of 400
+    scene = drop_occluded(base, [bottom, middle, top], min_visible_fraction=0.3)
+    assert scene.removed == 1 and [o.class_id for o in scene.objects] == [2, 3]
+    # the bottom square's visible strip (columns 0..1) now shows the base, labelled background
+    assert np.all(scene.image[0:10, 0:2] == BASE_COLOUR) and not scene.class_labels[0:10, 0:2].any()
+    assert np.all(scene.class_labels[0:10, 2:12] == 3) and np.all(scene.class_labels[0:20, 12:25] == 2)
+    assert np.all(scene.instance_labels[0:10, 2:12] == 2) and np.all(scene.instance_labels[10:20, 5:25] == 1)
+
+
+@pytest.mark.parametrize("threshold, kept", [(0.2, 3), (0.21, 2)])
+def test_visibility_threshold_is_inclusive(threshold, kept):
+    base = np.zeros((50, 50, 3), np.uint8)
+    objects = [square(1, 0, 0, 10), square(2, 5, 0, 20), square(3, 2, 0, 10)]  # the bottom one: 20 % visible
+    assert len(drop_occluded(base, objects, threshold).objects) == kept
+
+
+def fingerprint(scene):
+    return hashlib.sha1(scene.image.tobytes() + scene.class_labels.tobytes()).hexdigest()
+
+
+def test_same_seed_same_scene_other_seed_other_scene():
+    a = synthesise(solid_bank(), BASES, np.random.default_rng(5), CONFIG)
+    b = synthesise(solid_bank(), BASES, np.random.default_rng(5), CONFIG)
+    c = synthesise(solid_bank(), BASES, np.random.default_rng(6), CONFIG)
+    assert fingerprint(a) == fingerprint(b) != fingerprint(c)
+
+
+def test_a_class_added_while_running_appears_in_the_next_scenes():
+    bank, rng = solid_bank((1, 2)), np.random.default_rng(1)
+    seen_before = set().union(*(synthesise(bank, BASES, rng, CONFIG).class_ids for _ in range(5)))
+    assert 4 not in seen_before
+    mask = np.ones((30, 30), np.uint8)
+    bank.add(ItemView(4, np.full((30, 30, 3), COLOURS[4], np.uint8), mask))
+    seen_after = set().union(*(synthesise(bank, BASES, rng, CONFIG).class_ids for _ in range(5)))
+    assert 4 in seen_after
+
+
+def test_empty_bank_is_a_clear_error():
+    with pytest.raises(LookupError, match="item bank is empty"):
+        synthesise(ItemBank(), BASES, np.random.default_rng(0), CONFIG)
+
+
+def test_item_view_from_an_annotation_is_cropped_to_its_mask():
+    image = np.zeros((20, 30, 3), np.uint8)
+    mask = np.zeros((20, 30), np.uint8)
+    mask[5:9, 10:20] = 255
+    view = ItemView.from_annotation(2, image, mask)
+    assert view.mask.shape == (4, 10) and view.mask.max() == 1 and view.image.shape == (4, 10, 3)
+    assert ItemView.from_annotation(2, image, np.zeros_like(mask)) is None
+
+
+def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running():
+    from quickseg_ros.clutter import ClutterWorkers
+
+    bank = solid_bank((1, 2))
+    with ClutterWorkers(BASES, CONFIG, workers=2, queue_size=4, seed=3) as workers:
+        for class_id in (1, 2):
+            for view in bank._views[class_id]:
+                workers.add_view(view)
+        scenes = [workers.get(timeout=60) for _ in range(30)]
+        assert {c for s in scenes for c in s.class_ids} <= {1, 2}
+        workers.add_view(ItemView(4, np.full((30, 30, 3), COLOURS[4], np.uint8), np.ones((30, 30), np.uint8)))
+        later = [workers.get(timeout=60) for _ in range(40)]
+        assert any(4 in s.class_ids for s in later[-20:])
+    fingerprints = [fingerprint(s) for s in scenes + later]
+    assert len(set(fingerprints)) == len(fingerprints)
