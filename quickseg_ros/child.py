@@ -47,9 +47,9 @@ class TrainerState:
 
 
 class ChildTrainer:
-    def __init__(self, config: ChildConfig = ChildConfig(), labels: Optional[dict[int, str]] = None,
+    def __init__(self, config: Optional[ChildConfig] = None, labels: Optional[dict[int, str]] = None,
                  tutor_checkpoint: Optional[Path] = None):
-        self.config = config
+        self.config = config = config or ChildConfig()
         self.state = TrainerState(labels=dict(labels or {}))
         self.model = Segmenter(config.backbone, self._num_classes(self.state.labels), config.head_channels)
         if tutor_checkpoint is not None:
