@@ -1,10 +1,12 @@
 """The main job on the embedded default: replay the sample recording through the five
-camera drivers and report what they published.
+camera drivers, report what they published, and let the shipped tutor label what arrived.
 
-    quickseg_demo [--speed X] [--timeout S]
+    quickseg_demo [--speed X] [--timeout S] [--report DIR]
 
 The drivers run in their own process (``camera_drivers``), as on a cell; this process
-subscribes to every camera like a downstream node would and checks what arrives.
+subscribes to every camera like a downstream node would, checks what arrives, keeps one
+frame per camera and item turn, and writes the tutor's labels of them as overlay PNGs with
+their IoU against the recording's exact masks.
 """
 from __future__ import annotations
 
@@ -42,10 +44,12 @@ class CameraTally:
 
 
 class CameraMonitor(Node):
-    def __init__(self, cameras):
+    def __init__(self, cameras, keep_step: int, steps: int):
         super().__init__("quickseg_demo_monitor")
         self.lock = threading.Lock()
         self.tallies = {camera: CameraTally() for camera in cameras}
+        self.keep_step, self.steps = keep_step, steps
+        self.kept: dict[tuple[str, int], Image] = {}  # (camera, item turn) -> the frame at keep_step
         for camera in cameras:
             self.create_subscription(Image, f"/{camera}/image_raw",
                                      lambda msg, c=camera: self._on_image(c, msg),
@@ -60,6 +64,8 @@ class CameraMonitor(Node):
             elif stamp <= tally.last_stamp:
                 tally.stamps_monotonic = False
             tally.last_stamp = stamp
+            if tally.frames % self.steps == self.keep_step:
+                self.kept[(camera, tally.frames // self.steps)] = msg
             tally.frames += 1
             tally.encodings.add(msg.encoding)
             tally.sizes.add(f"{msg.width}x{msg.height}")
@@ -82,6 +88,7 @@ def main(argv=None) -> None:
     parser.add_argument("--speed", type=float, default=5.0,
                         help="platform speed relative to the paper's 10 s revolution (default 5)")
     parser.add_argument("--timeout", type=float, default=0.0, help="give up after S seconds (0 = automatic)")
+    parser.add_argument("--report", type=Path, default=Path("reports") / "demo", help="folder for the report")
     options = parser.parse_args(argv)
 
     recording = load_recording(SAMPLE_RECORDING)
@@ -96,7 +103,7 @@ def main(argv=None) -> None:
 
     use_shipped_dds_profile()
     rclpy.init()
-    monitor = CameraMonitor(recording.cameras)
+    monitor = CameraMonitor(recording.cameras, keep_step=4, steps=recording.steps_per_revolution)
     executor = SingleThreadedExecutor()
     executor.add_node(monitor)
     spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -148,7 +155,49 @@ def main(argv=None) -> None:
     print("items shown on the platform, in order: " + ", ".join(f"{i.label} ({i.split})" for i in recording.items))
     print("every frame received, stamps increasing" if all_ok else
           "some frames were not received (sensor-data QoS is best effort) or stamps went backwards")
+    label_received_frames(recording, monitor.kept, options.report)
     sys.exit(0 if all_ok else 1)
+
+
+def label_received_frames(recording, kept: dict, report: Path) -> None:
+    """The shipped tutor labels one received frame per camera and item turn: overlays and IoU."""
+    import cv2
+    import numpy as np
+
+    from .annotator import Annotator
+    from .image_conversion import image_msg_to_array, to_rgb
+    from .tutor import SHIPPED_TUTOR, TutorModel
+
+    annotator = Annotator(TutorModel.load(SHIPPED_TUTOR))
+    report.mkdir(parents=True, exist_ok=True)
+    print(f"\ntutor labels of the received frames (platform step 4 of each turn), shipped tutor trained on known items:")
+    print(f"{'item':<24} {'split':<6} {'mask IoU':>9} {'accepted':>9}")
+    for turn, item in enumerate(recording.items):
+        frames = [(camera, kept[(camera, turn)]) for camera in recording.cameras if (camera, turn) in kept]
+        if not frames:
+            continue
+        images = [to_rgb(image_msg_to_array(msg), msg.encoding) for _, msg in frames]
+        tiles, ious, accepted = [], [], 0
+        for (camera, _), image, annotation in zip(frames, images, annotator.annotate(images)):
+            predicted = annotation.fused.mask > 0
+            truth_path = recording.mask(camera, item, recording.images(camera, item)[4])
+            if truth_path is not None:
+                truth = cv2.imread(str(truth_path), cv2.IMREAD_GRAYSCALE) > 127
+                ious.append(np.logical_and(predicted, truth).sum() / max(1, np.logical_or(predicted, truth).sum()))
+            accepted += annotation.accepted
+            overlay = image.copy()
+            overlay[predicted] = (0.45 * overlay[predicted] + (0, 140, 0)).astype(np.uint8)
+            if annotation.final_box is not None:
+                x, y, w, h = annotation.final_box
+                cv2.rectangle(overlay, (x, y), (x + w - 1, y + h - 1), (255, 0, 0), 2)
+            cv2.putText(overlay, f"{camera} {'ok' if annotation.accepted else 'rejected'}", (8, 24),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 0, 0), 2)
+            tiles.append(cv2.resize(overlay, (320, 240), interpolation=cv2.INTER_AREA))
+        path = report / f"tutor_{turn:02d}_{item.label}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
+        mean_iou = f"{100 * np.mean(ious):.1f}" if ious else "-"
+        print(f"{item.label:<24} {item.split:<6} {mean_iou:>9} {accepted:>5}/{len(frames)}")
+    print(f"\nreport: overlays of the tutor's labels in {report.resolve()}")
 
 
 if __name__ == "__main__":
