@@ -44,26 +44,32 @@ def main() -> None:
     bases = [cv2.resize(b, (640, 480), interpolation=cv2.INTER_AREA) for b in bases]
     rng = np.random.default_rng(0)
     rows = []
-    for grid in (3, 4, 5):
-        config = ClutterConfig(grid_sizes=(grid,), size=(640, 480))
+    default_fill = ClutterConfig().cell_fill
+    for fill, grid in [(f, g) for f in sorted({1.0, default_fill}) for g in (3, 4, 5)]:
+        config = ClutterConfig(grid_sizes=(grid,), size=(640, 480), cell_fill=fill)
         for _ in range(5):
             synthesise(bank, bases, rng, config)  # warm-up
         removed, start = 0, time.perf_counter()
         for _ in range(options.scenes):
             removed += synthesise(bank, bases, rng, config).removed
         ms = 1000 * (time.perf_counter() - start) / options.scenes
-        rows.append((grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, removed / options.scenes))
-        print(f"M={grid}: {ms:.2f} ms per scene, {PAPER_MS[grid] / ms:.0f}x the paper's {PAPER_MS[grid]} ms, "
+        rows.append((fill, grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, removed / options.scenes))
+        print(f"fill {fill:g}, M={grid}: {ms:.2f} ms per scene, {PAPER_MS[grid] / ms:.0f}x the paper's {PAPER_MS[grid]} ms, "
               f"{removed / options.scenes:.1f} objects dropped per scene", flush=True)
 
     lines = ["# Clutter synthesis speed, one core", "",
              f"Machine: {platform.processor() or platform.machine()}, OpenCV {cv2.__version__} on one thread, "
              f"{options.scenes} scenes of 640x480 per grid size, item bank of {len(bank)} views of {len(items)} items in "
              "RAM, tote/bin/box bases. Produced by `python bench/synthesis_speed.py`.", "",
-             "| grid M | ms per scene (this machine, 1 core) | paper, ms | speed-up | objects dropped per scene |",
-             "|---|---|---|---|---|"]
-    lines += [f"| {g} | {ms:.2f} | {p} | {s:.0f}x | {d:.1f} |" for g, ms, p, s, d in rows]
-    lines += ["", "Target: at least 50x the paper's speed per core.", ""]
+             "| item size (cell sizes) | grid M | ms per scene (this machine, 1 core) | paper, ms | speed-up | "
+             "objects dropped per scene |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {f:g}{' (default)' if f == default_fill else ''} | {g} | {ms:.2f} | {p} | {s:.0f}x | {d:.1f} |"
+              for f, g, ms, p, s, d in rows]
+    lines += ["", "Item size: an item's longer side before jitter, in cell sizes; at the default items overlap "
+              "as in a tote and the visibility rule drops some. Time is dominated by warping each item "
+              "(rotation + scale) into its patch, so it grows with the pasted area. Target: at least 50x the "
+              "paper's speed per core (not reached).", ""]
     options.out.parent.mkdir(parents=True, exist_ok=True)
     options.out.write_text("\n".join(lines))
     print(f"wrote {options.out}")

@@ -26,6 +26,14 @@ class ItemView:
     class_id: int
     image: np.ndarray  # RGB crop
     mask: np.ndarray  # uint8 0/1 crop, same size
+    # RGB + alpha (mask x 255), padded by 2 pixels (colours replicated, alpha 0), warped in one
+    # pass: the pad keeps the crop's outside from bleeding into the item's edge pixels.
+    rgba: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        padded = cv2.copyMakeBorder(self.image, 2, 2, 2, 2, cv2.BORDER_REPLICATE)
+        alpha = cv2.copyMakeBorder(self.mask * np.uint8(255), 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=0)
+        self.rgba = np.ascontiguousarray(np.dstack([padded, alpha]))
 
     @classmethod
     def from_annotation(cls, class_id: int, image: np.ndarray, mask: np.ndarray) -> Optional["ItemView"]:
@@ -71,7 +79,7 @@ class ClutterConfig:
     grid_sizes: tuple[int, ...] = (3, 4, 5)
     size: tuple[int, int] = (640, 480)  # output width, height
     scale_range: tuple[float, float] = (0.8, 1.25)  # x the size that fills a cell
-    cell_fill: float = 1.0  # an item's longer side, before jitter, in cell sizes
+    cell_fill: float = 1.5  # an item's longer side, before jitter, in cell sizes: items overlap, as in a tote
     rotation_deg: float = 180.0  # rotation jitter, +-
     position_jitter: float = 0.25  # of a cell, +-
     min_visible_fraction: float = 0.3
@@ -117,29 +125,27 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     x1, y1 = min(width, int(np.ceil(cx + half))), min(height, int(np.ceil(cy + half)))
     if x1 <= x0 or y1 <= y0:
         return None
-    matrix = cv2.getRotationMatrix2D((w / 2, h / 2), angle, scale)
-    matrix[:, 2] += (cx - w / 2 - x0, cy - h / 2 - y0)
-    size = (x1 - x0, y1 - y0)
-    mask = cv2.warpAffine(view.mask, matrix, size, flags=cv2.INTER_NEAREST)
+    ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
+    matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, scale)
+    matrix[:, 2] += (cx - pw / 2 - x0, cy - ph / 2 - y0)
+    warped = cv2.warpAffine(view.rgba, matrix, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+    mask = (warped[:, :, 3] >= 128).view(np.uint8)
     pixels = int(np.count_nonzero(mask))
     if pixels == 0:
         return None
-    # Replicated borders: edge pixels take the item's own colours, not a dark halo from outside.
-    image = cv2.warpAffine(view.image, matrix, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return PastedObject(view.class_id, x0, y0, mask, image, pixels)
+    return PastedObject(view.class_id, x0, y0, mask, np.ascontiguousarray(warped[:, :, :3]), pixels)
 
 
 def compose(base: np.ndarray, objects: Sequence[PastedObject]):
     """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])."""
     image = base.copy()
-    class_labels = np.zeros(base.shape[:2], np.uint16)
     instance_labels = np.zeros(base.shape[:2], np.uint16)
     for index, obj in enumerate(objects, start=1):
         rows, cols = obj.region()
         cv2.copyTo(obj.image, obj.mask, image[rows, cols])
-        cv2.copyTo(np.full(obj.mask.shape, obj.class_id, np.uint16), obj.mask, class_labels[rows, cols])
         cv2.copyTo(np.full(obj.mask.shape, index, np.uint16), obj.mask, instance_labels[rows, cols])
-    return image, class_labels, instance_labels
+    class_of_instance = np.array([0] + [obj.class_id for obj in objects], np.uint16)
+    return image, class_of_instance[instance_labels], instance_labels
 
 
 def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Generator,
