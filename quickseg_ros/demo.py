@@ -170,7 +170,7 @@ def label_received_frames(recording, kept: dict, report: Path) -> None:
 
     annotator = Annotator(TutorModel.load(SHIPPED_TUTOR))
     report.mkdir(parents=True, exist_ok=True)
-    print(f"\ntutor labels of the received frames (platform step 4 of each turn), shipped tutor trained on known items:")
+    print("\ntutor labels of the received frames (platform step 4 of each turn), shipped tutor trained on known items:")
     print(f"{'item':<24} {'split':<6} {'mask IoU':>9} {'accepted':>9}")
     for turn, item in enumerate(recording.items):
         frames = [(camera, kept[(camera, turn)]) for camera in recording.cameras if (camera, turn) in kept]
