@@ -26,20 +26,9 @@ from quickseg_ros.annotator import Annotator  # noqa: E402
 from quickseg_ros.fusion import mask_box  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
 from quickseg_ros.tutor_data import Augmentations, load_split  # noqa: E402
-from quickseg_ros.tutor_eval import (background_subtraction, composite_test_set, otsu_threshold,  # noqa: E402
-                                     rendered_test_set, score_masks)
+from quickseg_ros.tutor_eval import (annotation_segmenter, background_subtraction, composite_test_set,  # noqa: E402
+                                     otsu_threshold, rendered_test_set, score_masks)
 from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
-
-
-def tutor_segmenter(model: TutorModel, accepted: list, mask_priority: float = 1.0, box_priority: float = 0.5):
-    """What enters the training set: the fused mask and final box (by default p_m > p_b)."""
-    annotator = Annotator(model, mask_priority, box_priority)
-
-    def segment(sample):
-        (annotation,) = annotator.annotate([sample.image])
-        accepted.append(annotation.accepted)
-        return annotation.fused.mask > 0, annotation.final_box
-    return segment
 
 
 def annotation_speed(model: TutorModel, images, repeats: int = 6) -> float:
@@ -87,19 +76,19 @@ def main() -> None:
                                    log=lambda *_: None)
             model = TutorModel(network, (320, 240), {})
             accepted = []
-            evaluate(f"tutor, {name}", tutor_segmenter(model, accepted),
+            evaluate(f"tutor, {name}", annotation_segmenter(model, accepted),
                      f"{options.backbone}, {options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
     speed_ms = float("nan")
     if SHIPPED_TUTOR.exists():
         shipped = TutorModel.load(SHIPPED_TUTOR)
         meta = shipped.metadata
         accepted = []
-        evaluate("shipped tutor (all augmentations)", tutor_segmenter(shipped, accepted),
+        evaluate("shipped tutor (all augmentations)", annotation_segmenter(shipped, accepted),
                  f"{shipped.network.backbone.name}, {meta.get('training_data', {}).get('minutes', '?')} min, "
                  f"{meta.get('images_seen', '?')} images",
                  accepted)
         for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
-            evaluate(f"shipped tutor, fusion rule {rule}", tutor_segmenter(shipped, [], p_m, p_b), "same")
+            evaluate(f"shipped tutor, fusion rule {rule}", annotation_segmenter(shipped, [], p_m, p_b), "same")
         speed_ms = annotation_speed(shipped, [s.image for s in rendered[::37]])
 
     options.out.parent.mkdir(parents=True, exist_ok=True)

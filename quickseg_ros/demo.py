@@ -167,6 +167,7 @@ def label_received_frames(recording, kept: dict, report: Path) -> None:
     from .annotator import Annotator
     from .image_conversion import image_msg_to_array, to_rgb
     from .tutor import SHIPPED_TUTOR, TutorModel
+    from .tutor_eval import iou
 
     annotator = Annotator(TutorModel.load(SHIPPED_TUTOR))
     report.mkdir(parents=True, exist_ok=True)
@@ -182,8 +183,7 @@ def label_received_frames(recording, kept: dict, report: Path) -> None:
             predicted = annotation.fused.mask > 0
             truth_path = recording.mask(camera, item, recording.images(camera, item)[4])
             if truth_path is not None:
-                truth = cv2.imread(str(truth_path), cv2.IMREAD_GRAYSCALE) > 127
-                ious.append(np.logical_and(predicted, truth).sum() / max(1, np.logical_or(predicted, truth).sum()))
+                ious.append(iou(predicted, cv2.imread(str(truth_path), cv2.IMREAD_GRAYSCALE) > 127))
             accepted += annotation.accepted
             overlay = image.copy()
             overlay[predicted] = (0.45 * overlay[predicted] + (0, 140, 0)).astype(np.uint8)

@@ -138,7 +138,7 @@ class TutorModel:
                 box = tuple(float(v) for v in prediction.boxes[0])
             else:  # no box: zoom on the coarse mask, or on the whole frame
                 box = mask_box(prediction.mask_probability > 0.5) or (0, 0, w, h)
-            region = zoom_region(box, w, h, zoom, W / H)
+            region = zoom_region(box, zoom, W / H)
             regions.append(region)
             crops.append(crop_region(image, region, W, H))
         fine_prob, fine_boxes = self._run(np.stack(crops), box_threshold)

@@ -202,7 +202,7 @@ def paste(canvas: np.ndarray, instance_masks: list[np.ndarray], cutout: Cutout, 
     instance_masks.append(full)
 
 
-def zoom_region(box, image_w: int, image_h: int, factor: float, aspect: float) -> tuple[int, int, int, int]:
+def zoom_region(box, factor: float, aspect: float) -> tuple[int, int, int, int]:
     """A region of the given aspect (w/h) around ``box``, ``factor`` times its size, as (x, y, w, h).
     It may extend past the image; crop_region pads."""
     x, y, w, h = box
@@ -293,7 +293,7 @@ class TutorSampler:
         H, W = image.shape[:2]
         if masks and rng.random() < self.zoom_fraction:
             chosen = masks[rng.integers(len(masks))]
-            region = zoom_region(mask_box(chosen), W, H, rng.uniform(1.25, 2.2), out_w / out_h)
+            region = zoom_region(mask_box(chosen), rng.uniform(1.25, 2.2), out_w / out_h)
             x, y, w, h = region
             jitter = 0.1 * w
             region = (int(x + rng.uniform(-jitter, jitter)), int(y + rng.uniform(-jitter, jitter)), w, h)

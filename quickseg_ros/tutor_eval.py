@@ -93,6 +93,22 @@ def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
     return float(np.logical_and(predicted, truth).sum() / union) if union else 1.0
 
 
+def annotation_segmenter(model, accepted: Optional[list] = None, mask_priority: float = 1.0,
+                         box_priority: float = 0.5) -> Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]:
+    """What enters the training set, for score_masks: the fused mask and final box of the
+    Annotator (by default p_m > p_b); each gate decision is appended to ``accepted``."""
+    from .annotator import Annotator
+
+    annotator = Annotator(model, mask_priority, box_priority)
+
+    def segment(sample: LabelledImage):
+        (annotation,) = annotator.annotate([sample.image])
+        if accepted is not None:
+            accepted.append(annotation.accepted)
+        return annotation.fused.mask > 0, annotation.final_box
+    return segment
+
+
 def score_masks(test_set: list[LabelledImage], segment: Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]):
     """Mean mask IoU and box IoU in percent; ``segment`` returns (mask, box or None)."""
     mask_ious, box_ious = [], []

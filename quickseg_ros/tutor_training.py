@@ -18,11 +18,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .fusion import box_iou, mask_box
 from .networks import BACKBONES, Tutor, normalise
 from .plots import save_curves
 from .progress import Progress, format_duration
 from .tutor import CHECKPOINT_FORMAT, TutorModel, save_checkpoint_atomically
+from .tutor_eval import annotation_segmenter, rendered_test_set, score_masks
 from .tutor_data import (Augmentations, TutorSampler, centernet_targets, empty_platforms, load_backgrounds,
                          load_photo_cutouts, load_split, load_views, crop_to_mask, platform_centre)
 
@@ -123,23 +123,6 @@ def checkpoint_payload(network: Tutor, size, data_description: dict, stats: dict
     }
 
 
-def evaluate(model: TutorModel, views, threshold: float = 0.5, batch: int = 8) -> dict:
-    """Mean mask IoU and box IoU (best tutor box against the exact box) over views, in percent."""
-    mask_ious, box_ious = [], []
-    for i in range(0, len(views), batch):
-        chunk = views[i:i + batch]
-        for view, prediction in zip(chunk, model.annotate([v.image for v in chunk])):
-            predicted = prediction.mask_probability > threshold
-            truth = view.mask > 0
-            union = np.logical_or(predicted, truth).sum()
-            mask_ious.append(np.logical_and(predicted, truth).sum() / union if union else 1.0)
-            true_box = mask_box(truth)
-            best = max((box_iou(true_box, tuple(int(round(v)) for v in b)) for b in prediction.boxes), default=0.0)
-            box_ious.append(best)
-    return {"mask_miou": 100 * float(np.mean(mask_ious)), "box_miou": 100 * float(np.mean(box_ious)),
-            "images": len(views)}
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="train_tutor", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -170,11 +153,10 @@ def main(argv=None) -> None:
                 f"Tutor training on known items ({network.backbone.name}, {options.minutes:g} min)", smooth=50)
     print(f"wrote {curve}")
     model = TutorModel.load(options.out)
-    novel_views = load_views(options.data, split["novel"])
-    if novel_views:
-        scores = evaluate(model, novel_views)
-        print(f"novel rendered views: mask mIoU {scores['mask_miou']:.1f}, box mIoU {scores['box_miou']:.1f} "
-              f"({scores['images']} images)")
+    novel_views = rendered_test_set(options.data)
+    if novel_views:  # the figure bench/tutor_table3.py reports for this set
+        mask_miou, box_miou = score_masks(novel_views, annotation_segmenter(model))
+        print(f"novel rendered views: mask mIoU {mask_miou:.1f}, box mIoU {box_miou:.1f} ({len(novel_views)} images)")
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ def test_sampler_labels_match_the_pasted_items():
 
 
 def test_zoom_region_keeps_the_aspect_and_centre():
-    region = zoom_region((100, 100, 40, 20), 640, 480, 2.0, 4 / 3)
+    region = zoom_region((100, 100, 40, 20), 2.0, 4 / 3)
     x, y, w, h = region
     assert abs(w / h - 4 / 3) < 0.05 and w == 80
     assert abs((x + w / 2) - 120) <= 1 and abs((y + h / 2) - 110) <= 1
