@@ -38,6 +38,11 @@ setup(
             "bag_play = quickseg_ros.nodes.bag_play:main",
             "quickseg_demo = quickseg_ros.demo:main",
             "train_tutor = quickseg_ros.tutor_training:main",
+            "tutor_annotator = quickseg_ros.nodes.tutor_annotator:main",
+            "clutter_generator = quickseg_ros.nodes.clutter_generator:main",
+            "child_trainer = quickseg_ros.nodes.child_trainer:main",
+            "detection_server = quickseg_ros.nodes.detection_server:main",
+            "quickseg_bringup = quickseg_ros.bringup:main",
         ],
     },
 )

@@ -8,22 +8,15 @@ gradient, on a background training never uses (cardboard / brown table).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from quickseg_ros.child_eval import InstanceScene
 from quickseg_ros.tutor_data import crop_to_mask, load_photo_cutouts, load_split, load_views, read_rgb
 
 TEST_BACKGROUNDS = ("surface_cardboard", "surface_brown_table")
-
-
-@dataclass
-class InstanceScene:
-    image: np.ndarray  # RGB 640x480
-    instance_labels: np.ndarray  # uint16, 0 = background
-    instance_items: dict[int, str]  # instance id -> item label
 
 
 def _item_sizes(data_root: Path, items) -> dict[str, float]:
@@ -88,7 +81,7 @@ def make_scenes(data_root: Path, count: int = 30, seed: int = 2024, items_per_sc
             items_here[instance_id] = item
         # perspective: the tote seen from a camera that is not straight above
         corners = np.float32([[0, 0], [W, 0], [W, H], [0, H]])
-        moved = corners + rng.uniform(-0.07, 0.07, corners.shape).astype(np.float32) * [W, H]
+        moved = (corners + rng.uniform(-0.07, 0.07, corners.shape) * [W, H]).astype(np.float32)
         homography = cv2.getPerspectiveTransform(corners, moved)
         canvas = cv2.warpPerspective(canvas, homography, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         instances = cv2.warpPerspective(instances, homography, (W, H), flags=cv2.INTER_NEAREST)

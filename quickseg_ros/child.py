@@ -188,13 +188,19 @@ class ChildModel:
         return cls(model, labels, size, int(payload["version"]))
 
     @torch.inference_mode()
-    def probabilities(self, image: np.ndarray) -> np.ndarray:
-        """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size."""
+    def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
+        """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or
+        at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the
+        instance detector works on)."""
         h, w = image.shape[:2]
         width, height = self.input_size
         resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
         x = normalise(torch.from_numpy(resized[None])).contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             logits = self.model(x).float()
-        logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
+        if not at_input_size:
+            logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
         return torch.softmax(logits, dim=1)[0].numpy()
+
+    def probabilities_at_input_size(self, image: np.ndarray) -> np.ndarray:
+        return self.probabilities(image, at_input_size=True)

@@ -118,34 +118,51 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
           angle: float) -> Optional[PastedObject]:
     """The view scaled so its longer side is ``longer_side`` pixels, rotated, centred at (cx, cy),
     warped straight into its patch of a width x height frame."""
+    ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
     h, w = view.mask.shape
     scale = longer_side / max(h, w)
-    half = 0.5 * np.hypot(h, w) * scale + 1
-    x0, y0 = max(0, int(cx - half)), max(0, int(cy - half))
-    x1, y1 = min(width, int(np.ceil(cx + half))), min(height, int(np.ceil(cy + half)))
+    radians = np.deg2rad(angle)
+    cos, sin = abs(np.cos(radians)), abs(np.sin(radians))
+    # the rotated padded view's own bounding box: all the warp has to fill
+    half_w = 0.5 * scale * (pw * cos + ph * sin) + 1
+    half_h = 0.5 * scale * (pw * sin + ph * cos) + 1
+    x0, y0 = max(0, int(cx - half_w)), max(0, int(cy - half_h))
+    x1, y1 = min(width, int(np.ceil(cx + half_w))), min(height, int(np.ceil(cy + half_h)))
     if x1 <= x0 or y1 <= y0:
         return None
-    ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
     matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, scale)
     matrix[:, 2] += (cx - pw / 2 - x0, cy - ph / 2 - y0)
     warped = cv2.warpAffine(view.rgba, matrix, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
-    mask = (warped[:, :, 3] >= 128).view(np.uint8)
-    pixels = int(np.count_nonzero(mask))
+    # OpenCV's own channel split and threshold: numpy's strided copies cost more than the warp
+    _, mask = cv2.threshold(cv2.extractChannel(warped, 3), 127, 1, cv2.THRESH_BINARY)
+    pixels = cv2.countNonZero(mask)
     if pixels == 0:
         return None
-    return PastedObject(view.class_id, x0, y0, mask, np.ascontiguousarray(warped[:, :, :3]), pixels)
+    return PastedObject(view.class_id, x0, y0, mask, cv2.cvtColor(warped, cv2.COLOR_RGBA2RGB), pixels)
 
 
-def compose(base: np.ndarray, objects: Sequence[PastedObject]):
-    """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])."""
+def compose(base: np.ndarray, objects: Sequence[PastedObject], with_counts: bool = False):
+    """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])
+    and, with ``with_counts``, each object's visible pixels."""
     image = base.copy()
-    instance_labels = np.zeros(base.shape[:2], np.uint16)
+    small = len(objects) < 256  # uint8 while it can (a 5x5 grid pastes 25): cheaper to paint, count, look up
+    dtype = np.uint8 if small else np.uint16
+    instance_labels = np.zeros(base.shape[:2], dtype)
     for index, obj in enumerate(objects, start=1):
         rows, cols = obj.region()
         cv2.copyTo(obj.image, obj.mask, image[rows, cols])
-        cv2.copyTo(np.full(obj.mask.shape, index, np.uint16), obj.mask, instance_labels[rows, cols])
-    class_of_instance = np.array([0] + [obj.class_id for obj in objects], np.uint16)
-    return image, class_of_instance[instance_labels], instance_labels
+        cv2.copyTo(np.full(obj.mask.shape, index, dtype), obj.mask, instance_labels[rows, cols])
+    class_of_instance = np.zeros(256 if small else len(objects) + 1, np.uint16)
+    class_of_instance[1:len(objects) + 1] = [obj.class_id for obj in objects]
+    if small:
+        class_labels = cv2.LUT(instance_labels, class_of_instance)
+        counts = cv2.calcHist([instance_labels], [0], None, [256], [0, 256]).ravel()[1:len(objects) + 1] \
+            if with_counts else None
+    else:
+        class_labels = class_of_instance[instance_labels]
+        counts = np.bincount(instance_labels.ravel(), minlength=len(objects) + 1)[1:] if with_counts else None
+    result = (image, class_labels, instance_labels.astype(np.uint16))
+    return (*result, counts) if with_counts else result
 
 
 def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Generator,
@@ -174,8 +191,7 @@ def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible
                   grid_size: int = 0) -> Scene:
     """Compose, remove every object whose visible fraction is below the threshold (all judged
     in the full scene, together), and compose again without them."""
-    image, class_labels, instance_labels = compose(base, objects)
-    visible = np.bincount(instance_labels.ravel(), minlength=len(objects) + 1)[1:]
+    image, class_labels, instance_labels, visible = compose(base, objects, with_counts=True)
     kept = [obj for obj, seen in zip(objects, visible) if seen >= min_visible_fraction * obj.pasted_pixels]
     if len(kept) < len(objects):
         image, class_labels, instance_labels = compose(base, kept)

@@ -1,203 +1,367 @@
-"""The main job on the embedded default: replay the sample recording through the five
-camera drivers, report what they published, and let the shipped tutor label what arrived.
+"""The main job on the embedded default: the whole cell learns the sample items online, then
+finds them in cluttered totes.
 
-    quickseg_demo [--speed X] [--timeout S] [--report DIR]
+    quickseg_demo [--minutes 15] [--speed 5] [--scenes 30] [--report reports/demo] [--mode processes]
 
-The drivers run in their own process (``camera_drivers``), as on a cell; this process
-subscribes to every camera like a downstream node would, checks what arrives, keeps one
-frame per camera and item turn, and writes the tutor's labels of them as overlay PNGs with
-their IoU against the recording's exact masks.
+1. Brings up the graph (``quickseg_bringup``'s processes: five camera drivers replaying the
+   sample recording one frame per platform step, tutor annotator, clutter generator, child
+   trainer, detection server) with a fresh item store and checkpoint folder in the report.
+2. Acts as the cell: for each item of the recording, calls ``teach_item`` when its turn comes
+   on the platform, steps the platform through one revolution (12 steps, five cameras each),
+   and stops teaching. Training runs from the first labelled image on, while later items are
+   still being taught (online learning).
+3. Lets the graph learn for ``--minutes`` in all (default 15 on 2 cores), showing phase, items
+   taught, images/s and the time left.
+4. Asks the trainer for a checkpoint, waits until the detection server serves it, and calls
+   ``detect_instances`` on the shipped rendered tote scenes of the taught items, scoring them
+   against their exact masks.
+5. Writes the report folder: detection overlays, the tutor's labels of each item, the training
+   curve (loss and validation mIoU against time), a per-item IoU table (also printed) and
+   metrics.json; ends by printing where it is.
 """
 from __future__ import annotations
 
 import argparse
-import os
+import json
+import math
 import shutil
-import signal
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
+import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
+from std_msgs.msg import UInt32
+from std_srvs.srv import Trigger
 
-from .paths import config_file
-from .progress import Progress
+from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
+from quickseg_msgs.srv import DetectInstances, TeachItem
+
+from .bringup import ProcessGraph, parse_override
+from .child_eval import Confusion, PredictedInstance, average_precision_50, load_rendered_clutter, overlay
+from .image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
+from .plots import save_curves
+from .progress import Progress, format_duration
 from .recording import SAMPLE_RECORDING, load_recording
-from .ros_helpers import use_shipped_dds_profile
+from .ros_helpers import latched_qos, reliable_qos, use_shipped_dds_profile
+from .tutor_eval import iou
 
 
-@dataclass
-class CameraTally:
-    frames: int = 0
-    encodings: set = field(default_factory=set)
-    sizes: set = field(default_factory=set)
-    first_stamp: float = 0.0
-    last_stamp: float = 0.0
-    stamps_monotonic: bool = True
+class Cell(Node):
+    """The main job's side of the graph: platform, teaching, detection requests, monitoring."""
 
-
-class CameraMonitor(Node):
-    def __init__(self, cameras, keep_step: int, steps: int):
-        super().__init__("quickseg_demo_monitor")
+    def __init__(self, cameras):
+        super().__init__("quickseg_main_job")
         self.lock = threading.Lock()
-        self.tallies = {camera: CameraTally() for camera in cameras}
-        self.keep_step, self.steps = keep_step, steps
-        self.kept: dict[tuple[str, int], Image] = {}  # (camera, item turn) -> the frame at keep_step
+        self.step_pub = self.create_publisher(UInt32, "/platform/step", reliable_qos(50))
+        self.teach = self.create_client(TeachItem, "/teach_item")
+        self.detect = self.create_client(DetectInstances, "/detect_instances")
+        self.save = self.create_client(Trigger, "/child_trainer/save_checkpoint")
+        self.frames = {c: [] for c in cameras}  # camera -> stamps of received frames, in order
+        self.annotated: dict[str, list[AnnotatedImage]] = {}
+        self.status: list[tuple[float, TrainerStatus]] = []
+        self.checkpoint: TrainerStatus | None = None
+        self.start = time.monotonic()
         for camera in cameras:
-            self.create_subscription(Image, f"/{camera}/image_raw",
-                                     lambda msg, c=camera: self._on_image(c, msg),
-                                     QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
+            self.create_subscription(Image, f"/{camera}/image_raw", lambda m, c=camera: self._on_frame(c, m),
+                                     qos_profile_sensor_data)
+        self.create_subscription(AnnotatedImage, "/annotated_images", self._on_annotated, reliable_qos(100))
+        self.create_subscription(TrainerStatus, "/child_trainer/status", self._on_status, reliable_qos(10))
+        self.create_subscription(TrainerStatus, "/child_trainer/checkpoint", self._on_checkpoint, latched_qos())
 
-    def _on_image(self, camera: str, msg: Image) -> None:
-        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+    def _on_frame(self, camera, msg):
         with self.lock:
-            tally = self.tallies[camera]
-            if tally.frames == 0:
-                tally.first_stamp = stamp
-            elif stamp <= tally.last_stamp:
-                tally.stamps_monotonic = False
-            tally.last_stamp = stamp
-            if tally.frames % self.steps == self.keep_step:
-                self.kept[(camera, tally.frames // self.steps)] = msg
-            tally.frames += 1
-            tally.encodings.add(msg.encoding)
-            tally.sizes.add(f"{msg.width}x{msg.height}")
+            self.frames[camera].append((msg.header.stamp.sec, msg.header.stamp.nanosec))
 
-    def received(self) -> int:
+    def _on_annotated(self, msg):
         with self.lock:
-            return sum(t.frames for t in self.tallies.values())
+            self.annotated.setdefault(msg.label, []).append(msg)
+
+    def _on_status(self, msg):
+        with self.lock:
+            self.status.append((time.monotonic() - self.start, msg))
+
+    def _on_checkpoint(self, msg):
+        with self.lock:
+            self.checkpoint = msg
+
+    def frames_received(self) -> int:
+        with self.lock:
+            return sum(len(v) for v in self.frames.values())
+
+    def annotated_count(self, label: str) -> int:
+        with self.lock:
+            return len(self.annotated.get(label, []))
+
+    def latest_status(self) -> TrainerStatus | None:
+        with self.lock:
+            return self.status[-1][1] if self.status else None
+
+    def call(self, client, request, timeout: float = 30.0):
+        future = client.call_async(request)
+        deadline = time.monotonic() + timeout
+        while not future.done() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if not future.done():
+            future.cancel()
+            raise TimeoutError(f"{client.srv_name} did not answer within {timeout:g} s")
+        return future.result()
 
 
-def executable(name: str) -> str:
-    found = shutil.which(name, path=str(Path(sys.executable).parent)) or shutil.which(name)
-    if not found:
-        raise SystemExit(f"quickseg_demo: executable '{name}' not found; run `make env` first")
-    return found
+def wait_for(predicate, timeout: float, what: str, graph: ProcessGraph | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if graph is not None and graph.exited():
+            raise RuntimeError(f"while waiting for {what}: {graph.exited()} exited; log:\n"
+                               + "\n".join(graph.log_lines[-40:]))
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"no {what} after {timeout:g} s")
+        time.sleep(0.1)
+
+
+def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: float) -> dict:
+    """The paper's acquisition: each item's turn on the platform while it is being taught."""
+    taught = {}
+    steps = recording.steps_per_revolution
+    progress = Progress("teach", len(recording.items) * steps, "steps")
+    for turn, item in enumerate(recording.items):
+        reply = cell.call(cell.teach, TeachItem.Request(label=item.label, start=True))
+        if not reply.success:
+            raise RuntimeError(f"teach_item refused '{item.label}': {reply.message}")
+        for step in range(steps):
+            cell.step_pub.publish(UInt32(data=turn * steps + step))
+            time.sleep(1.0 / rate_hz)
+            status = cell.latest_status()
+            rate = f", trainer {status.images_per_second:.1f} images/s" if status else ""
+            progress.update(turn * steps + step + 1, f"item {turn + 1}/{len(recording.items)} '{item.label}': "
+                                                     f"{cell.annotated_count(item.label)} labelled{rate}")
+        # the tutor may still be working on the last step's frames
+        last, settle = -1, time.monotonic()
+        while time.monotonic() - settle < 3.0:
+            count = cell.annotated_count(item.label)
+            if count != last:
+                last, settle = count, time.monotonic()
+            time.sleep(0.2)
+        reply = cell.call(cell.teach, TeachItem.Request(label=item.label, start=False))
+        taught[item.label] = {"class_id": int(reply.class_id), "images_stored": int(reply.images_collected),
+                              "frames_shown": steps * len(recording.cameras)}
+        if graph.exited():
+            raise RuntimeError(f"{graph.exited()} exited while teaching")
+    return taught
+
+
+def train_until(cell: Cell, deadline: float, graph) -> None:
+    total = max(1.0, deadline - time.monotonic())
+    progress = Progress("train", total, "s", show_rate=False, interval_s=10.0)
+    while time.monotonic() < deadline:
+        if graph.exited():
+            raise RuntimeError(f"{graph.exited()} exited while training")
+        status = cell.latest_status()
+        extra = ""
+        if status is not None:
+            miou = "" if math.isnan(status.validation_miou) else f", validation mIoU {status.validation_miou:.1f}"
+            extra = (f"{status.images_per_second:.1f} images/s, {status.images_seen} images, loss {status.loss:.3f}"
+                     f"{miou}, {len(status.class_ids)} items, checkpoint v{status.model_version}")
+        left = deadline - time.monotonic()
+        progress.update(total - left, f"{extra}  ETA {format_duration(left)}")
+        time.sleep(1.0)
+
+
+def detect_scenes(cell: Cell, scenes, labels: dict[int, str], report: Path, overlays: int = 6) -> dict:
+    class_of = {label: c for c, label in labels.items()}
+    confusion = Confusion(max(labels) + 1)
+    present, latencies, results, failures = set(), [], [], []
+    progress = Progress("detect", len(scenes), "scenes")
+    for k, scene in enumerate(scenes):
+        request = DetectInstances.Request(image=array_to_image_msg(scene.image, "rgb8"), min_score=0.0)
+        start = time.monotonic()
+        reply = cell.call(cell.detect, request, timeout=60.0)
+        latencies.append(1000 * (time.monotonic() - start))
+        if not reply.success:
+            failures.append(reply.message)
+            continue
+        class_map = image_msg_to_array(reply.result.class_labels)
+        instance_map = image_msg_to_array(reply.result.instance_labels)
+        truth = scene.class_map(class_of)
+        present.update(int(c) for c in np.unique(truth) if c)
+        confusion.add(truth, class_map)
+        results.append([PredictedInstance(i.class_id, i.score, instance_map == i.instance_id)
+                        for i in reply.result.instances])
+        if k < overlays:
+            boxes = [(i.class_id, (i.x, i.y, i.width, i.height)) for i in reply.result.instances]
+            picture = np.hstack([scene.image, overlay(scene.image, class_map, labels, boxes)])
+            cv2.imwrite(str(report / f"detections_{k:02d}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+        progress.update(k + 1, f"{len(reply.result.instances)} instances, {latencies[-1]:.0f} ms")
+    ious = confusion.iou()
+    predictions = iter(results)
+    ap = average_precision_50([s for s in scenes[:len(results)]], lambda _image: next(predictions), labels) \
+        if not failures else {"mask_ap50": float("nan"), "box_ap50": float("nan")}
+    return {"scenes": len(scenes), "failed_requests": failures,
+            "miou": confusion.mean_iou(sorted(present)),
+            "per_item_iou": {labels[c]: 100.0 * float(ious[c]) for c in sorted(present)},
+            "latency_ms_p50": float(np.median(latencies)), "latency_ms_max": float(np.max(latencies)), **ap}
+
+
+def tutor_report(cell: Cell, recording, report: Path) -> dict:
+    """The tutor's labels as the annotator published them: one picture per item (a frame per
+    camera) and the mask IoU against the recording's exact masks."""
+    out = {}
+    with cell.lock:
+        index_of = {c: {stamp: k for k, stamp in enumerate(stamps)} for c, stamps in cell.frames.items()}
+        annotated = {k: list(v) for k, v in cell.annotated.items()}
+    for turn, item in enumerate(recording.items):
+        ious, tiles, used = [], [], set()
+        for msg in annotated.get(item.label, []):
+            index = index_of.get(msg.camera, {}).get((msg.header.stamp.sec, msg.header.stamp.nanosec))
+            if index is None or index // recording.steps_per_revolution != turn:
+                continue
+            step = index % recording.steps_per_revolution
+            truth_path = recording.mask(msg.camera, item, recording.images(msg.camera, item)[step])
+            mask = image_msg_to_array(msg.mask) > 0
+            if truth_path is not None:
+                ious.append(iou(mask, cv2.imread(str(truth_path), cv2.IMREAD_GRAYSCALE) > 127))
+            if msg.camera not in used:
+                used.add(msg.camera)
+                image = to_rgb(image_msg_to_array(msg.image), msg.image.encoding)
+                picture = overlay(image, mask.astype(np.uint16), {1: item.label}, [(1, tuple(msg.final_box))])
+                tiles.append(cv2.resize(picture, (320, 240), interpolation=cv2.INTER_AREA))
+        if tiles:
+            cv2.imwrite(str(report / f"tutor_{turn:02d}_{item.label}.png"),
+                        cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
+        out[item.label] = 100.0 * float(np.mean(ious)) if ious else float("nan")
+    return out
+
+
+def training_curve(cell: Cell, report: Path) -> None:
+    with cell.lock:
+        status = list(cell.status)
+    if not status:
+        return
+    times = [t / 60 for t, _ in status]
+    save_curves(report / "training_curve.png", {"loss": (times, [s.loss for _, s in status])},
+                "minutes since start", "training loss", "Child training loss (online)")
+    valid = [(t / 60, s.validation_miou) for t, s in status if not math.isnan(s.validation_miou)]
+    if valid:
+        save_curves(report / "validation_miou.png", {"validation mIoU": tuple(zip(*valid))},
+                    "minutes since start", "mIoU (%) on held-out synthetic scenes", "Child validation mIoU")
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="quickseg_demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--minutes", type=float, default=15.0, help="learning time in all (default 15)")
     parser.add_argument("--speed", type=float, default=5.0,
                         help="platform speed relative to the paper's 10 s revolution (default 5)")
-    parser.add_argument("--timeout", type=float, default=0.0, help="give up after S seconds (0 = automatic)")
+    parser.add_argument("--scenes", type=int, default=30, help="tote scenes to detect on (at most 30)")
     parser.add_argument("--report", type=Path, default=Path("reports") / "demo", help="folder for the report")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="GROUP:NAME:=VALUE",
+                        help="parameter override passed to the graph (see quickseg_bringup)")
     options = parser.parse_args(argv)
-
+    if options.minutes <= 0 or options.speed <= 0 or options.scenes < 1:
+        parser.error("--minutes and --speed must be positive, --scenes at least 1")
+    overrides = [parse_override(p) for p in options.param]
     recording = load_recording(SAMPLE_RECORDING)
-    per_camera = recording.frames_per_camera
     rate_hz = options.speed * recording.steps_per_revolution / recording.revolution_s
-    expected_s = per_camera / rate_hz
-    timeout = options.timeout or expected_s * 1.5 + 30.0
-    print(f"quickseg demo: replaying the sample recording ({len(recording.items)} items x "
-          f"{len(recording.cameras)} cameras x {recording.steps_per_revolution} steps = "
-          f"{per_camera * len(recording.cameras)} frames) at {rate_hz:g} frames/s per camera, "
-          f"about {expected_s:.0f} s", flush=True)
+    report = options.report.resolve()
+    home = report / "home"  # a fresh item store and checkpoint folder: the run learns from nothing
+    shutil.rmtree(home, ignore_errors=True)
+    for old in report.glob("*.png"):
+        old.unlink()
+    report.mkdir(parents=True, exist_ok=True)
+    print(f"quickseg main job: {len(recording.items)} items x {len(recording.cameras)} cameras x "
+          f"{recording.steps_per_revolution} platform steps, {options.minutes:g} min of learning in all; "
+          f"store and checkpoints in {home}", flush=True)
 
     use_shipped_dds_profile()
+    import os
+
+    env = dict(os.environ, QUICKSEG_HOME=str(home))
+    graph = ProcessGraph(overrides=[("cameras", "trigger", "platform_step"),
+                                    ("tutor_annotator", "torch_threads", 1),
+                                    ("detection_server", "torch_threads", 1),
+                                    ("child_trainer", "checkpoint_interval_s", 60.0), *overrides],
+                         env=env, log_level="warn", echo=False)
     rclpy.init()
-    monitor = CameraMonitor(recording.cameras, keep_step=4, steps=recording.steps_per_revolution)
-    executor = SingleThreadedExecutor()
-    executor.add_node(monitor)
+    cell = Cell(recording.cameras)
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(cell)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-
-    drivers = subprocess.Popen(
-        [executable("camera_drivers"), "--cameras", *recording.cameras, "--ros-args",
-         "--params-file", str(config_file("cameras.yaml")), "-p", f"rate_hz:={rate_hz}",
-         "-p", "wait_for_subscribers_s:=10.0",
-         "--log-level", "warn"], env=os.environ.copy())
-    total = per_camera * len(recording.cameras)
-    progress = Progress("replay", total, "frames")
-    deadline = time.monotonic() + timeout
-    last_change, last_count = time.monotonic(), 0
+    started = time.monotonic()
+    deadline = started + 60 * options.minutes
+    metrics: dict = {"minutes": options.minutes, "items": [i.label for i in recording.items]}
+    ok = False
     try:
-        while time.monotonic() < deadline and drivers.poll() is None:
-            count = monitor.received()
-            if count != last_count:
-                last_change, last_count = time.monotonic(), count
-            progress.update(count)
-            if count >= total or (count and time.monotonic() - last_change > 10.0):
-                break
-            time.sleep(0.2)
-        progress.update(monitor.received(), force=True)
+        print("[start] waiting for the graph (services, cameras) ...", flush=True)
+        wait_for(lambda: cell.teach.service_is_ready() and cell.detect.service_is_ready()
+                 and cell.save.service_is_ready(), 120, "graph services", graph)
+        wait_for(lambda: cell.step_pub.get_subscription_count() >= len(recording.cameras)
+                 and all(cell.count_subscribers(f"/{c}/image_raw") >= 2 for c in recording.cameras),
+                 60, "camera drivers and annotator subscriptions", graph)
+        time.sleep(1.0)  # discovery is two-way: let the drivers match the annotator too
+        metrics["taught"] = teach_items(cell, recording, rate_hz, graph, 60 * options.minutes)
+        metrics["teaching_s"] = time.monotonic() - started
+        train_until(cell, deadline, graph)
+        reply = cell.call(cell.save, Trigger.Request(), timeout=120)
+        if not reply.success:
+            raise RuntimeError(f"the trainer wrote no checkpoint: {reply.message}")
+        final = cell.latest_status()
+        version = max(s.model_version for _, s in cell.status) if cell.status else 0
+        print(f"[detect] {reply.message}; waiting for the detection server to serve it", flush=True)
+        scenes = load_rendered_clutter()[:options.scenes]
+        probe = DetectInstances.Request(image=array_to_image_msg(scenes[0].image, "rgb8"))
+        wait_for(lambda: (r := cell.call(cell.detect, probe, 60)).success and r.result.model_version >= version,
+                 120, f"child version {version} in the detection server", graph)
+        labels = dict(zip(final.class_ids, final.class_labels))
+        metrics["trainer"] = {"iterations": final.iteration, "images_seen": final.images_seen,
+                              "images_per_second": final.images_per_second, "model_version": version,
+                              "validation_miou": final.validation_miou}
+        metrics["detection"] = detect_scenes(cell, scenes, labels, report)
+        metrics["tutor_mask_iou"] = tutor_report(cell, recording, report)
+        metrics["frames_received"] = cell.frames_received()
+        ok = not metrics["detection"]["failed_requests"]
+    except (RuntimeError, TimeoutError) as error:
+        print(f"quickseg main job failed: {error}", file=sys.stderr)
+        metrics["error"] = str(error)
     finally:
-        if drivers.poll() is None:
-            drivers.send_signal(signal.SIGINT)
-            try:
-                drivers.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                drivers.kill()
+        training_curve(cell, report)
+        codes = graph.stop()
+        metrics["exit_codes"] = codes
+        (report / "graph.log").write_text("\n".join(graph.log_lines) + "\n")
         executor.shutdown(timeout_sec=1)
         spinner.join(timeout=5)
-        monitor.destroy_node()
+        cell.destroy_node()
         rclpy.try_shutdown()
-
-    print()
-    print(f"{'topic':<18} {'frames':>8} {'of':>5}  {'encoding':<9} {'size':<9} {'rate Hz':>8}  stamps")
-    all_ok = True
-    for camera, tally in monitor.tallies.items():
-        span = tally.last_stamp - tally.first_stamp
-        rate = (tally.frames - 1) / span if tally.frames > 1 and span > 0 else 0.0
-        ok = tally.frames == per_camera and tally.stamps_monotonic
-        all_ok &= ok
-        print(f"/{camera}/image_raw  {tally.frames:>8} {per_camera:>5}  {','.join(sorted(tally.encodings)):<9} "
-              f"{','.join(sorted(tally.sizes)):<9} {rate:>8.2f}  "
-              f"{'increasing' if tally.stamps_monotonic else 'NOT increasing'}")
-    print()
-    print("items shown on the platform, in order: " + ", ".join(f"{i.label} ({i.split})" for i in recording.items))
-    print("every frame received, stamps increasing" if all_ok else
-          "some frames were not received (sensor-data QoS is best effort) or stamps went backwards")
-    label_received_frames(recording, monitor.kept, options.report)
-    sys.exit(0 if all_ok else 1)
+    (report / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
+    if ok:
+        print_table(metrics, recording, report)
+    print(f"\nreport: {report} (metrics.json, detections_*.png, tutor_*.png, training_curve.png, graph.log)")
+    sys.exit(0 if ok else 1)
 
 
-def label_received_frames(recording, kept: dict, report: Path) -> None:
-    """The shipped tutor labels one received frame per camera and item turn: overlays and IoU."""
-    import cv2
-    import numpy as np
-
-    from .annotator import Annotator
-    from .image_conversion import image_msg_to_array, to_rgb
-    from .tutor import SHIPPED_TUTOR, TutorModel
-    from .tutor_eval import iou
-
-    annotator = Annotator(TutorModel.load(SHIPPED_TUTOR))
-    report.mkdir(parents=True, exist_ok=True)
-    print("\ntutor labels of the received frames (platform step 4 of each turn), shipped tutor trained on known items:")
-    print(f"{'item':<24} {'split':<6} {'mask IoU':>9} {'accepted':>9}")
-    for turn, item in enumerate(recording.items):
-        frames = [(camera, kept[(camera, turn)]) for camera in recording.cameras if (camera, turn) in kept]
-        if not frames:
-            continue
-        images = [to_rgb(image_msg_to_array(msg), msg.encoding) for _, msg in frames]
-        tiles, ious, accepted = [], [], 0
-        for (camera, _), image, annotation in zip(frames, images, annotator.annotate(images)):
-            predicted = annotation.fused.mask > 0
-            truth_path = recording.mask(camera, item, recording.images(camera, item)[4])
-            if truth_path is not None:
-                ious.append(iou(predicted, cv2.imread(str(truth_path), cv2.IMREAD_GRAYSCALE) > 127))
-            accepted += annotation.accepted
-            overlay = image.copy()
-            overlay[predicted] = (0.45 * overlay[predicted] + (0, 140, 0)).astype(np.uint8)
-            if annotation.final_box is not None:
-                x, y, w, h = annotation.final_box
-                cv2.rectangle(overlay, (x, y), (x + w - 1, y + h - 1), (255, 0, 0), 2)
-            cv2.putText(overlay, f"{camera} {'ok' if annotation.accepted else 'rejected'}", (8, 24),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 0, 0), 2)
-            tiles.append(cv2.resize(overlay, (320, 240), interpolation=cv2.INTER_AREA))
-        path = report / f"tutor_{turn:02d}_{item.label}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
-        mean_iou = f"{100 * np.mean(ious):.1f}" if ious else "-"
-        print(f"{item.label:<24} {item.split:<6} {mean_iou:>9} {accepted:>5}/{len(frames)}")
-    print(f"\nreport: overlays of the tutor's labels in {report.resolve()}")
+def print_table(metrics: dict, recording, report: Path) -> None:
+    detection = metrics["detection"]
+    lines = [f"{'item':<24} {'split':<6} {'stored':>6} {'tutor IoU':>9} {'tote IoU':>9}"]
+    for item in recording.items:
+        taught = metrics["taught"].get(item.label, {})
+        tote = detection["per_item_iou"].get(item.label, float("nan"))
+        lines.append(f"{item.label:<24} {item.split:<6} {taught.get('images_stored', 0):>6} "
+                     f"{metrics['tutor_mask_iou'].get(item.label, float('nan')):>9.1f} {tote:>9.1f}")
+    trainer = metrics["trainer"]
+    lines += ["", f"tote scenes: mIoU {detection['miou']:.1f}, mask AP50 {detection['mask_ap50']:.1f}, box AP50 "
+                  f"{detection['box_ap50']:.1f} on {detection['scenes']} scenes; detection {detection['latency_ms_p50']:.0f} "
+                  f"ms per request (p50, service round trip)",
+              f"trainer: {trainer['images_seen']} images in {metrics['minutes']:g} min "
+              f"({trainer['images_per_second']:.1f} images/s at the end), checkpoint v{trainer['model_version']}"]
+    text = "\n".join(lines)
+    print("\n" + text)
+    (report / "items.md").write_text("```\n" + text + "\n```\n")
 
 
 if __name__ == "__main__":

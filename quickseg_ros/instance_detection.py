@@ -12,7 +12,6 @@ from typing import Callable, Optional, Sequence
 import cv2
 import numpy as np
 
-from .fusion import mask_box
 
 Box = tuple[int, int, int, int]
 
@@ -70,7 +69,9 @@ class InstanceDetector:
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Callable, labels: dict[int, str],
                  min_pixels: int = 80, box_threshold: float = 0.3):
-        """``segment``: RGB image -> (C, H, W) class probabilities (index = class id, 0 = background).
+        """``segment``: RGB image -> (C, h, w) class probabilities (index = class id, 0 = background),
+        at the image's size or smaller: then the detector works at (h, w) and brings the label
+        images back to the image's size at the end (cheaper, and the boxes come out as fine).
         ``find_boxes``: list of RGB images -> list of (boxes (K, 4), scores (K,)), one batched pass."""
         self.segment, self.find_boxes, self.labels = segment, find_boxes, labels
         self.min_pixels, self.box_threshold = min_pixels, box_threshold
@@ -79,27 +80,44 @@ class InstanceDetector:
                min_score: float = 0.0) -> Detection:
         start = time.perf_counter()
         probabilities = self.segment(image)
+        full_h, full_w = image.shape[:2]
+        h, w = probabilities.shape[1:]
+        if (h, w) != (full_h, full_w):
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        min_pixels = max(1, int(round(self.min_pixels * h * w / (full_h * full_w))))
         class_map = probabilities.argmax(axis=0).astype(np.uint16)
-        present = [int(c) for c, n in zip(*np.unique(class_map, return_counts=True)) if c and n >= self.min_pixels]
+        present = [int(c) for c, n in zip(*np.unique(class_map, return_counts=True)) if c and n >= min_pixels]
         if target_labels:
             wanted = set(target_labels)
             present = [c for c in present if self.labels.get(c) in wanted]
         masks = [class_map == c for c in present]
         masked = [np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks]
         box_sets = self.find_boxes(masked) if masked else []
-        instances, instance_labels = [], np.zeros(class_map.shape, np.uint16)
-        class_labels = np.zeros(class_map.shape, np.uint16)
-        next_id = 1
+        instance_labels = np.zeros(class_map.shape, np.uint16)
+        found = [(0, 0.0)]  # instance id k -> (class id, score)
         for class_id, mask, (boxes, scores) in zip(present, masks, box_sets):
             confidence = probabilities[class_id]
-            for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, self.min_pixels):
+            for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, min_pixels):
                 score = box_score * float(confidence[pixels].mean())
-                if score < min_score:
-                    continue
-                instance_labels[pixels] = next_id
-                class_labels[pixels] = class_id
-                instances.append(DetectedInstance(class_id, self.labels.get(class_id, str(class_id)), next_id,
-                                                  score, mask_box(pixels), int(pixels.sum())))
-                next_id += 1
+                if score >= min_score:
+                    instance_labels[pixels] = len(found)
+                    found.append((class_id, score))
+        if (h, w) != (full_h, full_w):
+            instance_labels = cv2.resize(instance_labels, (full_w, full_h), interpolation=cv2.INTER_NEAREST)
+        class_of_instance = np.array([c for c, _ in found], np.uint16)
+        counts = np.bincount(instance_labels.ravel(), minlength=len(found))
+        instances = []
+        for instance_id, (class_id, score) in enumerate(found[1:], start=1):
+            if counts[instance_id]:
+                instances.append(DetectedInstance(class_id, self.labels.get(class_id, str(class_id)), instance_id,
+                                                  score, _label_box(instance_labels, instance_id),
+                                                  int(counts[instance_id])))
         instances.sort(key=lambda i: -i.score)
-        return Detection(instances, class_labels, instance_labels, 1000 * (time.perf_counter() - start))
+        return Detection(instances, class_of_instance[instance_labels], instance_labels,
+                         1000 * (time.perf_counter() - start))
+
+
+def _label_box(labels: np.ndarray, value: int) -> Box:
+    mask = labels == value
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)

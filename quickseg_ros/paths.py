@@ -21,3 +21,11 @@ def config_file(name: str) -> Path:
         if path.is_file():
             return path
     raise FileNotFoundError(f"config file '{name}' not found in {', '.join(str(c.parent) for c in candidates)}")
+
+
+def data_home() -> Path:
+    """Where the nodes keep the item store and the child's checkpoints unless told otherwise:
+    $QUICKSEG_HOME, else ~/.quickseg."""
+    import os
+
+    return Path(os.environ.get("QUICKSEG_HOME") or Path.home() / ".quickseg")

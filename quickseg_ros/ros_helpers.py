@@ -86,3 +86,96 @@ def use_shipped_dds_profile() -> None:
             os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(config_file("fastdds_large_images.xml"))
         except FileNotFoundError:
             pass
+
+
+def declare(node, name: str, default, description: str):
+    """Declare a parameter with its description (shown by `ros2 param describe`) and return its value."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    return node.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+
+class Diagnostics:
+    """Publishes the node's health on /diagnostics (diagnostic_msgs/DiagnosticArray) about once a
+    second, as diagnostic_updater does: ``check()`` returns (level, message, {key: value}),
+    level one of OK, WARN, ERROR, STALE."""
+
+    OK, WARN, ERROR, STALE = 0, 1, 2, 3
+
+    def __init__(self, node, check, period_s: float = 1.0, hardware_id: str = "quickseg"):
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.node, self.check, self.hardware_id = node, check, hardware_id
+        self.publisher = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.timer = node.create_timer(period_s, self.publish)
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        try:
+            level, message, values = self.check()
+        except Exception as error:  # a broken check must still say something
+            level, message, values = self.ERROR, f"diagnostic check failed: {error}", {}
+        status = DiagnosticStatus(level=bytes([level]), name=f"{self.node.get_name()}: health", message=message,
+                                  hardware_id=self.hardware_id,
+                                  values=[KeyValue(key=str(k), value=_format_value(v)) for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.node.get_clock().now().to_msg()
+        self.publisher.publish(array)
+
+
+def _format_value(value) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+class RateMeter:
+    """Events per second over a sliding window (thread-safe enough for counters read at 1 Hz)."""
+
+    def __init__(self, window_s: float = 5.0):
+        import collections
+
+        self.window_s = window_s
+        self._times = collections.deque()
+
+    def tick(self, count: int = 1) -> None:
+        import time
+
+        now = time.monotonic()
+        for _ in range(count):
+            self._times.append(now)
+        self._trim(now)
+
+    def rate(self) -> float:
+        import time
+
+        now = time.monotonic()
+        self._trim(now)
+        return len(self._times) / self.window_s
+
+    def _trim(self, now: float) -> None:
+        while self._times and self._times[0] < now - self.window_s:
+            self._times.popleft()
+
+
+def run_node(factory, name: str, args=None) -> None:
+    """Init, build the node (exit 2 with the reason on bad configuration), spin until
+    SIGINT/SIGTERM, clean up."""
+    import sys
+
+    import rclpy
+
+    use_shipped_dds_profile()
+    rclpy.init(args=args)
+    try:
+        node = factory()
+    except (ValueError, RuntimeError, OSError) as error:  # bad parameters, a refused checkpoint or store
+        print(f"{name}: {error}", file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    from rclpy.executors import MultiThreadedExecutor
+
+    executor = MultiThreadedExecutor()
+    executor.add_node(node)
+    spin_until_shutdown(executor)
+    node.destroy_node()
+    rclpy.try_shutdown()

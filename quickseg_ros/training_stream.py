@@ -37,6 +37,15 @@ class BatchMixer:
         with self._lock:
             return len(self._singles)
 
+    def random_single(self) -> Scene:
+        """A stored single-item image as a scene (grid size 0): what a trainer starved of scenes
+        trains on instead of waiting. Raises LookupError while there is none."""
+        with self._lock:
+            if not self._singles:
+                raise LookupError("no single-item image yet")
+            image, labels = self._singles[self._rng.integers(len(self._singles))]
+        return Scene(image, labels, labels, 0)
+
     def batch(self, size: int, next_scene: Callable[[], Scene]) -> tuple[np.ndarray, np.ndarray, int]:
         """``size`` images and labels; slots follow the single:scene pattern (1:3 by default),
         a single slot takes a scene while no single-item image exists yet. Returns

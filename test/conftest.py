@@ -143,3 +143,11 @@ def image_folder(tmp_path):
 
 def have_executable(name: str) -> bool:
     return (BIN_DIR / name).exists() or shutil.which(name) is not None
+
+
+def call_service(client, request, timeout: float = 30.0):
+    """Call a service from the test thread while the graph's executor spins in the background."""
+    assert client.wait_for_service(timeout_sec=timeout), f"service {client.srv_name} not available"
+    future = client.call_async(request)
+    assert wait_until(future.done, timeout=timeout), f"service {client.srv_name} did not answer in {timeout} s"
+    return future.result()

@@ -1,23 +1,42 @@
-"""The README's main job, end to end: five driver processes replay the sample recording, the
-demo receives the frames and the shipped tutor labels them into a report."""
+"""The README's main job, end to end on a short budget: the sample recording replayed through
+five driver processes, every item taught through TeachItem as its turn comes, the graph
+learning online, DetectInstances on the shipped tote scenes scored against exact masks, and
+the report folder."""
+import json
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+ITEMS = ["composition_book", "crayons", "duct_tape", "epsom_salts", "expo_eraser", "laugh_out_loud_jokes",
+         "tennis_ball_container", "windex"]
 
-def test_main_job_replays_the_recording_and_writes_the_tutor_report(tmp_path):
+
+def test_main_job_teaches_learns_detects_and_writes_the_report(tmp_path):
     demo = Path(sys.executable).parent / "quickseg_demo"
-    result = subprocess.run([str(demo), "--speed", "10", "--report", str(tmp_path / "report")],
-                            capture_output=True, text=True, timeout=240)
+    report = tmp_path / "report"
+    small = [f"{node}:{name}:={value}" for node in ("child_trainer", "clutter_generator")
+             for name, value in (("width", 160), ("height", 120))]
+    command = [str(demo), "--minutes", "2.5", "--speed", "10", "--scenes", "4", "--report", str(report)]
+    for override in small:
+        command += ["-p", override]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     output = result.stdout + result.stderr
-    received = [int(m) for m in re.findall(r"^/cam\d/image_raw\s+(\d+)\s+96", output, re.MULTILINE)]
-    assert len(received) == 5, output
-    # sensor-data QoS is best effort: a loaded machine may drop a frame, never most of them
-    assert sum(received) >= 0.95 * 480, output
-    assert result.returncode == (0 if sum(received) == 480 else 1), output
-    pngs = sorted(p.name for p in (tmp_path / "report").glob("tutor_*.png"))
-    assert len(pngs) == 8 and pngs[0] == "tutor_00_composition_book.png"
-    rows = re.findall(r"^(\w+)\s+(known|novel)\s+([\d.]+)\s+(\d)/5$", output, re.MULTILINE)
-    assert len(rows) == 8, output
-    assert all(float(iou) > 30 for _, _, iou, _ in rows), rows
+    assert result.returncode == 0, output + (report / "graph.log").read_text()
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert list(metrics["taught"]) == ITEMS
+    for label, taught in metrics["taught"].items():  # 5 cameras x 12 steps shown, most labelled and kept
+        assert taught["frames_shown"] == 60 and taught["images_stored"] >= 30, (label, taught)
+        assert metrics["tutor_mask_iou"][label] > 30, (label, metrics["tutor_mask_iou"])
+    assert all(code in (0, -2) for code in metrics["exit_codes"].values()), metrics["exit_codes"]
+    detection = metrics["detection"]
+    assert detection["failed_requests"] == [] and detection["scenes"] == 4
+    assert set(detection["per_item_iou"]) <= set(ITEMS) and len(detection["per_item_iou"]) >= 6
+    assert detection["miou"] > 5.0, detection  # chance (8 items on a tote) is well below this
+    assert metrics["trainer"]["images_seen"] > 500 and metrics["trainer"]["model_version"] >= 2
+    assert sorted(p.name for p in report.glob("detections_*.png")) == [f"detections_{k:02d}.png" for k in range(4)]
+    assert len(list(report.glob("tutor_*.png"))) == 8 and (report / "training_curve.png").stat().st_size > 10_000
+    rows = re.findall(r"^(\w+)\s+(known|novel)\s+(\d+)\s+([\d.]+)\s+([\d.]+|nan)$", output, re.MULTILINE)
+    assert [r[0] for r in rows] == ITEMS, output
+    assert "[teach]" in output and "[train]" in output and "ETA" in output
+    assert f"report: {report}" in output

@@ -63,3 +63,23 @@ def test_detector_uses_one_tutor_pass_for_all_classes_and_filters_labels():
     assert set(np.unique(detection.class_labels)) == {0, 1, 2}
     only = detector.detect(image, target_labels=["windex"], min_score=0.65)
     assert [i.label for i in only.instances] == ["windex"] and calls[-1] == 1
+
+
+def test_detector_working_at_the_networks_size_returns_labels_at_the_images_size():
+    image = np.full((40, 80, 3), 200, np.uint8)
+    probabilities = np.zeros((2, 20, 40), np.float32)  # the child's output at half the image's size
+    probabilities[0] = 1.0
+    probabilities[1, 5:10, 4:14], probabilities[0, 5:10, 4:14] = 0.9, 0.1
+    seen_sizes = []
+
+    def find_boxes(masked_images):
+        seen_sizes.extend(m.shape for m in masked_images)
+        return [(np.array([[4, 5, 10, 5]], float), np.array([0.8]))]
+
+    detection = InstanceDetector(lambda _image: probabilities, find_boxes, {1: "windex"}, min_pixels=40).detect(image)
+    assert seen_sizes == [(20, 40, 3)], "the tutor sees masked images at the working size"
+    assert detection.class_labels.shape == detection.instance_labels.shape == (40, 80)
+    (found,) = detection.instances
+    assert (found.label, found.box, found.pixels) == ("windex", (8, 10, 20, 10), 200)
+    assert (detection.instance_labels == found.instance_id).sum() == 200
+    assert set(np.unique(detection.class_labels)) == {0, 1}

@@ -1,0 +1,23 @@
+# Child trainer (executable child_trainer): online training, checkpoints.
+child_trainer:
+  ros__parameters:
+    checkpoint_dir: ""         # empty = $QUICKSEG_HOME/checkpoints
+    store_dir: ""              # empty = $QUICKSEG_HOME/store; "none" = live annotated_images only
+    tutor_checkpoint: ""       # a new child starts from this tutor's backbone; empty = shipped
+    backbone: resnet18
+    head_channels: 128
+    width: 320
+    height: 240
+    batch_size: 4
+    learning_rate: 0.01
+    lr_step_iterations: 2000
+    lr_gamma: 0.5
+    frozen_stages: 1
+    bf16: true
+    checkpoint_interval_s: 60.0
+    keep_checkpoints: 5
+    scene_queue_size: 16
+    validation_every: 10
+    validation_scenes: 24
+    validation_interval_s: 30.0
+    torch_threads: 0

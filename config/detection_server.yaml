@@ -1,0 +1,13 @@
+# Instance-detection server (executable detection_server): DetectInstances for grasp planners.
+detection_server:
+  ros__parameters:
+    tutor_checkpoint: ""       # empty = the shipped tutor
+    checkpoint_dir: ""         # newest child_*.pt here is served at start; empty = $QUICKSEG_HOME/checkpoints
+    camera: cam0               # latest frame for requests without an image; streaming input
+    stream: false
+    stream_rate_hz: 2.0
+    max_pixels: 16777216
+    min_instance_pixels: 80
+    box_threshold: 0.3
+    frame_stale_s: 2.0
+    torch_threads: 0

@@ -1,0 +1,17 @@
+# Tutor annotator (executable tutor_annotator): labels single-item frames while teaching.
+tutor_annotator:
+  ros__parameters:
+    cameras: [cam0, cam1, cam2, cam3, cam4]
+    store_dir: ""              # empty = $QUICKSEG_HOME/store (~/.quickseg/store)
+    tutor_checkpoint: ""       # empty = the shipped tutor
+    mask_priority: 1.0         # p_m > p_b: final box = box around the mask (bench/results/tutor.md)
+    box_priority: 0.5
+    gate_min_pixels: 100
+    gate_max_area_fraction: 0.5
+    gate_min_box_agreement: 0.3
+    gate_min_mask_score: 0.5
+    max_pixels: 16777216
+    batch_size: 5              # one frame per camera per tutor call
+    queue_size: 60             # one revolution of 5 cameras x 12 steps
+    stale_after_s: 3.0
+    torch_threads: 0           # 0 = torch default

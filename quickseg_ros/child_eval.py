@@ -1,0 +1,191 @@
+"""How well the child segments and separates items in cluttered scenes. Plain Python.
+
+Used by the benchmarks and by the main job's report: semantic mIoU from one confusion matrix
+over a whole test set, and instance AP50 (mask and box) with greedy score-ordered matching.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from .fusion import box_iou, mask_box
+from .tutor_data import read_rgb
+
+
+@dataclass
+class InstanceScene:
+    image: np.ndarray  # RGB
+    instance_labels: np.ndarray  # uint16, 0 = background
+    instance_items: dict[int, str]  # instance id -> item label
+
+    def class_map(self, class_of_label: dict[str, int]) -> np.ndarray:
+        """uint16 class ids (0 = background; an item the child does not know stays 0)."""
+        lut = np.zeros(int(self.instance_labels.max()) + 1, np.uint16)
+        for instance_id, item in self.instance_items.items():
+            if instance_id < len(lut):
+                lut[instance_id] = class_of_label.get(item, 0)
+        return lut[self.instance_labels]
+
+
+SHIPPED_TOTE_SCENES = Path(__file__).resolve().parent / "data" / "tote_scenes"
+
+
+def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceScene]:
+    """Rendered tote scenes (true 3D occlusion): <scene>.jpg, <scene>_inst.png, <scene>.json, as
+    in rendered_dev/clutter (the 30 scenes ship in quickseg_ros/data/tote_scenes)."""
+    folder = Path(folder)
+    scenes = []
+    for meta_path in sorted(folder.glob("[0-9][0-9][0-9][0-9].json")):
+        meta = json.loads(meta_path.read_text())
+        instances = cv2.imread(str(folder / meta["instance_map"]), cv2.IMREAD_UNCHANGED)
+        if instances is None:
+            raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read")
+        scenes.append(InstanceScene(read_rgb(folder / meta["image"]), instances.astype(np.uint16),
+                                    {int(i["id"]): str(i["item"]) for i in meta["instances"]}))
+    return scenes
+
+
+class Confusion:
+    """Pixel confusion matrix accumulated over scenes; IoU per class and their mean."""
+
+    def __init__(self, num_classes: int):
+        self.matrix = np.zeros((num_classes, num_classes), np.int64)
+
+    def add(self, truth: np.ndarray, predicted: np.ndarray) -> None:
+        n = len(self.matrix)
+        index = truth.astype(np.int64).ravel() * n + np.minimum(predicted.astype(np.int64).ravel(), n - 1)
+        self.matrix += np.bincount(index, minlength=n * n).reshape(n, n)
+
+    def iou(self) -> np.ndarray:
+        tp = np.diag(self.matrix).astype(np.float64)
+        union = self.matrix.sum(0) + self.matrix.sum(1) - tp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(union > 0, tp / union, np.nan)
+
+    def mean_iou(self, classes: Iterable[int]) -> float:
+        """Mean IoU in percent over ``classes`` (the items of the test set; background excluded)."""
+        values = self.iou()[list(classes)]
+        return 100.0 * float(np.nanmean(values)) if len(values) else float("nan")
+
+
+def semantic_scores(scenes: Sequence[InstanceScene], predict: Callable[[np.ndarray], np.ndarray],
+                    labels: dict[int, str]) -> dict:
+    """``predict``: RGB image -> uint16 class map. Returns mIoU over the items in the scenes and
+    each item's IoU, in percent."""
+    class_of_label = {label: class_id for class_id, label in labels.items()}
+    confusion = Confusion(max(labels, default=0) + 1)
+    present: set[int] = set()
+    for scene in scenes:
+        truth = scene.class_map(class_of_label)
+        present.update(int(c) for c in np.unique(truth) if c)
+        confusion.add(truth, predict(scene.image))
+    ious = confusion.iou()
+    return {"miou": confusion.mean_iou(sorted(present)),
+            "per_item": {labels[c]: 100.0 * float(ious[c]) for c in sorted(present)}}
+
+
+@dataclass(frozen=True)
+class PredictedInstance:
+    class_id: int
+    score: float
+    mask: np.ndarray  # bool, full image
+
+
+def average_precision_50(scenes: Sequence[InstanceScene], detect: Callable[[np.ndarray], list[PredictedInstance]],
+                         labels: dict[int, str]) -> dict:
+    """Mask AP50 and box AP50 (percent, mean over the items present): per class, predictions by
+    descending score match the unmatched true instance of highest IoU >= 0.5."""
+    class_of_label = {label: class_id for class_id, label in labels.items()}
+    records = {"mask": {}, "box": {}}  # kind -> class -> list of (score, is_true_positive)
+    truths: dict[int, int] = {}
+    for scene in scenes:
+        truth_masks: dict[int, list[np.ndarray]] = {}
+        for instance_id, item in scene.instance_items.items():
+            mask = scene.instance_labels == instance_id
+            if item in class_of_label and mask.any():
+                truth_masks.setdefault(class_of_label[item], []).append(mask)
+        for class_id, masks in truth_masks.items():
+            truths[class_id] = truths.get(class_id, 0) + len(masks)
+        predictions = sorted(detect(scene.image), key=lambda p: -p.score)
+        for kind in ("mask", "box"):
+            taken = {c: [False] * len(m) for c, m in truth_masks.items()}
+            for prediction in predictions:
+                candidates = truth_masks.get(prediction.class_id, [])
+                best, best_iou = -1, 0.5
+                for k, truth in enumerate(candidates):
+                    if taken[prediction.class_id][k]:
+                        continue
+                    if kind == "mask":
+                        union = np.logical_or(truth, prediction.mask).sum()
+                        value = np.logical_and(truth, prediction.mask).sum() / union if union else 0.0
+                    else:
+                        value = box_iou(mask_box(truth), mask_box(prediction.mask))
+                    if value >= best_iou:
+                        best, best_iou = k, value
+                if best >= 0:
+                    taken[prediction.class_id][best] = True
+                records[kind].setdefault(prediction.class_id, []).append((prediction.score, best >= 0))
+    result = {}
+    for kind in ("mask", "box"):
+        aps = [_average_precision(records[kind].get(c, []), n) for c, n in sorted(truths.items())]
+        result[f"{kind}_ap50"] = 100.0 * float(np.mean(aps)) if aps else float("nan")
+    return result
+
+
+def _average_precision(scored: list[tuple[float, bool]], positives: int) -> float:
+    """Area under the precision envelope (all-point interpolation, as VOC 2010+ and COCO)."""
+    if positives == 0:
+        return float("nan")
+    if not scored:
+        return 0.0
+    hits = np.array([tp for _, tp in sorted(scored, key=lambda s: -s[0])], np.float64)
+    tp = np.cumsum(hits)
+    precision = tp / np.arange(1, len(hits) + 1)
+    recall = tp / positives
+    precision = np.maximum.accumulate(precision[::-1])[::-1]
+    previous = np.concatenate([[0.0], recall[:-1]])
+    return float(np.sum((recall - previous) * precision))
+
+
+def connected_component_instances(probabilities: np.ndarray, min_pixels: int = 80) -> list[PredictedInstance]:
+    """The obvious alternative to the tutor's boxes: every connected blob of one class is an
+    instance (touching items of one class merge), scored by its mean class probability."""
+    class_map = probabilities.argmax(axis=0)
+    instances = []
+    for class_id in np.unique(class_map):
+        if class_id == 0:
+            continue
+        count, components = cv2.connectedComponents((class_map == class_id).astype(np.uint8))
+        for c in range(1, count):
+            mask = components == c
+            if mask.sum() >= min_pixels:
+                instances.append(PredictedInstance(int(class_id), float(probabilities[class_id][mask].mean()), mask))
+    return instances
+
+
+def tutor_box_finder(tutor, box_threshold: float = 0.3) -> Callable:
+    """The instance detector's ``find_boxes`` from a TutorModel: one batched pass."""
+    def find_boxes(images: list[np.ndarray]):
+        return [(p.boxes, p.scores) for p in tutor.predict(images, box_threshold)]
+    return find_boxes
+
+
+def overlay(image: np.ndarray, class_map: np.ndarray, labels: dict[int, str],
+            boxes: Optional[Sequence[tuple[int, tuple[int, int, int, int]]]] = None) -> np.ndarray:
+    """RGB picture of a class map (and optional (class id, box) pairs) over the image."""
+    rng = np.random.default_rng(3)
+    palette = rng.integers(40, 255, (max(labels, default=0) + 2, 3)).astype(np.uint8)
+    palette[0] = 0
+    colours = palette[np.minimum(class_map, len(palette) - 1)]
+    out = np.where(class_map[..., None] > 0, (0.45 * image + 0.55 * colours).astype(np.uint8), image)
+    for class_id, (x, y, w, h) in boxes or []:
+        colour = tuple(int(v) for v in palette[min(class_id, len(palette) - 1)])
+        cv2.rectangle(out, (x, y), (x + w - 1, y + h - 1), colour, 2)
+        cv2.putText(out, labels.get(class_id, str(class_id)), (x + 2, max(12, y + 12)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.ascontiguousarray(out)

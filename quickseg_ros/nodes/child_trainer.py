@@ -1,0 +1,389 @@
+"""Child trainer: trains the child online, forever, on single-item images and synthetic scenes
+at 1:3, growing its classes as items arrive.
+
+Inputs: ``annotated_images`` (the tutor's single-item images; at start also everything in the
+item store, so a restarted trainer has them again) and ``training_scenes`` (clutter synthesis).
+It tells the clutter generator how many scenes it has room for on ``~/scene_queue_free``.
+Outputs: ``~/status`` (quickseg_msgs/TrainerStatus, 1 Hz), ``~/checkpoint`` (the same type,
+transient-local: every new checkpoint is announced, and a late subscriber gets the newest),
+versioned checkpoints ``child_<version>.pt`` written atomically every ``checkpoint_interval_s``
+and on ``~/save_checkpoint`` (std_srvs/Trigger). On start it resumes from the newest checkpoint
+that loads (a damaged one is reported and skipped), with the same class table.
+"""
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import UInt32
+from std_srvs.srv import Trigger
+
+from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
+
+from ..child import ChildConfig, ChildModel, ChildTrainer
+from ..child_eval import Confusion
+from ..clutter import Scene
+from ..image_conversion import ImageConversionError, image_msg_to_array
+from ..item_store import ItemStore
+from ..paths import data_home
+from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
+from ..tutor import SHIPPED_TUTOR, CheckpointError
+from ..training_stream import BatchMixer
+from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_seconds
+
+
+def newest_loadable_checkpoint(directory: Path, logger=None) -> tuple[Optional[ChildTrainer], Optional[Path]]:
+    """The trainer resumed from the newest child_*.pt that loads; damaged ones are skipped."""
+    for path in sorted(directory.glob("child_*.pt"), reverse=True):
+        try:
+            return ChildTrainer.resume(path), path
+        except CheckpointError as error:
+            if logger:
+                logger.error(f"skipping damaged checkpoint: {error}")
+    return None, None
+
+
+class ChildTrainerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("child_trainer", **kwargs)
+        checkpoint_dir = declare(self, "checkpoint_dir", "", "Checkpoint folder; empty = $QUICKSEG_HOME/checkpoints")
+        store_dir = declare(self, "store_dir", "", "Item store read at start; empty = $QUICKSEG_HOME/store; "
+                                                    "'none' = only live annotated_images")
+        tutor = declare(self, "tutor_checkpoint", "", "Tutor whose backbone starts a new child; empty = shipped")
+        self.config = ChildConfig(
+            backbone=declare(self, "backbone", "resnet18", "Child backbone (the tutor's, to start from it)"),
+            head_channels=int(declare(self, "head_channels", 128, "Channels of the paper's head")),
+            train_size=(int(declare(self, "width", 320, "Training width")),
+                        int(declare(self, "height", 240, "Training height"))),
+            batch_size=int(declare(self, "batch_size", 4, "Images per SGD step")),
+            learning_rate=float(declare(self, "learning_rate", 0.01, "SGD learning rate (step policy)")),
+            lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
+            lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
+            frozen_stages=int(declare(self, "frozen_stages", 1, "Backbone stages frozen entirely")),
+            bf16=bool(declare(self, "bf16", True, "bfloat16 autocast (fast on CPUs with AMX/AVX512-bf16)")))
+        self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
+                                                   "Seconds of training between checkpoints"))
+        self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
+        self.scene_queue_size = int(declare(self, "scene_queue_size", 16, "Scenes waiting to be trained on"))
+        self.validation_every = int(declare(self, "validation_every", 10, "Every n-th scene is kept for validation"))
+        self.validation_scenes = int(declare(self, "validation_scenes", 24, "Scenes in the validation pool"))
+        self.validation_interval_s = float(declare(self, "validation_interval_s", 30.0, "Seconds between "
+                                                                                         "validation passes"))
+        threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
+        self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096, "Larger images are refused"))
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
+        if self.config.batch_size < 1 or self.checkpoint_interval_s <= 0 or self.keep_checkpoints < 1:
+            raise ValueError("batch_size >= 1, checkpoint_interval_s > 0 and keep_checkpoints >= 1 are required")
+        if threads > 0:
+            torch.set_num_threads(threads)
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        for leftover in self.checkpoint_dir.glob(".child_*.tmp"):  # a write killed half-way
+            leftover.unlink(missing_ok=True)
+        self.trainer, resumed = newest_loadable_checkpoint(self.checkpoint_dir, self.get_logger())
+        if self.trainer is None:
+            self.trainer = ChildTrainer(self.config, {}, tutor_checkpoint=Path(tutor) if tutor else SHIPPED_TUTOR)
+            self.get_logger().info(f"new child ({self.config.backbone}) from the tutor's backbone")
+        else:
+            self.config = self.trainer.config
+            self.get_logger().info(f"resumed from '{resumed}': version {self.trainer.state.version}, iteration "
+                                   f"{self.trainer.state.iteration}, classes {self.trainer.state.labels}")
+        self.store = None if store_dir == "none" else ItemStore(Path(store_dir) if store_dir else
+                                                                data_home() / "store")
+        self.mixer = BatchMixer(self.config.train_size, seed=int(time.time()))
+
+        self._lock = threading.Lock()
+        self._scenes: collections.deque = collections.deque()
+        self._validation: list[Scene] = []
+        self._labels: dict[int, str] = dict(self.trainer.state.labels)
+        self._seen: set = set()
+        self.scenes_received = 0
+        self.counts = collections.Counter()
+        self._losses: collections.deque = collections.deque(maxlen=50)
+        self.train_rate = RateMeter(window_s=10.0)
+        self.validation_miou = float("nan")
+        self.history: list[tuple[float, float, float]] = []  # (time, loss, validation mIoU)
+        self.last_checkpoint: Optional[Path] = resumed
+        self._iteration_saved = self.trainer.state.iteration
+        self._save_requested = threading.Event()
+        self._saved = threading.Condition(self._lock)
+
+        inputs = ReentrantCallbackGroup()
+        self.create_subscription(TrainingScene, "training_scenes", self._on_scene, reliable_qos(10),
+                                 callback_group=inputs)
+        self.create_subscription(AnnotatedImage, "annotated_images", self._on_annotated, reliable_qos(50),
+                                 callback_group=inputs)
+        self.status_pub = self.create_publisher(TrainerStatus, "~/status", reliable_qos(10))
+        self.checkpoint_pub = self.create_publisher(TrainerStatus, "~/checkpoint", latched_qos())
+        self.credit_pub = self.create_publisher(UInt32, "~/scene_queue_free", reliable_qos(10))
+        self.create_service(Trigger, "~/save_checkpoint", self._save_checkpoint,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(1.0, self._publish_status)
+        self.diagnostics = Diagnostics(self, self._health)
+        if resumed is not None:
+            self._announce(resumed)
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._run, name="child_trainer", daemon=True)
+        self._worker.start()
+
+    # ------------------------------------------------------------------ inputs
+    def _on_scene(self, msg: TrainingScene) -> None:
+        try:
+            image = rgb_from_msg(msg.image, self.max_pixels)
+            labels = image_msg_to_array(msg.class_labels, self.max_pixels)
+            if labels.shape != image.shape[:2]:
+                raise ImageConversionError(f"labels {labels.shape} do not match image {image.shape[:2]}")
+        except ImageConversionError as error:
+            self.get_logger().warning(f"refused training scene: {error}", throttle_duration_sec=5.0)
+            self.counts["scenes refused"] += 1
+            return
+        scene = Scene(image, labels.astype(np.uint16), labels, int(msg.grid_size))
+        with self._lock:
+            self.scenes_received += 1
+            if self.validation_every > 0 and self.scenes_received % self.validation_every == 0 \
+                    and len(self._validation) < self.validation_scenes:
+                self._validation.append(scene)
+            else:
+                if len(self._scenes) >= self.scene_queue_size:
+                    self._scenes.popleft()
+                    self.counts["scenes dropped (queue full)"] += 1
+                self._scenes.append(scene)
+        self._publish_credit()
+
+    def _add_single(self, key, class_id: int, label: str, image, mask) -> None:
+        with self._lock:
+            if key in self._seen:
+                return
+            self._seen.add(key)
+            self._labels.setdefault(class_id, label)
+        self.mixer.add_single(image, mask, class_id)
+
+    def _on_annotated(self, msg: AnnotatedImage) -> None:
+        try:
+            image, mask = annotated_image_arrays(msg, self.max_pixels)
+        except ImageConversionError as error:
+            self.get_logger().warning(f"refused annotated image: {error}", throttle_duration_sec=5.0)
+            return
+        if msg.class_id == 0 or not msg.label:
+            self.get_logger().warning("refused annotated image without class id or label", throttle_duration_sec=5.0)
+            return
+        self._add_single(record_key(msg.camera, stamp_seconds(msg.header.stamp)), int(msg.class_id), msg.label,
+                         image, mask)
+
+    def _load_store(self) -> None:
+        if self.store is None:
+            return
+        width, _ = self.config.train_size
+        try:
+            with self._lock:
+                self._labels.update(self.store.labels())
+            for record in self.store.load_all(max_size=2 * width):
+                self._add_single(record_key(record.camera, record.stamp), record.class_id, record.label,
+                                 record.image, record.mask)
+        except Exception as error:
+            self.get_logger().error(f"reading the item store failed: {error}")
+        self.get_logger().info(f"{len(self.mixer)} single-item images from the store")
+
+    def _publish(self, publisher, msg) -> None:
+        """Publish unless ROS is shutting down (Ctrl-C, SIGTERM) under the training thread."""
+        if self.context.ok():
+            try:
+                publisher.publish(msg)
+            except Exception as error:  # the context went away between the check and the call
+                if self.context.ok():
+                    raise
+                self.get_logger().debug(f"not published while shutting down: {error}")
+
+    def _publish_credit(self) -> None:
+        with self._lock:
+            free = max(0, self.scene_queue_size - len(self._scenes))
+        self._publish(self.credit_pub, UInt32(data=free))
+
+    # ------------------------------------------------------------------ training
+    def _next_scene(self) -> Scene:
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline and not self._stop.is_set():
+            with self._lock:
+                if self._scenes:
+                    scene = self._scenes.popleft()
+                    break
+            time.sleep(0.01)
+        else:  # starved of scenes: train on a single-item image rather than wait
+            with self._lock:
+                self.counts["scene slots without a scene"] += 1
+            return self.mixer.random_single()
+        self._publish_credit()
+        return scene
+
+    def _run(self) -> None:
+        self._load_store()
+        last_checkpoint = last_validation = time.monotonic()
+        started = time.monotonic()
+        self._publish_credit()
+        while not self._stop.is_set() and self.context.ok():
+            if len(self.mixer) == 0:
+                self._stop.wait(0.2)
+                continue
+            try:
+                with self._lock:
+                    labels = dict(self._labels)
+                if set(labels) - set(self.trainer.state.labels):
+                    new = self.trainer.set_labels(labels)
+                    self.get_logger().info(f"learning new item(s): {', '.join(labels[c] for c in new)}")
+                images, targets, _ = self.mixer.batch(self.config.batch_size, self._next_scene)
+                if int(targets.max()) >= self.trainer.model.num_classes:  # a scene ahead of the class table
+                    self.counts["batches skipped (unknown class)"] += 1
+                    self._refresh_labels()
+                    continue
+                loss = self.trainer.train_step(images, targets)
+            except Exception as error:  # keep training: one bad batch must not end the node
+                self.get_logger().error(f"training step failed: {type(error).__name__}: {error}",
+                                        throttle_duration_sec=5.0)
+                self._stop.wait(0.5)
+                continue
+            self.train_rate.tick(len(images))
+            with self._lock:
+                self._losses.append(loss)
+            now = time.monotonic()
+            if now - last_validation >= self.validation_interval_s:
+                self._validate()
+                last_validation = now
+                self.history.append((now - started, float(np.mean(self._losses)), self.validation_miou))
+            if now - last_checkpoint >= self.checkpoint_interval_s or self._save_requested.is_set():
+                self._write_checkpoint()
+                last_checkpoint = time.monotonic()
+
+    def _refresh_labels(self) -> None:
+        if self.store is not None:
+            try:
+                with self._lock:
+                    self._labels.update(self.store.labels())
+            except Exception:
+                pass
+
+    def _validate(self) -> None:
+        with self._lock:
+            scenes = list(self._validation)
+        if not scenes:
+            return
+        model = ChildModel(self.trainer.model, self.trainer.state.labels, self.config.train_size)
+        confusion = Confusion(self.trainer.model.num_classes)
+        present = set()
+        for scene in scenes:
+            truth = scene.class_labels.astype(np.int64)
+            if truth.max() >= self.trainer.model.num_classes:
+                continue
+            present.update(int(c) for c in np.unique(truth) if c)
+            confusion.add(truth, model.probabilities(scene.image).argmax(axis=0))
+        self.trainer.model.train()
+        if present:
+            self.validation_miou = confusion.mean_iou(sorted(present))
+
+    def _write_checkpoint(self) -> None:
+        try:
+            path = self.trainer.save(self.checkpoint_dir)
+        except OSError as error:  # a full disk: keep training, keep the old checkpoints, say so
+            self.get_logger().error(f"cannot write a checkpoint: {error}", throttle_duration_sec=30.0)
+            self.trainer.state.version -= 1
+            with self._lock:
+                self.counts["checkpoint writes failed"] += 1
+                self._save_requested.clear()
+                self._saved.notify_all()
+            return
+        for old in sorted(self.checkpoint_dir.glob("child_*.pt"))[:-self.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+        with self._lock:
+            self.last_checkpoint = path
+            self._iteration_saved = self.trainer.state.iteration
+            self._save_requested.clear()
+            self._saved.notify_all()
+        self._announce(path)
+
+    def _save_checkpoint(self, _request, response):
+        if len(self.mixer) == 0:
+            response.success, response.message = False, "nothing to save: no item taught yet"
+            return response
+        with self._lock:
+            before = self.trainer.state.version
+            failed_before = self.counts["checkpoint writes failed"]
+            self._save_requested.set()
+            self._saved.wait_for(lambda: not self._save_requested.is_set(), timeout=60.0)
+            version, path = self.trainer.state.version, self.last_checkpoint
+            failed = self.counts["checkpoint writes failed"] > failed_before
+        response.success = version > before and not failed
+        response.message = (f"wrote version {version}: {path}" if response.success else
+                            "checkpoint write failed (see the log)" if failed else
+                            "no checkpoint written yet: nothing taught to train on")
+        return response
+
+    # ------------------------------------------------------------------ outputs
+    def _status_msg(self) -> TrainerStatus:
+        msg = TrainerStatus()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        state = self.trainer.state
+        msg.iteration, msg.images_seen = state.iteration, state.images_seen
+        with self._lock:
+            msg.loss = float(np.mean(self._losses)) if self._losses else float("nan")
+            path = self.last_checkpoint
+        msg.images_per_second = float(self.train_rate.rate())
+        table = dict(sorted(state.labels.items()))
+        msg.class_ids, msg.class_labels = list(table), list(table.values())
+        msg.model_version = state.version if path else 0
+        msg.checkpoint_path = str(path or "")
+        msg.validation_miou = float(self.validation_miou)
+        return msg
+
+    def _publish_status(self) -> None:
+        self._publish(self.status_pub, self._status_msg())
+
+    def _announce(self, path: Path) -> None:
+        msg = self._status_msg()
+        msg.checkpoint_path = str(path)
+        self._publish(self.checkpoint_pub, msg)
+        self.get_logger().info(f"checkpoint version {msg.model_version}: {path}")
+
+    def _health(self):
+        with self._lock:
+            queued, validation = len(self._scenes), len(self._validation)
+            values = {"iteration": self.trainer.state.iteration, "images per s": self.train_rate.rate(),
+                      "scene queue": queued, "validation scenes": validation, "singles": len(self.mixer),
+                      "classes": len(self.trainer.state.labels), "version": self.trainer.state.version,
+                      "validation mIoU": self.validation_miou, **self.counts}
+        if len(self.mixer) == 0:
+            return Diagnostics.WARN, "waiting for the first annotated image", values
+        if self.counts["checkpoint writes failed"]:
+            return Diagnostics.ERROR, "checkpoint writes fail (disk full?)", values
+        if self.train_rate.rate() == 0:
+            return Diagnostics.WARN, "not training", values
+        miou = "" if math.isnan(self.validation_miou) else f", validation mIoU {self.validation_miou:.1f}"
+        return Diagnostics.OK, f"training {self.train_rate.rate():.1f} images/s{miou}", values
+
+    def destroy_node(self):
+        self._stop.set()
+        if self._worker.is_alive():
+            self._worker.join(timeout=30.0)
+        last = self.last_checkpoint
+        if self.trainer.state.iteration and (last is None or self._iteration_saved != self.trainer.state.iteration):
+            try:  # a clean stop keeps every step trained
+                path = self.trainer.save(self.checkpoint_dir)
+                self.get_logger().info(f"final checkpoint version {self.trainer.state.version}: {path}")
+            except OSError as error:
+                self.get_logger().error(f"cannot write the final checkpoint: {error}")
+        if self.store is not None:
+            self.store.close()
+        return super().destroy_node()
+
+
+def main(args=None) -> None:
+    run_node(ChildTrainerNode, "child_trainer", args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,239 @@
+"""Instance-detection server: ``detect_instances`` (quickseg_msgs/DetectInstances) for grasp
+planners, and an optional streaming mode.
+
+A request carries an image, or none (width = height = 0) to use the latest frame of the
+configured ``camera``; ``target_labels`` filters the items, ``min_score`` the instances. In
+streaming mode (``stream: true``) the node detects on the camera's frames (the newest one,
+at most ``stream_rate_hz``) and publishes ``detections`` (InstanceArray) and
+``detections/overlay`` (rgb8, for RViz).
+
+The model follows the trainer: each checkpoint announced on ``child_trainer/checkpoint`` is
+loaded in a background thread and swapped in whole, so a request in flight finishes on the
+model it started with and none waits for a load. Requests run in a reentrant callback group:
+several clients are served at once.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+import torch
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Image
+
+from quickseg_msgs.msg import InstanceArray, TrainerStatus
+from quickseg_msgs.srv import DetectInstances
+
+from ..child import ChildModel
+from ..child_eval import overlay, tutor_box_finder
+from ..image_conversion import ImageConversionError, array_to_image_msg
+from ..instance_detection import InstanceDetector
+from ..paths import data_home
+from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
+from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
+from .messages import instance_array_msg, rgb_from_msg
+
+
+class LoadedModel:
+    """One child checkpoint with the detector built on it: swapped in whole."""
+
+    def __init__(self, child: ChildModel, detector: InstanceDetector, path: Path):
+        self.child, self.detector, self.path = child, detector, path
+
+    @property
+    def version(self) -> int:
+        return self.child.version
+
+
+class DetectionServer(Node):
+    def __init__(self, **kwargs):
+        super().__init__("detection_server", **kwargs)
+        tutor = declare(self, "tutor_checkpoint", "", "Tutor checkpoint (boxes of instances); empty = shipped")
+        checkpoint_dir = declare(self, "checkpoint_dir", "", "Newest child_*.pt here is loaded at start; "
+                                                             "empty = $QUICKSEG_HOME/checkpoints")
+        self.camera = declare(self, "camera", "cam0", "Camera whose latest frame serves requests without an "
+                                                      "image, and the streaming input; empty = none")
+        self.stream = bool(declare(self, "stream", False, "Detect continuously on the camera's frames"))
+        self.stream_rate_hz = float(declare(self, "stream_rate_hz", 2.0, "Most streamed detections per second"))
+        self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096,
+                                      "Images with more pixels are refused before any allocation"))
+        self.min_pixels = int(declare(self, "min_instance_pixels", 80, "Smallest instance reported"))
+        self.box_threshold = float(declare(self, "box_threshold", 0.3, "Tutor box score threshold"))
+        self.frame_stale_s = float(declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale"))
+        threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
+        if threads > 0:
+            torch.set_num_threads(threads)
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
+        self.tutor = TutorModel.load(Path(tutor) if tutor else SHIPPED_TUTOR)
+        self.model: Optional[LoadedModel] = None
+        self._lock = threading.Lock()
+        self._latest_frame: Optional[tuple[float, Image]] = None
+        self.served, self.failed = 0, 0
+        self.request_rate = RateMeter()
+        self._pending: Optional[Path] = None
+        self._load_wanted = threading.Event()
+        self._stop = threading.Event()
+
+        newest = sorted(self.checkpoint_dir.glob("child_*.pt"), reverse=True) if self.checkpoint_dir.is_dir() else []
+        for path in newest:
+            if self._load(path):
+                break
+        requests = ReentrantCallbackGroup()
+        self.create_service(DetectInstances, "detect_instances", self._detect, callback_group=requests)
+        self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos(),
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        if self.camera:
+            self.create_subscription(Image, f"{self.camera}/image_raw", self._on_frame, qos_profile_sensor_data,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
+        self.detections_pub = self.create_publisher(InstanceArray, "detections", reliable_qos(5))
+        self.overlay_pub = self.create_publisher(Image, "detections/overlay", reliable_qos(5))
+        self.diagnostics = Diagnostics(self, self._health)
+        self._loader = threading.Thread(target=self._load_loop, name="model_loader", daemon=True)
+        self._loader.start()
+        self._streamer = None
+        if self.stream and self.camera:
+            self._streamer = threading.Thread(target=self._stream_loop, name="streamer", daemon=True)
+            self._streamer.start()
+
+    # ------------------------------------------------------------------ models
+    def _load(self, path: Path) -> bool:
+        try:
+            child = ChildModel.load(path)
+        except CheckpointError as error:
+            self.get_logger().error(f"not using checkpoint: {error}")
+            return False
+        detector = InstanceDetector(child.probabilities, tutor_box_finder(self.tutor, self.box_threshold),
+                                    child.labels, min_pixels=self.min_pixels)
+        self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
+        self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}'")
+        return True
+
+    def _on_checkpoint(self, msg: TrainerStatus) -> None:
+        if not msg.checkpoint_path:
+            return
+        current = self.model
+        if current is not None and msg.model_version <= current.version:
+            return
+        with self._lock:
+            self._pending = Path(msg.checkpoint_path)
+        self._load_wanted.set()
+
+    def _load_loop(self) -> None:
+        while not self._stop.is_set():
+            if not self._load_wanted.wait(timeout=0.5):
+                continue
+            self._load_wanted.clear()
+            with self._lock:
+                path, self._pending = self._pending, None
+            if path is not None:
+                self._load(path)
+
+    # ------------------------------------------------------------------ requests
+    def _on_frame(self, msg: Image) -> None:
+        with self._lock:
+            self._latest_frame = (time.monotonic(), msg)
+
+    def _detect(self, request, response):
+        start = time.perf_counter()
+        try:
+            response.result = self.detect(request.image, list(request.target_labels), float(request.min_score))
+            response.success = True
+            found = len(response.result.instances)
+            response.message = f"{found} instance(s) by child version {response.result.model_version}"
+            unknown = sorted(set(request.target_labels) - set(self.model.child.labels.values()))
+            if unknown:
+                response.message += f"; not learnt: {', '.join(unknown)}"
+        except (ValueError, ImageConversionError) as error:
+            response.success, response.message = False, str(error)
+            with self._lock:
+                self.failed += 1
+        except Exception as error:  # never let one request take the server down
+            self.get_logger().error(f"detection failed: {type(error).__name__}: {error}")
+            response.success, response.message = False, f"internal error: {type(error).__name__}: {error}"
+            with self._lock:
+                self.failed += 1
+        self.request_rate.tick()
+        with self._lock:
+            self.served += 1
+        self.get_logger().debug(f"request served in {1000 * (time.perf_counter() - start):.0f} ms")
+        return response
+
+    def detect(self, image_msg: Image, target_labels: list[str], min_score: float) -> InstanceArray:
+        model = self.model  # this request's model, whatever is swapped in meanwhile
+        if model is None:
+            raise ValueError("no child model yet: teach an item and let the trainer write a checkpoint")
+        if not 0.0 <= min_score <= 1.0:
+            raise ValueError(f"min_score must be in [0, 1], got {min_score:g}")
+        if image_msg.width == 0 and image_msg.height == 0 and len(image_msg.data) == 0:
+            with self._lock:
+                latest = self._latest_frame
+            if not self.camera:
+                raise ValueError("the request has no image and no camera is configured")
+            if latest is None:
+                raise ValueError(f"the request has no image and no frame has come from '{self.camera}'")
+            age = time.monotonic() - latest[0]
+            if age > self.frame_stale_s:
+                raise ValueError(f"the request has no image and the latest '{self.camera}' frame is "
+                                 f"{age:.1f} s old (stale)")
+            image_msg = latest[1]
+        image = rgb_from_msg(image_msg, self.max_pixels)
+        detection = model.detector.detect(image, target_labels or None, min_score)
+        return instance_array_msg(detection, image_msg.header, model.version)
+
+    def _stream_loop(self) -> None:
+        last_stamp = None
+        period = 1.0 / max(self.stream_rate_hz, 1e-3)
+        while not self._stop.wait(period):
+            with self._lock:
+                latest = self._latest_frame
+            if latest is None or latest[1].header.stamp == last_stamp or self.model is None:
+                continue
+            last_stamp = latest[1].header.stamp
+            try:
+                result = self.detect(latest[1], [], 0.0)
+            except Exception as error:
+                self.get_logger().warning(f"streaming detection failed: {error}", throttle_duration_sec=5.0)
+                continue
+            self.detections_pub.publish(result)
+            if self.overlay_pub.get_subscription_count():
+                from ..image_conversion import image_msg_to_array
+
+                image = rgb_from_msg(latest[1], self.max_pixels)
+                labels = image_msg_to_array(result.class_labels)
+                boxes = [(i.class_id, (i.x, i.y, i.width, i.height)) for i in result.instances]
+                self.overlay_pub.publish(array_to_image_msg(overlay(image, labels, self.model.child.labels, boxes),
+                                                            "rgb8", latest[1].header))
+
+    def _health(self):
+        model = self.model
+        with self._lock:
+            latest = self._latest_frame
+            values = {"requests": self.served, "failed": self.failed, "requests per s": self.request_rate.rate(),
+                      "model version": model.version if model else 0}
+        if latest is not None:
+            values["frame age s"] = time.monotonic() - latest[0]
+        if model is None:
+            return Diagnostics.WARN, "no child model yet", values
+        if self.camera and (latest is None or time.monotonic() - latest[0] > self.frame_stale_s):
+            return Diagnostics.WARN, f"camera '{self.camera}' is stale", values
+        return Diagnostics.OK, f"serving version {model.version}", values
+
+    def destroy_node(self):
+        self._stop.set()
+        self._load_wanted.set()
+        self._loader.join(timeout=5.0)
+        if self._streamer is not None:
+            self._streamer.join(timeout=5.0)
+        return super().destroy_node()
+
+
+def main(args=None) -> None:
+    run_node(DetectionServer, "detection_server", args)
+
+
+if __name__ == "__main__":
+    main()

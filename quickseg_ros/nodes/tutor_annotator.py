@@ -1,0 +1,296 @@
+"""Tutor annotator: labels the single-item frames of the cameras while an item is taught.
+
+``teach_item`` (quickseg_msgs/TeachItem) starts teaching a label and stops it; while teaching,
+every frame of the cameras is annotated by the tutor (frames of the five cameras batched into
+one call), fused, gated, stored in the item store and published on ``annotated_images``.
+Rejected frames are counted by reason. ``list_items`` answers from the store, which is the
+truth: class ids, images and the label being taught survive a restart.
+
+Threading: camera callbacks only queue frames (bounded, oldest dropped and counted); one
+worker thread runs the tutor, so a slow tutor never blocks the executor or the services.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Image
+
+from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
+from quickseg_msgs.srv import ListItems, TeachItem
+
+from ..annotator import Annotator
+from ..fusion import GateConfig
+from ..image_conversion import ImageConversionError
+from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, normalise_label
+from ..paths import data_home
+from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
+from ..tutor import SHIPPED_TUTOR, TutorModel
+from .messages import annotated_image_msg, rgb_from_msg, stamp_seconds
+
+TEACHING_FILE = "teaching.json"  # the label being taught, so teaching survives a restart
+
+
+class TutorAnnotator(Node):
+    def __init__(self, **kwargs):
+        super().__init__("tutor_annotator", **kwargs)
+        self.cameras = list(declare(self, "cameras", ["cam0", "cam1", "cam2", "cam3", "cam4"],
+                                    "Camera names; frames come from <camera>/image_raw"))
+        store_dir = declare(self, "store_dir", "", "Item store folder; empty = $QUICKSEG_HOME/store (~/.quickseg)")
+        tutor_path = declare(self, "tutor_checkpoint", "", "Tutor checkpoint; empty = the shipped tutor")
+        self.mask_priority = float(declare(self, "mask_priority", 1.0, "Fusion priority p_m of the tutor's mask"))
+        self.box_priority = float(declare(self, "box_priority", 0.5, "Fusion priority p_b of the tutor's box"))
+        gate = GateConfig(
+            min_pixels=int(declare(self, "gate_min_pixels", GateConfig.min_pixels, "Smallest accepted mask")),
+            max_area_fraction=float(declare(self, "gate_max_area_fraction", GateConfig.max_area_fraction,
+                                            "Masks over more of the frame than this are rejected")),
+            min_box_agreement=float(declare(self, "gate_min_box_agreement", GateConfig.min_box_agreement,
+                                            "Least IoU of the mask's box and the tutor's box")),
+            min_mask_score=float(declare(self, "gate_min_mask_score", GateConfig.min_mask_score,
+                                         "Least mean tutor probability inside the mask")))
+        self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096,
+                                      "Frames with more pixels are refused before any allocation"))
+        self.batch_size = int(declare(self, "batch_size", 5, "Frames per tutor call (one per camera)"))
+        # one revolution of five cameras: a tutor slowed by training catches up instead of dropping views
+        self.queue_size = int(declare(self, "queue_size", 60, "Frames waiting for the tutor; older ones are "
+                                                              "dropped (and counted) beyond this"))
+        self.stale_after_s = float(declare(self, "stale_after_s", 3.0, "A camera silent this long is stale"))
+        threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
+        self.store_dir = Path(store_dir) if store_dir else data_home() / "store"
+        if self.batch_size < 1 or self.queue_size < 1 or self.max_pixels < 1:
+            raise ValueError("batch_size, queue_size and max_pixels must be positive")
+        if threads > 0:
+            import torch
+
+            torch.set_num_threads(threads)
+        self.store = ItemStore(self.store_dir)
+        self.annotator = Annotator(TutorModel.load(Path(tutor_path) if tutor_path else SHIPPED_TUTOR),
+                                   self.mask_priority, self.box_priority, gate)
+
+        self._lock = threading.Lock()
+        self._queue: collections.deque = collections.deque()
+        self._wake = threading.Condition(self._lock)
+        self.teaching: Optional[tuple[str, int]] = None  # (label, class id)
+        self.counts = collections.Counter()  # frames received / annotated / stored / dropped / ignored
+        self.rejections = collections.Counter()  # reason -> frames
+        self._rejection_kinds = collections.Counter()
+        self._last_frame: dict[str, float] = {}
+        self._learnt: set[int] = set()
+        self._paused_warned = False
+        self.annotate_rate = RateMeter()
+        self._restore_teaching()
+
+        frames = ReentrantCallbackGroup()
+        for camera in self.cameras:
+            self.create_subscription(Image, f"{camera}/image_raw", lambda msg, c=camera: self._on_frame(c, msg),
+                                     qos_profile_sensor_data, callback_group=frames)
+        self.annotated_pub = self.create_publisher(AnnotatedImage, "annotated_images", reliable_qos(50))
+        services = MutuallyExclusiveCallbackGroup()
+        self.create_service(TeachItem, "teach_item", self._teach_item, callback_group=services)
+        self.create_service(ListItems, "list_items", self._list_items, callback_group=services)
+        self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos())
+        self.diagnostics = Diagnostics(self, self._health)
+        self.create_timer(1.0, self._watch_cameras)
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._run, name="tutor_annotator", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"store '{self.store_dir}' ({len(self.store)} images, {len(self.store.labels())} "
+                               f"items); cameras {', '.join(self.cameras)}")
+
+    # ------------------------------------------------------------------ teaching state
+    def _restore_teaching(self) -> None:
+        path = self.store_dir / TEACHING_FILE
+        try:
+            label = json.loads(path.read_text()).get("label") if path.exists() else None
+            if label:
+                self.teaching = (normalise_label(label), self.store.class_id_for(label))
+                self.get_logger().info(f"resuming teaching of '{self.teaching[0]}' (class {self.teaching[1]}) "
+                                       "after a restart")
+        except (OSError, ValueError, LabelError, AttributeError) as error:
+            self.get_logger().warning(f"ignoring unreadable {path}: {error}")
+
+    def _save_teaching(self) -> None:
+        path = self.store_dir / TEACHING_FILE
+        tmp = path.with_suffix(".json.tmp")
+        with open(tmp, "w") as f:
+            json.dump({"label": self.teaching[0] if self.teaching else None}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    def _teach_item(self, request, response):
+        response.images_collected = 0
+        try:
+            label = normalise_label(request.label) if request.label or request.start else ""
+        except LabelError as error:
+            response.success, response.message = False, f"refused label: {error}"
+            return response
+        with self._lock:
+            current = self.teaching
+        if request.start:
+            try:
+                class_id = self.store.class_id_for(label)
+            except (StoreError, LabelError) as error:
+                response.success, response.message = False, str(error)
+                return response
+            with self._lock:
+                self.teaching = (label, class_id)
+            note = f" (stopped '{current[0]}')" if current and current[0] != label else ""
+            response.message = f"teaching '{label}' as class {class_id}{note}"
+        else:
+            if current is None or (label and label != current[0]):
+                response.success = False
+                response.message = f"not teaching '{label}'" if label else "not teaching any item"
+                if current:
+                    response.message += f" (teaching '{current[0]}')"
+                return response
+            label, class_id = current
+            with self._lock:
+                self.teaching = None
+            response.message = f"stopped teaching '{label}'"
+        try:
+            self._save_teaching()
+        except OSError as error:
+            self.get_logger().error(f"cannot save the teaching state: {error}")
+        response.success, response.class_id = True, class_id
+        response.images_collected = self.store.count_by_class().get(class_id, 0)
+        self.get_logger().info(response.message)
+        return response
+
+    def _list_items(self, _request, response):
+        counts = self.store.count_by_class()
+        labels = self.store.labels()
+        response.class_ids = list(labels)
+        response.labels = list(labels.values())
+        response.image_counts = [int(counts.get(c, 0)) for c in labels]
+        response.learnt = [c in self._learnt for c in labels]
+        return response
+
+    def _on_checkpoint(self, msg: TrainerStatus) -> None:
+        self._learnt = set(int(c) for c in msg.class_ids)
+
+    # ------------------------------------------------------------------ frames
+    def _on_frame(self, camera: str, msg: Image) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._last_frame[camera] = now
+            self.counts["received"] += 1
+            if self.teaching is None:
+                self.counts["ignored (not teaching)"] += 1
+                return
+            if len(self._queue) >= self.queue_size:
+                self._queue.popleft()
+                self.counts["dropped (tutor busy)"] += 1
+            self._queue.append((camera, msg, self.teaching))
+            self._wake.notify()
+
+    def _take_batch(self) -> list:
+        with self._lock:
+            if not self._queue:
+                self._wake.wait(timeout=0.2)
+            batch = []
+            while self._queue and len(batch) < self.batch_size:
+                batch.append(self._queue.popleft())
+            return batch
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            batch = self._take_batch()
+            if batch:
+                try:
+                    self._annotate(batch)
+                except Exception as error:  # the worker must outlive any one bad batch
+                    self.get_logger().error(f"annotation failed: {type(error).__name__}: {error}")
+                    self._reject("annotation failed", len(batch))
+
+    def _reject(self, reason: str, count: int = 1) -> None:
+        with self._lock:
+            self.rejections[reason] += count
+
+    def _annotate(self, batch) -> None:
+        frames = []
+        for camera, msg, teaching in batch:
+            try:
+                frames.append((camera, msg, teaching, rgb_from_msg(msg, self.max_pixels)))
+            except ImageConversionError as error:
+                self.get_logger().warning(f"{camera}: refused frame: {error}", throttle_duration_sec=5.0)
+                self._reject(f"bad image: {str(error).split(':')[0]}")
+        if not frames:
+            return
+        annotations = self.annotator.annotate([f[3] for f in frames])
+        self.annotate_rate.tick(len(frames))
+        with self._lock:
+            self.counts["annotated"] += len(frames)
+        for (camera, msg, (label, class_id), image), annotation in zip(frames, annotations):
+            if not annotation.accepted:
+                self._reject(annotation.rejection.split(":")[0])
+                continue
+            fused = annotation.fused
+            record = AnnotatedRecord(image=image, mask=fused.mask, mask_box=fused.mask_box,
+                                     tutor_box=fused.tutor_box or (0, 0, 0, 0), final_box=fused.final_box,
+                                     fusion_rule=fused.rule, label=label, camera=camera,
+                                     stamp=stamp_seconds(msg.header.stamp), mask_score=annotation.mask_score,
+                                     box_score=annotation.box_score, class_id=class_id)
+            try:
+                record = self.store.add(record)
+            except (StoreError, OSError) as error:
+                self.get_logger().error(f"cannot store a '{label}' image: {error}", throttle_duration_sec=5.0)
+                self._reject("store write failed")
+                continue
+            with self._lock:
+                self.counts["stored"] += 1
+            self.annotated_pub.publish(annotated_image_msg(record, msg.header, self.mask_priority,
+                                                           self.box_priority))
+
+    # ------------------------------------------------------------------ health
+    def stale_cameras(self) -> list[str]:
+        now = time.monotonic()
+        with self._lock:
+            return [c for c in self.cameras if now - self._last_frame.get(c, -1e9) > self.stale_after_s]
+
+    def _watch_cameras(self) -> None:
+        stale = self.stale_cameras()
+        if self.teaching is not None and len(stale) == len(self.cameras):
+            if not self._paused_warned:
+                self.get_logger().warning(f"teaching '{self.teaching[0]}' paused: no frame from any camera for "
+                                          f"{self.stale_after_s:g} s")
+                self._paused_warned = True
+        elif self._paused_warned:
+            self.get_logger().info("frames are back: teaching resumed")
+            self._paused_warned = False
+
+    def _health(self):
+        stale = self.stale_cameras()
+        with self._lock:
+            values = {"teaching": self.teaching[0] if self.teaching else "", "queue depth": len(self._queue),
+                      "annotated per s": self.annotate_rate.rate(), **self.counts,
+                      **{f"rejected: {k}": v for k, v in self.rejections.items()},
+                      "stale cameras": ",".join(stale)}
+        if self.teaching and len(stale) == len(self.cameras):
+            return Diagnostics.WARN, "teaching paused: every camera is stale", values
+        if stale:
+            return Diagnostics.WARN, f"stale camera(s): {', '.join(stale)}", values
+        return Diagnostics.OK, f"teaching '{self.teaching[0]}'" if self.teaching else "idle", values
+
+    def destroy_node(self):
+        self._stop.set()
+        if self._worker.is_alive():
+            self._worker.join(timeout=10.0)
+        self.store.close()
+        return super().destroy_node()
+
+
+def main(args=None) -> None:
+    run_node(TutorAnnotator, "tutor_annotator", args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""Bring-up of the whole graph: one command, processes or threads, clean stop; the launch file
+for full Jazzy installs names only installed executables and existing parameter files."""
+from __future__ import annotations
+
+import ast
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from quickseg_ros.bringup import GRAPH, parse_override
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def console_scripts() -> set[str]:
+    tree = ast.parse((ROOT / "setup.py").read_text())
+    scripts = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and " = quickseg_ros." in node.value:
+            scripts.add(node.value.split(" = ")[0].strip())
+    return scripts
+
+
+def test_the_launch_file_parses_and_names_installed_executables_and_existing_parameter_files():
+    source = (ROOT / "launch" / "quickseg.launch.py").read_text()
+    tree = ast.parse(source)  # launch/launch_ros are not installable here: check what it refers to
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "node"]
+    named = [(c.args[0].value, c.args[1].value) for c in calls]
+    assert {e for e, _ in named} == {p.executable for p in GRAPH}
+    for executable, params_file in named:
+        assert executable in console_scripts() and (BIN / executable).exists(), executable
+        assert (ROOT / "config" / params_file).is_file(), params_file
+    assert "generate_launch_description" in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+
+
+def test_every_parameter_file_names_its_node_and_only_declared_parameters():
+    import importlib
+
+    declared_in = {"tutor_annotator": "quickseg_ros/nodes/tutor_annotator.py",
+                   "clutter_generator": "quickseg_ros/nodes/clutter_generator.py",
+                   "child_trainer": "quickseg_ros/nodes/child_trainer.py",
+                   "detection_server": "quickseg_ros/nodes/detection_server.py"}
+    for part in GRAPH:
+        spec = yaml.safe_load((ROOT / "config" / part.params_file).read_text())
+        if part.group == "cameras":
+            continue
+        (node_name,) = spec
+        assert node_name == part.node_names[0]
+        source = (ROOT / declared_in[part.group]).read_text()
+        declared = set(re.findall(r'declare\(self, "(\w+)"', source))
+        assert set(spec[node_name]["ros__parameters"]) <= declared, set(spec[node_name]["ros__parameters"]) - declared
+        importlib.import_module(declared_in[part.group][:-3].replace("/", "."))
+
+
+def test_overrides_are_checked():
+    assert parse_override("child_trainer:width:=160") == ("child_trainer", "width", 160)
+    assert parse_override("cameras:trigger:=platform_step") == ("cameras", "trigger", "platform_step")
+    for bad in ("width:=160", "nobody:width:=1", "child_trainer:../x:=1"):
+        with pytest.raises(ValueError):
+            parse_override(bad)
+
+
+@pytest.mark.parametrize("mode", ["processes", "threads"])
+def test_one_command_starts_the_whole_graph_and_stops_it_cleanly(tmp_path, mode):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    process = subprocess.Popen([str(BIN / "quickseg_bringup"), "--mode", mode, "--home", str(tmp_path / "home"),
+                                "-p", "cameras:trigger:=platform_step"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("bringup_probe", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    expected = {n for p in GRAPH for n in p.node_names}
+    try:
+        wanted_services = {"/teach_item", "/list_items", "/detect_instances", "/child_trainer/save_checkpoint"}
+        wanted_topics = {"/annotated_images", "/training_scenes", "/child_trainer/status", "/diagnostics"}
+        deadline = time.monotonic() + 120
+        names, services, topics = set(), set(), set()
+        while time.monotonic() < deadline and process.poll() is None and not (
+                expected <= names and wanted_services <= services and wanted_topics <= topics):
+            executor.spin_once(timeout_sec=0.5)
+            names = set(node.get_node_names())
+            services = {name for name, _ in node.get_service_names_and_types()}
+            topics = {name for name, _ in node.get_topic_names_and_types()}
+        assert expected <= names, f"missing {expected - names}"
+        assert wanted_services <= services, wanted_services - services
+        assert wanted_topics <= topics, wanted_topics - topics
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=60)
+    assert process.returncode == 0, output
+    if mode == "processes":
+        assert "stopped cleanly" in output, output
+        assert "[child_trainer]" in output and "[tutor_annotator]" in output  # each line says whose it is
+    assert "Traceback" not in output, output

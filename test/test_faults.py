@@ -1,0 +1,251 @@
+"""Faults a cell sees, injected into the real nodes: SIGKILL mid-write (scripted, 20 times
+each), a full disk (a small tmpfs made for the test), a camera that stalls and comes back."""
+from __future__ import annotations
+
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+from std_srvs.srv import Trigger
+
+from conftest import RosGraph, call_service, wait_until
+from quickseg_msgs.msg import AnnotatedImage
+from quickseg_msgs.srv import ListItems, TeachItem
+from quickseg_ros.child import ChildTrainer
+from quickseg_ros.image_conversion import array_to_image_msg
+from quickseg_ros.item_store import AnnotatedRecord, ItemStore
+from quickseg_ros.nodes.child_trainer import ChildTrainerNode
+from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
+from quickseg_ros.recording import SAMPLE_RECORDING, load_recording
+from quickseg_ros.ros_helpers import reliable_qos
+from quickseg_ros.tutor import CheckpointError
+
+BIN = Path(sys.executable).parent
+KILLS = 20
+
+
+def sample_frames(label: str = "windex", camera: str = "cam0", size=(320, 240)):
+    recording = load_recording(SAMPLE_RECORDING)
+    turn = next(t for t in recording.items if t.label == label)
+    frames = []
+    for path in recording.images(camera, turn):
+        image = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+        mask = cv2.imread(str(recording.mask(camera, turn, path)), cv2.IMREAD_GRAYSCALE)
+        frames.append((cv2.resize(image, size, interpolation=cv2.INTER_AREA),
+                       cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)))
+    return frames
+
+
+def fill_store(store_dir: Path, labels=("windex", "crayons")) -> None:
+    with ItemStore(store_dir) as store:
+        for label in labels:
+            for k, (image, mask) in enumerate(sample_frames(label)[:6]):
+                ys, xs = np.nonzero(mask)
+                box = (int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1))
+                store.add(AnnotatedRecord(image, (mask > 127).astype(np.uint8) * 255, box, box, box, "box_m",
+                                          label, "cam0", 1000.0 + k, 0.9, 0.9))
+
+
+def read_log(path: Path) -> str:
+    return path.read_text(errors="replace") if path.exists() else ""
+
+
+def test_trainer_killed_at_random_instants_while_checkpointing_never_loads_a_corrupt_checkpoint(tmp_path):
+    store, checkpoints, log_path = tmp_path / "store", tmp_path / "checkpoints", tmp_path / "trainer.log"
+    fill_store(store)
+    rng = random.Random(7)
+    versions = []
+    for cycle in range(KILLS):
+        with open(log_path, "w") as log:
+            trainer = subprocess.Popen(
+                [str(BIN / "child_trainer"), "--ros-args", "-p", f"checkpoint_dir:={checkpoints}",
+                 "-p", f"store_dir:={store}", "-p", "width:=96", "-p", "height:=72", "-p", "batch_size:=2",
+                 "-p", "checkpoint_interval_s:=0.2", "-p", "validation_every:=0", "-p", "torch_threads:=1"],
+                stdout=log, stderr=subprocess.STDOUT)
+        try:
+            # killed at a random instant once it is checkpointing: inside a write most of the time,
+            # since a write (about 85 MB, fsync) takes longer than the 0.2 s of training between them
+            # (a resumed trainer first announces the checkpoint it resumed from: one line more)
+            assert wait_until(lambda: read_log(log_path).count("checkpoint version") >= 2,
+                              timeout=120, interval=0.05), read_log(log_path)
+            time.sleep(rng.uniform(0.0, 0.8))
+        finally:
+            trainer.send_signal(signal.SIGKILL)
+            trainer.wait()
+        log = read_log(log_path)
+        assert "skipping damaged checkpoint" not in log, log
+        if cycle:
+            assert "resumed from" in log, log
+        # whatever is on disk under the checkpoint name loads, with the store's class table
+        # (the newest each time, where a write killed half-way would show; all of them at the end)
+        on_disk = sorted(checkpoints.glob("child_*.pt"))
+        for path in on_disk if cycle == KILLS - 1 else on_disk[-1:]:
+            try:
+                resumed = ChildTrainer.resume(path)
+            except CheckpointError as error:
+                raise AssertionError(f"cycle {cycle}: a corrupt checkpoint is visible: {error}")
+            assert resumed.state.labels == {1: "windex", 2: "crayons"}
+        versions.append(max(int(p.stem.split("_")[1]) for p in checkpoints.glob("child_*.pt")))
+    assert versions == sorted(versions) and versions[-1] > versions[0], versions  # it went on each time
+
+
+def test_annotator_killed_at_random_instants_keeps_whole_records_and_everything_acknowledged(tmp_path):
+    store_dir, log_path = tmp_path / "store", tmp_path / "annotator.log"
+    frames = [image for image, _ in sample_frames("windex")]
+    graph = RosGraph()
+    acknowledged: list[tuple[str, float]] = []
+    lock = threading.Lock()
+
+    def keep(msg):
+        with lock:
+            acknowledged.append((msg.camera, msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9))
+    try:
+        node = graph.node("camera_and_teacher")
+        publisher = node.create_publisher(Image, "/cam0/image_raw", 10)
+        node.create_subscription(AnnotatedImage, "/annotated_images", keep, reliable_qos(200))
+        teach = node.create_client(TeachItem, "/teach_item")
+        stop_frames = threading.Event()
+
+        def stream():
+            k = 0
+            while not stop_frames.is_set():
+                msg = array_to_image_msg(frames[k % len(frames)], "rgb8")
+                msg.header.stamp = node.get_clock().now().to_msg()
+                publisher.publish(msg)
+                k += 1
+                time.sleep(0.1)
+        streamer = threading.Thread(target=stream)
+        streamer.start()
+        rng = random.Random(11)
+        try:
+            for cycle in range(KILLS):
+                with open(log_path, "a") as log:
+                    annotator = subprocess.Popen(
+                        [str(BIN / "tutor_annotator"), "--ros-args", "-p", f"store_dir:={store_dir}",
+                         "-p", "cameras:=[cam0]", "-p", "torch_threads:=1"], stdout=log, stderr=subprocess.STDOUT)
+                try:
+                    if cycle == 0:
+                        assert call_service(teach, TeachItem.Request(label="windex", start=True), 60).success
+                    with lock:
+                        before = len(acknowledged)
+                    # teaching resumes by itself after each restart (the store is the truth)
+                    assert wait_until(lambda: len(acknowledged) > before, timeout=60), read_log(log_path)
+                    time.sleep(rng.uniform(0.0, 1.5))
+                finally:
+                    annotator.send_signal(signal.SIGKILL)
+                    annotator.wait()
+        finally:
+            stop_frames.set()
+            streamer.join()
+    finally:
+        graph.close()
+    with ItemStore(store_dir) as store:  # opening removes the files of a record killed half-way
+        records = store.load_all()
+        assert len(records) == len(store), "a damaged record is indexed"
+        stored = {(r.camera, round(r.stamp, 6)) for r in records}
+        files = {p.name for p in store_dir.rglob("*") if p.is_file() and p.parent.name.isdigit()}
+        assert len(files) == 2 * len(records), "files without a record (or records without files) remain"
+    lost = [k for k in acknowledged if (k[0], round(k[1], 6)) not in stored]
+    assert not lost, f"{len(lost)} of {len(acknowledged)} published annotations are not in the store"
+    assert len(acknowledged) >= KILLS
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 4 MB filesystem of its own (tmpfs), so a full disk cannot hurt the machine."""
+    mount_point = tmp_path / "small_disk"
+    mount_point.mkdir()
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mount_point)],
+                            capture_output=True, text=True)
+    if result.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {result.stderr.strip()}")
+    yield mount_point
+    subprocess.run(["umount", "-l", str(mount_point)], check=False)
+
+
+def test_a_full_disk_fails_writes_clearly_and_the_nodes_keep_serving(small_disk, tmp_path):
+    graph = RosGraph()
+    try:
+        annotator = graph.add(TutorAnnotator(context=graph.context, parameter_overrides=[
+            Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(small_disk / "store"))]))
+        node = graph.node("teacher")
+        teach = node.create_client(TeachItem, "/teach_item")
+        assert call_service(teach, TeachItem.Request(label="windex", start=True)).success
+        frames = [image for image, _ in sample_frames("windex", size=(640, 480))]
+        for k in range(200):  # 640x480 JPEGs + masks, about 60 kB a record: the 4 MB disk fills
+            msg = array_to_image_msg(frames[k % len(frames)], "rgb8")
+            msg.header.stamp.sec = 100 + k
+            annotator._on_frame("cam0", msg)
+            wait_until(lambda: not annotator._queue, timeout=10)
+            if annotator.rejections["store write failed"] >= 3:
+                break
+        assert wait_until(lambda: annotator.rejections["store write failed"] > 0, timeout=30), \
+            (annotator.rejections, annotator.counts, subprocess.run(["df", str(small_disk)], capture_output=True,
+                                                                    text=True).stdout)
+        stored = annotator.counts["stored"]
+        assert stored > 0
+        listed = call_service(node.create_client(ListItems, "/list_items"), ListItems.Request())
+        assert list(listed.labels) == ["windex"] and listed.image_counts[0] == stored
+        assert call_service(teach, TeachItem.Request(label="windex", start=False)).success
+        with ItemStore(small_disk / "store") as store:  # what was stored before the disk filled is whole
+            assert len(store.load_all()) == len(store) == stored
+
+        # the trainer on a full disk: checkpoint writes fail, training and the older checkpoint stay
+        fill_store(tmp_path / "store", labels=("windex",))
+        checkpoints = small_disk / "checkpoints"
+        trainer = graph.add(ChildTrainerNode(context=graph.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("store_dir", value=str(tmp_path / "store")),
+            Parameter("width", value=96), Parameter("height", value=72), Parameter("checkpoint_interval_s", value=3600.0)]))
+        save = node.create_client(Trigger, "/child_trainer/save_checkpoint")
+        assert wait_until(lambda: trainer.trainer.state.iteration > 2, timeout=60)
+        reply = call_service(save, Trigger.Request(), timeout=90)
+        assert not reply.success and "failed" in reply.message, reply.message
+        assert trainer.counts["checkpoint writes failed"] == 1
+        iteration = trainer.trainer.state.iteration
+        assert wait_until(lambda: trainer.trainer.state.iteration > iteration + 2, timeout=60), "training stopped"
+        assert not list(checkpoints.glob("child_*.pt")) and not list(checkpoints.glob("*.tmp"))
+        assert trainer._health()[0] == 2  # ERROR in diagnostics
+    finally:
+        graph.close()
+
+
+def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, tmp_path):
+    annotator = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store")),
+        Parameter("stale_after_s", value=1.0)]))
+    node = ros.node("camera")
+    publisher = node.create_publisher(Image, "/cam0/image_raw", 10)
+    statuses = []
+    node.create_subscription(DiagnosticArray, "/diagnostics",
+                             lambda m: statuses.extend((time.monotonic(), s) for s in m.status
+                                                       if s.name.startswith("tutor_annotator")), 50)
+    assert call_service(node.create_client(TeachItem, "/teach_item"), TeachItem.Request(label="windex",
+                                                                                      start=True)).success
+    frames = [image for image, _ in sample_frames("windex")]
+
+    def publish_for(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            publisher.publish(array_to_image_msg(frames[0], "rgb8"))
+            time.sleep(0.1)
+    publish_for(2.0)
+    assert wait_until(lambda: statuses and statuses[-1][1].level == b"\x00", timeout=5), statuses[-1:]
+    stalled_at = time.monotonic()
+    assert wait_until(lambda: statuses[-1][0] > stalled_at and "paused" in statuses[-1][1].message, timeout=5)
+    stale_after = statuses[-1][0] - stalled_at
+    assert stale_after <= 1.0 + 2.5, stale_after  # stale_after_s plus at most two diagnostic periods
+    stored = annotator.counts["stored"]
+    publish_for(2.0)
+    assert wait_until(lambda: statuses[-1][1].level == b"\x00", timeout=5), statuses[-1][1].message
+    assert wait_until(lambda: annotator.counts["stored"] > stored, timeout=20), "teaching did not resume"
+    assert annotator._paused_warned is False

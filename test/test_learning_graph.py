@@ -1,0 +1,311 @@
+"""The online-learning graph on a real ROS 2 graph: camera drivers replay frames, the tutor
+annotator labels them while items are taught through TeachItem, the clutter generator and the
+child trainer (its own process, so it can be killed) learn, and the detection server answers
+DetectInstances. Tiny sizes (320x240 frames, 160x120 training) keep it to a few minutes.
+
+The tests run in file order on one graph: each step builds on the one before.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from std_msgs.msg import UInt32
+
+from conftest import RosGraph, call_service, wait_until
+from learning_scenes import scene_image, write_mini_recording
+from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
+from quickseg_msgs.srv import DetectInstances, ListItems, TeachItem
+from quickseg_ros.fusion import box_iou
+from quickseg_ros.image_conversion import array_to_image_msg, image_msg_to_array
+from quickseg_ros.item_store import ItemStore
+from quickseg_ros.nodes.camera_driver import CameraDriver
+from quickseg_ros.nodes.clutter_generator import ClutterGenerator
+from quickseg_ros.nodes.detection_server import DetectionServer
+from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
+from quickseg_ros.ros_helpers import latched_qos, reliable_qos
+
+BIN = Path(sys.executable).parent
+CAMERAS = ("cam0", "cam1")
+ITEMS = ["composition_book", "windex", "crayons"]  # crayons is taught later, while training runs
+
+
+class Cell:
+    def __init__(self, root: Path):
+        self.root = root
+        self.store_dir, self.checkpoints = root / "store", root / "checkpoints"
+        self.frames_per_item = write_mini_recording(root / "recording", ITEMS, CAMERAS)
+        self.ros = RosGraph()
+        ctx = self.ros.context
+        self.drivers = [self.ros.add(CameraDriver(f"{c}_driver", context=ctx, parameter_overrides=[
+            Parameter("camera_name", value=c), Parameter("source_type", value="folder"),
+            Parameter("source", value=str(root / "recording" / c)), Parameter("trigger", value="platform_step")]))
+            for c in CAMERAS]
+        self.annotator = self.ros.add(TutorAnnotator(context=ctx, parameter_overrides=[
+            Parameter("cameras", value=list(CAMERAS)), Parameter("store_dir", value=str(self.store_dir))]))
+        self.generator = self.ros.add(ClutterGenerator(context=ctx, parameter_overrides=[
+            Parameter("store_dir", value=str(self.store_dir)), Parameter("width", value=160),
+            Parameter("height", value=120), Parameter("rate_hz", value=20.0)]))
+        self.server = self.ros.add(DetectionServer(context=ctx, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(self.checkpoints)), Parameter("camera", value="cam0")]))
+        self.client = self.ros.node("grasp_planner")
+        self.teach = self.client.create_client(TeachItem, "/teach_item")
+        self.list_items = self.client.create_client(ListItems, "/list_items")
+        self.detect = self.client.create_client(DetectInstances, "/detect_instances")
+        self.step_pub = self.client.create_publisher(UInt32, "/platform/step", reliable_qos(20))
+        self.lock = threading.Lock()
+        self.annotated: list[AnnotatedImage] = []
+        self.status: list[TrainerStatus] = []
+        self.checkpoint_msgs: list[TrainerStatus] = []
+        self.client.create_subscription(AnnotatedImage, "/annotated_images", self._keep(self.annotated),
+                                        reliable_qos(100))
+        self.client.create_subscription(TrainerStatus, "/child_trainer/status", self._keep(self.status),
+                                        reliable_qos(10))
+        self.client.create_subscription(TrainerStatus, "/child_trainer/checkpoint", self._keep(self.checkpoint_msgs),
+                                        latched_qos())
+        self.trainer = None
+        self.trainer_log = root / "trainer.log"
+        self.bag = root / "live_bag"  # the cameras' frames as the live run saw them
+        self.recorder = subprocess.Popen([str(BIN / "bag_record"), "-o", str(self.bag),
+                                          *[f"/{c}/image_raw" for c in CAMERAS]],
+                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.steps_done = 0
+
+    def _keep(self, into):
+        def keep(msg):
+            with self.lock:
+                into.append(msg)
+        return keep
+
+    def start_trainer(self) -> subprocess.Popen:
+        log = open(self.trainer_log, "a")
+        self.trainer = subprocess.Popen(
+            [str(BIN / "child_trainer"), "--ros-args", "-p", f"checkpoint_dir:={self.checkpoints}",
+             "-p", f"store_dir:={self.store_dir}", "-p", "width:=160", "-p", "height:=120",
+             "-p", "checkpoint_interval_s:=6.0", "-p", "validation_interval_s:=10.0", "-p", "torch_threads:=1"],
+            stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy())
+        return self.trainer
+
+    def teach_item(self, label: str) -> TeachItem.Response:
+        reply = call_service(self.teach, TeachItem.Request(label=label, start=True))
+        assert reply.success, reply.message
+        before = self.count_annotated(label)
+        for _ in range(self.frames_per_item[label]):
+            self.step_pub.publish(UInt32(data=self.steps_done))
+            self.steps_done += 1
+            time.sleep(0.25)
+        # every camera's frames of this turn annotated (or rejected), then stop
+        wait_until(lambda: self.count_annotated(label) - before >= 0.8 * len(CAMERAS) * self.frames_per_item[label],
+                   timeout=30)
+        time.sleep(1.0)
+        stop = call_service(self.teach, TeachItem.Request(label=label, start=False))
+        assert stop.success, stop.message
+        return stop
+
+    def count_annotated(self, label: str) -> int:
+        with self.lock:
+            return sum(1 for m in self.annotated if m.label == label)
+
+    def latest_status(self):
+        with self.lock:
+            return self.status[-1] if self.status else None
+
+    def request(self, image: np.ndarray, targets=(), timeout=60.0) -> DetectInstances.Response:
+        return call_service(self.detect, DetectInstances.Request(image=array_to_image_msg(image, "rgb8"),
+                                                                 target_labels=list(targets)), timeout)
+
+    def trainer_output(self) -> str:
+        return self.trainer_log.read_text() if self.trainer_log.exists() else ""
+
+    def close(self):
+        for process in (self.trainer, self.recorder):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.communicate() if process is self.recorder else process.wait()
+        self.ros.close()
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    graph = Cell(tmp_path_factory.mktemp("cell"))
+    assert wait_until(lambda: graph.step_pub.get_subscription_count() >= len(CAMERAS), timeout=20)
+    # the annotator, the recorder and this node on every camera; the server also on cam0
+    assert wait_until(lambda: all(graph.client.count_subscribers(f"/{c}/image_raw") >= 2 for c in CAMERAS), 20)
+    time.sleep(1.0)
+    yield graph
+    graph.close()
+
+
+def found_labels(reply) -> dict[str, tuple]:
+    best = {}
+    for instance in reply.result.instances:
+        if instance.label not in best:
+            best[instance.label] = (instance.x, instance.y, instance.width, instance.height)
+    return best
+
+
+def detects(cell: Cell, labels: list[str], min_box_iou: float = 0.3, timeout: float = 240.0):
+    """Ask until every label is found at its true place (the trainer keeps learning and the
+    server keeps swapping checkpoints meanwhile); returns the last reply."""
+    image, truth = scene_image(labels)
+    deadline = time.monotonic() + timeout
+    reply = None
+    while time.monotonic() < deadline:
+        assert cell.trainer.poll() is None, cell.trainer_output()
+        reply = cell.request(image)
+        if reply.success:
+            found = found_labels(reply)
+            if all(label in found and box_iou(found[label], truth[label]) >= min_box_iou for label in labels):
+                return reply
+        time.sleep(3.0)
+    raise AssertionError(f"{labels} not all found within {timeout:g} s; last reply: {reply.message} "
+                         f"{found_labels(reply) if reply and reply.success else ''}; truth {truth}")
+
+
+def test_detect_before_any_model_is_a_clear_refusal(cell):
+    image, _ = scene_image(["windex"])
+    reply = cell.request(image)
+    assert not reply.success and "no child model yet" in reply.message
+
+
+def test_two_items_taught_from_replayed_frames_are_learnt_and_detected(cell):
+    cell.start_trainer()
+    replies = [cell.teach_item(label) for label in ITEMS[:2]]
+    assert [r.class_id for r in replies] == [1, 2]
+    assert all(r.images_collected >= 0.8 * len(CAMERAS) * cell.frames_per_item[ITEMS[0]] for r in replies), replies
+    listed = call_service(cell.list_items, ListItems.Request())
+    assert list(listed.labels) == ITEMS[:2] and list(listed.class_ids) == [1, 2]
+    with ItemStore(cell.store_dir) as store:
+        assert store.labels() == {1: "composition_book", 2: "windex"}
+    reply = detects(cell, ITEMS[:2])
+    assert reply.result.model_version >= 1 and reply.result.inference_ms > 0
+    assert {i.label for i in reply.result.instances} <= set(ITEMS[:2])
+    class_map = image_msg_to_array(reply.result.class_labels)
+    assert class_map.shape == (240, 320) and set(np.unique(class_map)) <= {0, 1, 2}
+
+
+def test_an_item_taught_while_training_runs_is_learnt_without_a_restart(cell):
+    pid = cell.trainer.pid
+    with cell.lock:
+        version_before = cell.checkpoint_msgs[-1].model_version
+    cell.teach_item(ITEMS[2])
+    assert wait_until(lambda: cell.checkpoint_msgs[-1].model_version > version_before
+                      and "crayons" in cell.checkpoint_msgs[-1].class_labels, timeout=60), cell.trainer_output()
+    assert list(cell.checkpoint_msgs[-1].class_ids) == [1, 2, 3]
+    detects(cell, ["crayons", "windex"])
+    assert cell.trainer.pid == pid and cell.trainer.poll() is None
+    assert "learning new item(s): crayons" in cell.trainer_output()
+
+
+def test_a_killed_trainer_resumes_with_its_class_table_while_detection_keeps_answering(cell):
+    image, _ = scene_image(["windex"])
+    answers, stop = [], threading.Event()
+
+    def ask():
+        while not stop.is_set():
+            answers.append(cell.request(image).success)
+            time.sleep(0.2)
+    asker = threading.Thread(target=ask)
+    asker.start()
+    try:
+        with cell.lock:
+            table = list(cell.checkpoint_msgs[-1].class_labels)
+        cell.trainer.send_signal(signal.SIGKILL)
+        cell.trainer.wait()
+        cell.start_trainer()
+        assert wait_until(lambda: "resumed from" in cell.trainer_output(), timeout=60), cell.trainer_output()
+        assert wait_until(lambda: cell.latest_status() is not None
+                          and list(cell.latest_status().class_labels) == table
+                          and cell.latest_status().images_per_second > 0, timeout=60)
+    finally:
+        stop.set()
+        asker.join()
+    assert len(answers) >= 5 and all(answers), f"{answers.count(False)} of {len(answers)} requests failed"
+
+
+def test_several_clients_at_once_get_their_own_answers(cell):
+    cell.trainer.send_signal(signal.SIGINT)  # a fixed model, so answers can be compared
+    assert cell.trainer.wait(timeout=30) == 0, cell.trainer_output()
+    time.sleep(1.0)
+    images = [scene_image(labels)[0] for labels in (["windex"], ["crayons"], ["composition_book", "windex"])]
+    expected = [[(i.label, i.x, i.y, i.width, i.height) for i in cell.request(image).result.instances]
+                for image in images]
+    clients = [cell.ros.node(f"planner_{k}").create_client(DetectInstances, "/detect_instances") for k in range(4)]
+    results = {}
+
+    def work(k):
+        for n in range(3):
+            which = (k + n) % len(images)
+            reply = call_service(clients[k], DetectInstances.Request(image=array_to_image_msg(images[which], "rgb8")))
+            results[(k, n)] = (which, reply.success,
+                               [(i.label, i.x, i.y, i.width, i.height) for i in reply.result.instances])
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert len(results) == 12
+    for (k, n), (which, success, instances) in results.items():
+        assert success and instances == expected[which], (k, n, which)
+    assert len({tuple(e) for e in expected}) == 3, "the three images have different answers"
+
+
+def test_the_target_filter_and_the_camera_frame_request(cell):
+    image, _ = scene_image(["composition_book", "windex"])
+    reply = cell.request(image, targets=["windex", "no_such_item"])
+    assert reply.success and {i.label for i in reply.result.instances} <= {"windex"}
+    assert "not learnt: no_such_item" in reply.message
+    cell.step_pub.publish(UInt32(data=cell.steps_done))  # a fresh frame from cam0
+    time.sleep(0.5)
+    reply = call_service(cell.detect, DetectInstances.Request())  # no image: the camera's latest frame
+    assert reply.success or "stale" in reply.message or "no frame" in reply.message, reply.message
+
+
+def test_a_bag_of_the_live_frames_replayed_through_the_graph_gives_the_same_annotations(cell):
+    cell.recorder.send_signal(signal.SIGINT)
+    output, _ = cell.recorder.communicate(timeout=30)
+    assert cell.recorder.returncode == 0, output
+    replay = RosGraph()
+    try:
+        ctx = replay.context
+        for camera in CAMERAS:  # the same nodes in the /replay namespace, frames from the bag
+            replay.add(CameraDriver(f"{camera}_driver", namespace="replay", context=ctx, parameter_overrides=[
+                Parameter("camera_name", value=camera), Parameter("source_type", value="bag"),
+                Parameter("source", value=str(cell.bag)), Parameter("bag_topic", value=f"/{camera}/image_raw"),
+                Parameter("restamp", value=False), Parameter("trigger", value="platform_step"),
+                Parameter("platform_step_topic", value="/replay/platform/step")]))
+        replay.add(TutorAnnotator(namespace="replay", context=ctx, parameter_overrides=[
+            Parameter("cameras", value=list(CAMERAS)), Parameter("store_dir", value=str(cell.root / "replay_store"))]))
+        node = replay.node("replay_cell")
+        teach = node.create_client(TeachItem, "/replay/teach_item")
+        steps = node.create_publisher(UInt32, "/replay/platform/step", reliable_qos(20))
+        annotated = []
+        node.create_subscription(AnnotatedImage, "/replay/annotated_images", annotated.append, reliable_qos(100))
+        assert wait_until(lambda: steps.get_subscription_count() >= len(CAMERAS), 20)
+        assert wait_until(lambda: all(node.count_subscribers(f"/replay/{c}/image_raw") >= 1 for c in CAMERAS), 20)
+        time.sleep(1.0)
+        for label in ITEMS[:2]:
+            assert call_service(teach, TeachItem.Request(label=label, start=True)).success
+            for _ in range(cell.frames_per_item[label]):
+                steps.publish(UInt32(data=0))
+                time.sleep(0.25)
+            time.sleep(3.0)
+            assert call_service(teach, TeachItem.Request(label=label, start=False)).success
+    finally:
+        replay.close()
+    with ItemStore(cell.store_dir) as live_store, ItemStore(cell.root / "replay_store") as replay_store:
+        live = {(r.camera, r.stamp): r for r in live_store.load_all() if r.label in ITEMS[:2]}
+        replayed = {(r.camera, r.stamp): r for r in replay_store.load_all()}
+    common = [k for k in live if k in replayed and replayed[k].label == live[k].label]
+    assert len(common) >= 0.8 * len(live), f"{len(common)} of {len(live)} live annotations replayed"
+    for key in common:
+        assert replayed[key].final_box == live[key].final_box, key
+        assert np.array_equal(replayed[key].mask, live[key].mask), key

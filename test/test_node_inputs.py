@@ -1,0 +1,170 @@
+"""Bad input into the running nodes: every case gets a clear refusal and the node stays alive.
+
+Labels into TeachItem, malformed and oversized images into DetectInstances and the annotator
+(property-based, hypothesis), requests before any model exists, and checkpoints that are
+truncated, of another architecture, or a pickle carrying code.
+"""
+from __future__ import annotations
+
+import pickle
+import time
+from array import array
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+
+from conftest import call_service, wait_until
+from quickseg_msgs.msg import TrainerStatus
+from quickseg_msgs.srv import DetectInstances, ListItems, TeachItem
+from quickseg_ros.child import ChildConfig, ChildTrainer
+from quickseg_ros.image_conversion import array_to_image_msg
+from quickseg_ros.nodes.detection_server import DetectionServer
+from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
+from quickseg_ros.ros_helpers import latched_qos
+
+
+@pytest.fixture
+def annotator(ros, tmp_path):
+    node = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store")),
+        Parameter("max_pixels", value=640 * 480)]))
+    client = ros.node("teacher")
+    return node, client.create_client(TeachItem, "/teach_item"), client
+
+
+# (No NUL case: ROS strings end at the first NUL, so "a\x00b" arrives as "a". Invalid UTF-8
+# cannot be sent at all; what it decodes to, U+FFFD or mojibake, is tried.)
+@pytest.mark.parametrize("label, reason", [
+    ("", "empty label"), ("   ", "empty label"), ("x" * 10_000, "label too long"),
+    ("../../etc/passwd", "path-like"), ("a/b", "path-like"), ("C:\\\\items", "path-like"),
+    ("caf\u00e9", "non-ASCII"), ("\ufffd\ufffdbad", "non-ASCII"), ("\u00c3\u00a9tiquette", "non-ASCII"),
+    ("tab\tlabel", "characters"), ("semi;colon", "characters")])
+def test_teach_item_refuses_bad_labels_with_the_reason(annotator, label, reason):
+    node, teach, _ = annotator
+    reply = call_service(teach, TeachItem.Request(label=label, start=True))
+    assert not reply.success and reason in reply.message and reply.class_id == 0, reply.message
+    assert node.teaching is None and node.store.labels() == {}
+
+
+def test_teaching_survives_a_restart_of_the_annotator(ros, annotator, tmp_path):
+    node, teach, client = annotator
+    reply = call_service(teach, TeachItem.Request(label=" Duct Tape ", start=True))
+    assert reply.success and reply.class_id == 1 and "duct_tape" in reply.message
+    assert not call_service(teach, TeachItem.Request(label="windex", start=False)).success  # not the one taught
+    ros.executor.remove_node(node)
+    ros.nodes.remove(node)
+    node.destroy_node()
+    again = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store"))]))
+    assert again.teaching == ("duct_tape", 1)
+    listed = call_service(client.create_client(ListItems, "/list_items"), ListItems.Request())
+    assert list(listed.labels) == ["duct_tape"] and list(listed.image_counts) == [0]
+    stop = call_service(teach, TeachItem.Request(label="", start=False))
+    assert stop.success and again.teaching is None
+
+
+image_messages = st.builds(
+    lambda encoding, width, height, step_delta, data_delta, big_endian: _image(encoding, width, height, step_delta,
+                                                                              data_delta, big_endian),
+    st.sampled_from(["rgb8", "bgr8", "mono8", "16UC1", "rgba8", "bayer_rggb8", "yuv422", "", "RGB8", "\u00e9"]),
+    st.one_of(st.integers(0, 70), st.sampled_from([100_000, 2**31 - 1])),
+    st.one_of(st.integers(0, 50), st.sampled_from([100_000, 2**31 - 1])),
+    st.integers(-4, 8), st.integers(-7, 7), st.booleans())
+
+
+def _image(encoding, width, height, step_delta, data_delta, big_endian) -> Image:
+    msg = Image(encoding=encoding, width=width, height=height, is_bigendian=int(big_endian))
+    channels = {"rgb8": 3, "bgr8": 3, "mono8": 1, "16UC1": 2, "rgba8": 4}.get(encoding, 1)
+    msg.step = max(0, min(2**32 - 1, width * channels + step_delta))
+    size = min(msg.step * height, 64 * 50 * 4 + 64) + data_delta  # never allocate what a huge header claims
+    msg.data = array("B", bytes(max(0, size)))
+    return msg
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(msg=image_messages)
+def test_fuzzed_images_into_the_detection_server_get_clear_errors(detection_server, msg):
+    _, detect, _ = detection_server
+    reply = call_service(detect, DetectInstances.Request(image=msg), timeout=30)
+    if not reply.success:
+        assert reply.message and "internal error" not in reply.message, reply.message
+    else:  # a well-formed colour or mono image of a sane size is served
+        assert msg.encoding in ("rgb8", "bgr8", "mono8") and msg.width * msg.height > 0
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(msgs=st.lists(image_messages, min_size=1, max_size=5))
+def test_fuzzed_frames_into_the_annotator_are_refused_and_counted(annotator, msgs):
+    node, teach, _ = annotator
+    if node.teaching is None:
+        assert call_service(teach, TeachItem.Request(label="windex", start=True)).success
+    before = node.counts["received"]
+    for msg in msgs:
+        node._on_frame("cam0", msg)  # the subscription callback itself, without DDS in between
+    assert node.counts["received"] == before + len(msgs)
+    assert wait_until(lambda: not node._queue, timeout=30)
+    time.sleep(0.1)
+    assert node._worker.is_alive()
+    assert "annotation failed" not in node.rejections, node.rejections
+
+
+@pytest.fixture
+def detection_server(ros, tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("max_pixels", value=640 * 480)]))
+    client = ros.node("planner")
+    return node, client.create_client(DetectInstances, "/detect_instances"), (client, checkpoints)
+
+
+def tiny_child(path_dir, labels={1: "windex"}):
+    trainer = ChildTrainer(ChildConfig(train_size=(64, 48)), labels)
+    return trainer.save(path_dir)
+
+
+def test_requests_before_a_model_and_bad_requests_are_refused_clearly(detection_server):
+    node, detect, (client, checkpoints) = detection_server
+    image = array_to_image_msg(np.zeros((48, 64, 3), np.uint8), "rgb8")
+    reply = call_service(detect, DetectInstances.Request(image=image))
+    assert not reply.success and "no child model yet" in reply.message
+    announce = client.create_publisher(TrainerStatus, "/child_trainer/checkpoint", latched_qos())
+    path = tiny_child(checkpoints)
+    announce.publish(TrainerStatus(model_version=1, checkpoint_path=str(path)))
+    assert wait_until(lambda: node.model is not None and node.model.version == 1, timeout=20)
+    assert call_service(detect, DetectInstances.Request(image=image)).success
+    reply = call_service(detect, DetectInstances.Request(image=image, min_score=1.5))
+    assert not reply.success and "min_score" in reply.message
+    reply = call_service(detect, DetectInstances.Request())
+    assert not reply.success and "no image and no camera" in reply.message
+    huge = Image(encoding="rgb8", width=100_000, height=100_000, step=300_000)
+    reply = call_service(detect, DetectInstances.Request(image=huge))
+    assert not reply.success and "exceeds the limit" in reply.message
+
+
+def test_bad_checkpoints_are_refused_and_the_served_model_stays(detection_server, tmp_path):
+    node, detect, (client, checkpoints) = detection_server
+    announce = client.create_publisher(TrainerStatus, "/child_trainer/checkpoint", latched_qos())
+    good = tiny_child(checkpoints)
+    announce.publish(TrainerStatus(model_version=1, checkpoint_path=str(good)))
+    assert wait_until(lambda: node.model is not None, timeout=20)
+    truncated = checkpoints / "child_000002.pt"
+    truncated.write_bytes(good.read_bytes()[:5000])
+
+    class Payload:
+        def __reduce__(self):
+            return (exec, ("open('" + str(tmp_path / "pwned") + "', 'w').write('x')",))
+    evil = checkpoints / "child_000003.pt"
+    evil.write_bytes(pickle.dumps({"format": "quickseg-child", "payload": Payload()}))
+    from quickseg_ros.tutor import SHIPPED_TUTOR
+    other = SHIPPED_TUTOR  # a real checkpoint, of the tutor: another architecture
+    for version, path in ((2, truncated), (3, evil), (4, other)):
+        announce.publish(TrainerStatus(model_version=version, checkpoint_path=str(path)))
+        time.sleep(1.0)
+        assert node.model.version == 1 and node.model.path == good
+    assert not (tmp_path / "pwned").exists(), "the pickle's code ran"
+    image = array_to_image_msg(np.zeros((48, 64, 3), np.uint8), "rgb8")
+    assert call_service(detect, DetectInstances.Request(image=image)).success
