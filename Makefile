@@ -54,7 +54,9 @@ test: env
 
 bench: env
 	$(VENV)/bin/python bench/item_store_load.py
+	$(VENV)/bin/python bench/synthesis_speed.py
 	$(VENV)/bin/python bench/tutor_table3.py
+	$(VENV)/bin/python bench/child_learning.py
 
 # Retrain the shipped tutor on `known` items only (about 45 minutes on 2 cores).
 DATA ?= ../shared/data

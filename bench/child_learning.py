@@ -259,7 +259,7 @@ def write_report(results: dict) -> None:
                   "| minutes | old items mIoU (" + ", ".join(sets) + ") | late item IoU (" + ", ".join(sets) + ") |",
                   "|---|---|---|"]
         for row in forget["rows"]:
-            lines.append(f"| {row['seconds'] / 60:g} | " + " / ".join(f"{row['old'][n]:.1f}" for n in sets) + " | "
+            lines.append(f"| {row['seconds'] / 60:.1f} | " + " / ".join(f"{row['old'][n]:.1f}" for n in sets) + " | "
                          + " / ".join(f"{row['late'][n]:.1f}" if row['late'][n] == row['late'][n] else "-"
                                       for n in sets) + " |")
         lines += ["", "Change of the old items' mIoU from the arrival to the end: "
@@ -279,11 +279,15 @@ def write_report(results: dict) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--phases", default="quick,forget,table4", help="any of quick, instances, forget, table4")
+    parser.add_argument("--phases", default="quick,forget,table4",
+                        help="any of quick, instances, forget, table4; 'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10,20")
     parser.add_argument("--forget-minutes", type=float, default=5.0, help="before and after the late item")
     parser.add_argument("--table-minutes", type=float, default=2.0)
     args = parser.parse_args(argv)
+    if args.phases == "report":
+        write_report(json.loads((RESULTS / "child.json").read_text()))
+        return 0
     torch.set_num_threads(2)
     torch.manual_seed(0)
     cv2.setNumThreads(1)

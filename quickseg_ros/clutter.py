@@ -83,6 +83,11 @@ class ClutterConfig:
     rotation_deg: float = 180.0  # rotation jitter, +-
     position_jitter: float = 0.25  # of a cell, +-
     min_visible_fraction: float = 0.3
+    # Base images varied per scene (crop, flip, colour) and some made up (colour gradients), so
+    # the child learns that anything that is not a taught item is background; with a handful of
+    # fixed photos it took a tote it had never seen for items (bench/results/child.md).
+    vary_bases: bool = True
+    made_up_base_fraction: float = 0.25
 
 
 @dataclass
@@ -169,9 +174,12 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
                config: ClutterConfig = ClutterConfig()) -> Scene:
     """One cluttered scene; ``bases`` are RGB images (resized to config.size)."""
     width, height = config.size
-    base = bases[rng.integers(len(bases))]
-    if base.shape[1] != width or base.shape[0] != height:
-        base = cv2.resize(base, (width, height), interpolation=cv2.INTER_AREA)
+    if config.vary_bases:
+        base = varied_base(bases, width, height, rng, config.made_up_base_fraction)
+    else:
+        base = bases[rng.integers(len(bases))]
+        if base.shape[1] != width or base.shape[0] != height:
+            base = cv2.resize(base, (width, height), interpolation=cv2.INTER_AREA)
     grid = int(config.grid_sizes[rng.integers(len(config.grid_sizes))])
     cell_w, cell_h = width / grid, height / grid
     objects = []
@@ -185,6 +193,32 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
             if obj is not None:
                 objects.append(obj)
     return drop_occluded(base, objects, config.min_visible_fraction, grid)
+
+
+def varied_base(bases: Sequence[np.ndarray], width: int, height: int, rng: np.random.Generator,
+                made_up_fraction: float = 0.25) -> np.ndarray:
+    """A base for one scene: a random crop of a random base (half its size or more), mirrored
+    or flipped at random, its colours shifted; or, with ``made_up_fraction``, a smooth field of
+    random colours (what no photo shows)."""
+    if not bases or rng.random() < made_up_fraction:
+        corners = rng.integers(0, 256, (2, 2, 3)).astype(np.uint8)
+        field = cv2.resize(corners, (width, height), interpolation=cv2.INTER_LINEAR)
+        noise = cv2.resize(rng.integers(-20, 21, (height // 16 + 1, width // 16 + 1, 3)).astype(np.int16),
+                           (width, height), interpolation=cv2.INTER_LINEAR)
+        return np.clip(field.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    base = bases[rng.integers(len(bases))]
+    h, w = base.shape[:2]
+    scale = rng.uniform(0.5, 1.0)
+    cw, ch = max(8, int(w * scale)), max(8, int(h * scale))
+    x, y = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+    crop = base[y:y + ch, x:x + cw]
+    flip = int(rng.integers(-1, 3))  # -1 both, 0 vertical, 1 horizontal, 2 none
+    if flip != 2:
+        crop = cv2.flip(crop, flip)
+    image = cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
+    gains, offsets = rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3)
+    table = np.clip(np.arange(256)[:, None] * gains + offsets, 0, 255).astype(np.uint8)
+    return cv2.LUT(image, table.reshape(1, 256, 3))
 
 
 def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible_fraction: float,

@@ -46,7 +46,7 @@ from quickseg_msgs.srv import DetectInstances, TeachItem
 from .bringup import ProcessGraph, parse_override
 from .child_eval import Confusion, PredictedInstance, average_precision_50, load_rendered_clutter, overlay
 from .image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
-from .plots import save_curves
+from .plots import save_panels
 from .progress import Progress, format_duration
 from .recording import SAMPLE_RECORDING, load_recording
 from .ros_helpers import latched_qos, reliable_qos, use_shipped_dds_profile
@@ -239,17 +239,17 @@ def tutor_report(cell: Cell, recording, report: Path) -> dict:
 
 
 def training_curve(cell: Cell, report: Path) -> None:
+    """Loss and validation mIoU (held-out synthetic scenes) against time, from TrainerStatus."""
     with cell.lock:
         status = list(cell.status)
     if not status:
         return
-    times = [t / 60 for t, _ in status]
-    save_curves(report / "training_curve.png", {"loss": (times, [s.loss for _, s in status])},
-                "minutes since start", "training loss", "Child training loss (online)")
+    panels = [("training loss", [t / 60 for t, _ in status], [s.loss for _, s in status])]
     valid = [(t / 60, s.validation_miou) for t, s in status if not math.isnan(s.validation_miou)]
     if valid:
-        save_curves(report / "validation_miou.png", {"validation mIoU": tuple(zip(*valid))},
-                    "minutes since start", "mIoU (%) on held-out synthetic scenes", "Child validation mIoU")
+        panels.append(("validation mIoU (%)", [t for t, _ in valid], [v for _, v in valid]))
+    save_panels(report / "training_curve.png", panels, "minutes since the graph started",
+                "Child trained online while the items were taught")
 
 
 def main(argv=None) -> None:

@@ -12,6 +12,8 @@ from typing import Callable, Optional, Sequence
 import cv2
 import numpy as np
 
+from .fusion import box_iou
+
 
 Box = tuple[int, int, int, int]
 
@@ -35,32 +37,51 @@ class Detection:
 
 
 def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
-                     min_pixels: int) -> list[tuple[np.ndarray, float]]:
-    """One class's mask -> instance masks: pixels inside boxes go to the box whose centre is
-    nearest (in units of its size), so a pixel shared by overlapping boxes belongs to one
-    instance; mask pixels outside every box form instances of their own connected components."""
-    h, w = class_mask.shape
-    owner = np.full((h, w), -1, np.int32)
-    if len(boxes):
-        ys, xs = np.nonzero(class_mask)
-        best = np.full(xs.shape, np.inf)
-        for k, (bx, by, bw, bh) in enumerate(boxes):
-            inside = (xs >= bx) & (xs < bx + bw) & (ys >= by) & (ys < by + bh)
-            distance = np.hypot((xs + 0.5 - bx - bw / 2) / max(bw, 1), (ys + 0.5 - by - bh / 2) / max(bh, 1))
-            take = inside & (distance < best)
-            best[take] = distance[take]
-            owner[ys[take], xs[take]] = k
+                     min_pixels: int, duplicate_iou: float = 0.5) -> list[tuple[np.ndarray, float]]:
+    """One class's mask -> instance masks, one connected component at a time: a component
+    that holds two or more of the tutor's boxes (touching items of one class) is split among
+    them, each pixel to the box whose centre is nearest in units of its size, so pixels shared
+    by overlapping boxes belong to one instance; a component with one box or none stays whole
+    (the tutor's boxes are used only where they add information: on these benchmarks a
+    split on every box cut single items apart)."""
+    binary = class_mask.astype(np.uint8)
+    count, components, stats, _ = cv2.connectedComponentsWithStats(binary)
+    boxes = np.asarray(boxes, np.int64).reshape(-1, 4)
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    order = np.argsort(-scores, kind="stable")
+    kept: list[int] = []  # the tutor may report one item twice: keep the better of near-duplicates
+    for k in order:
+        if all(box_iou(tuple(boxes[k]), tuple(boxes[j])) <= duplicate_iou for j in kept):
+            kept.append(int(k))
+    fallback_score = 0.5 * float(np.max(scores, initial=0.5))
     instances = []
-    for k in range(len(boxes)):
-        mask = owner == k
-        if mask.sum() >= min_pixels:
-            instances.append((mask, float(scores[k])))
-    leftover = (class_mask & (owner < 0)).astype(np.uint8)
-    if leftover.any():
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(leftover)
-        for c in range(1, count):
-            if stats[c, cv2.CC_STAT_AREA] >= min_pixels:
-                instances.append((labels == c, 0.5 * float(np.max(scores, initial=0.5))))
+    for c in range(1, count):
+        x, y, w, h, area = stats[c]
+        if area < min_pixels:
+            continue
+        component = components[y:y + h, x:x + w] == c
+        members = []  # boxes with most of their mask pixels in this component
+        for k in kept:
+            bx, by, bw, bh = boxes[k]
+            window = components[max(by, 0):max(by + bh, 0), max(bx, 0):max(bx + bw, 0)]
+            inside = np.count_nonzero(window == c)
+            if inside >= min_pixels and inside >= 0.5 * np.count_nonzero(window):
+                members.append(k)
+        if len(members) < 2:
+            mask = np.zeros(class_mask.shape, bool)
+            mask[y:y + h, x:x + w] = component
+            instances.append((mask, float(scores[members[0]]) if members else fallback_score))
+            continue
+        ys, xs = np.nonzero(component)
+        distances = np.stack([np.hypot((xs + x + 0.5 - bx - bw / 2) / max(bw, 1), (ys + y + 0.5 - by - bh / 2) / max(bh, 1))
+                              for bx, by, bw, bh in boxes[members]])
+        nearest = distances.argmin(axis=0)
+        for m, k in enumerate(members):
+            take = nearest == m
+            if take.sum() >= min_pixels:
+                mask = np.zeros(class_mask.shape, bool)
+                mask[ys[take] + y, xs[take] + x] = True
+                instances.append((mask, float(scores[k])))
     return instances
 
 

@@ -34,3 +34,23 @@ def save_curves(path: Path, series: dict[str, tuple[Sequence[float], Sequence[fl
     figure.savefig(path)
     plt.close(figure)
     return path
+
+
+def save_panels(path: Path, panels: list[tuple[str, Sequence[float], Sequence[float]]], xlabel: str,
+                title: str) -> Path:
+    """Panels stacked over one shared x axis: (y label, xs, ys) each, e.g. loss and mIoU
+    against time."""
+    figure, axes = plt.subplots(len(panels), 1, figsize=(7, 2.6 * len(panels)), dpi=110, sharex=True,
+                                squeeze=False)
+    for ax, (ylabel, xs, ys) in zip(axes[:, 0], panels):
+        ax.plot(list(xs), list(ys), marker="o" if len(xs) < 20 else None)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel(xlabel)
+    axes[0, 0].set_title(title)
+    figure.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path)
+    plt.close(figure)
+    return path

@@ -22,7 +22,7 @@ def solid_bank(classes=(1, 2, 3)):
 
 
 BASES = [np.full((240, 320, 3), BASE_COLOUR, np.uint8)]
-CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3)
+CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=False)
 
 
 def test_every_pixel_label_matches_the_image():
@@ -118,3 +118,19 @@ def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running
         assert any(4 in s.class_ids for s in later[-20:])
     fingerprints = [fingerprint(s) for s in scenes + later]
     assert len(set(fingerprints)) == len(fingerprints)
+
+
+def test_varied_bases_change_the_background_and_never_the_labels():
+    rng = np.random.default_rng(2)
+    config = ClutterConfig(size=(320, 240), min_visible_fraction=0.3)  # bases varied: the default
+    photo = [np.dstack([np.tile(np.arange(320, dtype=np.uint8)[None], (240, 1))] * 3)]
+    backgrounds = set()
+    for _ in range(12):
+        scene = synthesise(solid_bank(), photo, rng, config)
+        for class_id, colour in COLOURS.items():  # every item pixel still labelled by its class
+            labelled = scene.class_labels == class_id
+            assert np.all(scene.image[labelled] == colour), class_id
+        background = scene.class_labels == 0
+        assert background.any()
+        backgrounds.add(tuple(np.round(scene.image[background].mean(axis=0)).astype(int)))
+    assert len(backgrounds) == 12, "every scene's background differs"

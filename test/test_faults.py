@@ -97,6 +97,8 @@ def test_trainer_killed_at_random_instants_while_checkpointing_never_loads_a_cor
             assert resumed.state.labels == {1: "windex", 2: "crayons"}
         versions.append(max(int(p.stem.split("_")[1]) for p in checkpoints.glob("child_*.pt")))
     assert versions == sorted(versions) and versions[-1] > versions[0], versions  # it went on each time
+    print(f"\ntrainer: {KILLS} SIGKILLs while checkpointing, checkpoint versions {versions[0]}..{versions[-1]}, "
+          "no corrupt checkpoint visible or loaded")
 
 
 def test_annotator_killed_at_random_instants_keeps_whole_records_and_everything_acknowledged(tmp_path):
@@ -158,6 +160,8 @@ def test_annotator_killed_at_random_instants_keeps_whole_records_and_everything_
     lost = [k for k in acknowledged if (k[0], round(k[1], 6)) not in stored]
     assert not lost, f"{len(lost)} of {len(acknowledged)} published annotations are not in the store"
     assert len(acknowledged) >= KILLS
+    print(f"\nannotator: {KILLS} SIGKILLs while storing, {len(acknowledged)} annotations published, all of them "
+          f"among the {len(records)} whole records in the store, no stray file")
 
 
 @pytest.fixture
@@ -199,6 +203,8 @@ def test_a_full_disk_fails_writes_clearly_and_the_nodes_keep_serving(small_disk,
         assert call_service(teach, TeachItem.Request(label="windex", start=False)).success
         with ItemStore(small_disk / "store") as store:  # what was stored before the disk filled is whole
             assert len(store.load_all()) == len(store) == stored
+        print(f"\nfull disk: {stored} records stored, then {annotator.rejections['store write failed']} writes "
+              "refused with an error; teach_item and list_items kept answering; stored records intact")
 
         # the trainer on a full disk: checkpoint writes fail, training and the older checkpoint stay
         fill_store(tmp_path / "store", labels=("windex",))

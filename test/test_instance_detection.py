@@ -83,3 +83,14 @@ def test_detector_working_at_the_networks_size_returns_labels_at_the_images_size
     assert (found.label, found.box, found.pixels) == ("windex", (8, 10, 20, 10), 200)
     assert (detection.instance_labels == found.instance_id).sum() == 200
     assert set(np.unique(detection.class_labels)) == {0, 1}
+
+
+def test_a_component_with_one_box_stays_whole_and_duplicate_boxes_count_once():
+    mask = np.zeros((30, 40), bool)
+    mask[5:25, 5:35] = True  # one item; the tutor's box covers only its left part
+    (whole, score), = split_class_mask(mask, np.array([[5, 5, 12, 20]]), np.array([0.7]), min_pixels=5)
+    assert whole.sum() == mask.sum() and score == 0.7
+    # two near-identical boxes on one item: still one instance, with the better score
+    instances = split_class_mask(mask, np.array([[5, 5, 30, 20], [6, 5, 29, 20]]), np.array([0.6, 0.9]),
+                                 min_pixels=5)
+    assert [(int(m.sum()), s) for m, s in instances] == [(600, 0.9)]

@@ -168,3 +168,31 @@ def test_bad_checkpoints_are_refused_and_the_served_model_stays(detection_server
     assert not (tmp_path / "pwned").exists(), "the pickle's code ran"
     image = array_to_image_msg(np.zeros((48, 64, 3), np.uint8), "rgb8")
     assert call_service(detect, DetectInstances.Request(image=image)).success
+
+
+def test_streaming_mode_publishes_detections_and_an_overlay_for_the_cameras_frames(ros, tmp_path):
+    from quickseg_msgs.msg import InstanceArray
+
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)  # served from the folder at start
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value="cam3"),
+        Parameter("stream", value=True), Parameter("stream_rate_hz", value=5.0)]))
+    assert node.model is not None and node.model.version == 1
+    probe = ros.node("rviz")
+    detections, overlays = [], []
+    probe.create_subscription(InstanceArray, "/detections", detections.append, 10)
+    probe.create_subscription(Image, "/detections/overlay", overlays.append, 10)
+    camera = probe.create_publisher(Image, "/cam3/image_raw", 10)
+    frame = array_to_image_msg(np.full((48, 64, 3), 90, np.uint8), "rgb8")
+    frame.header.frame_id = "cam3_optical_frame"
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not (detections and overlays):
+        frame.header.stamp = probe.get_clock().now().to_msg()
+        camera.publish(frame)
+        time.sleep(0.2)
+    assert detections and overlays, "nothing streamed"
+    assert detections[0].header.frame_id == "cam3_optical_frame" and detections[0].model_version == 1
+    assert (overlays[0].width, overlays[0].height, overlays[0].encoding) == (64, 48, "rgb8")
+    reply = call_service(probe.create_client(DetectInstances, "/detect_instances"), DetectInstances.Request())
+    assert reply.success and reply.result.header.frame_id == "cam3_optical_frame"  # the latest camera frame
