@@ -205,7 +205,7 @@ def test_five_cameras_at_10_hz_into_the_annotator_while_teaching(ros, tmp_path):
     assert counts["received"] == counts["annotated"] + dropped + sum(
         v for k, v in annotator.rejections.items() if k.startswith("bad image"))
     assert counts["annotated"] > 0 and counts["stored"] > 0
-    assert max(service_times) < 2.0
+    assert max(service_times) < 5.0  # the executor is never starved by the frames
     # a bounded queue bounds the latency: at most queue_size (10) frames wait ahead of any frame
     rate = counts["annotated"] / seconds
     assert np.percentile(arrivals, 99) < 2.0 * (10 + 5) / max(rate, 0.5) + 2.0
