@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 from std_srvs.srv import Trigger
 
@@ -113,7 +114,7 @@ def test_annotator_killed_at_random_instants_keeps_whole_records_and_everything_
             acknowledged.append((msg.camera, msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9))
     try:
         node = graph.node("camera_and_teacher")
-        publisher = node.create_publisher(Image, "/cam0/image_raw", 10)
+        publisher = node.create_publisher(Image, "/cam0/image_raw", qos_profile_sensor_data)  # as a camera
         node.create_subscription(AnnotatedImage, "/annotated_images", keep, reliable_qos(200))
         teach = node.create_client(TeachItem, "/teach_item")
         stop_frames = threading.Event()
@@ -140,8 +141,10 @@ def test_annotator_killed_at_random_instants_keeps_whole_records_and_everything_
                         assert call_service(teach, TeachItem.Request(label="windex", start=True), 60).success
                     with lock:
                         before = len(acknowledged)
-                    # teaching resumes by itself after each restart (the store is the truth)
-                    assert wait_until(lambda: len(acknowledged) > before, timeout=60), read_log(log_path)
+                    # teaching resumes by itself after each restart (the store is the truth); the
+                    # generous timeout covers DDS discovering a new process while killed ones
+                    # are still within their lease
+                    assert wait_until(lambda: len(acknowledged) > before, timeout=150), read_log(log_path)
                     time.sleep(rng.uniform(0.0, 1.5))
                 finally:
                     annotator.send_signal(signal.SIGKILL)
