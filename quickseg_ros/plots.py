@@ -28,12 +28,7 @@ def save_curves(path: Path, series: dict[str, tuple[Sequence[float], Sequence[fl
     axes.set_title(title)
     axes.grid(alpha=0.3)
     axes.legend()
-    figure.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 def save_panels(path: Path, panels: list[tuple[str, Sequence[float], Sequence[float]]], xlabel: str,
@@ -48,6 +43,10 @@ def save_panels(path: Path, panels: list[tuple[str, Sequence[float], Sequence[fl
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(xlabel)
     axes[0, 0].set_title(title)
+    return _save(figure, path)
+
+
+def _save(figure, path: Path) -> Path:
     figure.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -35,7 +35,7 @@ from ..calibration import CalibrationError, load_calibration
 from ..camera_sources import BagSource, FolderSource, Frame, OpenCVSource, RawFrame, SourceError
 from ..image_conversion import array_to_image_msg
 from ..recording import SAMPLE_RECORDING, RecordingError, load_recording
-from ..ros_helpers import camera_info_msg, reliable_qos, spin_until_shutdown, use_shipped_dds_profile
+from ..ros_helpers import camera_info_msg, reliable_qos, run_node, spin_until_shutdown, use_shipped_dds_profile
 
 SOURCE_TYPES = ("sample", "folder", "bag", "opencv")
 TRIGGERS = ("timer", "platform_step")
@@ -238,19 +238,7 @@ class CameraDriver(Node):
 
 def main(args=None) -> None:
     """One camera driver (its parameters from --ros-args)."""
-    use_shipped_dds_profile()
-    rclpy.init(args=args)
-    try:
-        node = CameraDriver()
-    except ValueError as error:
-        print(f"camera_driver: {error}", file=sys.stderr)
-        rclpy.try_shutdown()
-        sys.exit(2)
-    executor = MultiThreadedExecutor()
-    executor.add_node(node)
-    spin_until_shutdown(executor)
-    node.destroy_node()
-    rclpy.try_shutdown()
+    run_node(CameraDriver, "camera_driver", args)
 
 
 def main_multi(args=None) -> None:
