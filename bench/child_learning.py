@@ -4,16 +4,17 @@ paper's Table IV (child vs PSPNet, two learning rates, four clutter levels, equa
 no forgetting when an item arrives late, instance AP50 against connected components, training
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
-    python bench/child_learning.py [--phases quick,forget,table4] [--quick-minutes 2,5,10,20]
-                                   [--table-minutes 2] [--forget-minutes 5]
+    python bench/child_learning.py [--phases quick,instances,forget,table4] [--quick-minutes 2,5,10]
+                                   [--table-minutes 1.5] [--forget-minutes 4]
 
 Teaching is the product's: the shipped tutor labels single-item images, its gate decides, and
-only accepted (image, fused mask) pairs reach the child. The 8 rendered items are taught from
+only accepted (image, fused mask) pairs reach a child. The 8 rendered items are taught from
 their turntable views in rendered_dev/teach; the 16 novel items with no rendering from
-composites of their one photo on empty platforms. One child learns all 24 items; it is scored
-on (a) the 30 rendered tote scenes (never used in training) and (b) 30 cluttered scenes of the
-20 novel items from bench/novel_clutter.py, which shares no code with the training synthesiser.
-The clock counts training and synthesis waits, never evaluation.
+composites of their one photo on empty platforms. As in a cell, each test has its own child,
+taught the items it holds: (a) the 30 rendered tote scenes (never used in training), learnt
+from the 8 rendered items' turntable views; (b) 30 cluttered scenes of the 20 novel items from
+bench/novel_clutter.py, which shares no code with the training synthesiser. The clock counts
+training and synthesis waits, never evaluation.
 """
 from __future__ import annotations
 
@@ -185,9 +186,14 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
 
 
 # ------------------------------------------------------------------ phases
-def instance_quality(child: ChildModel, tutor: TutorModel, test_sets, out: dict) -> None:
-    detector = InstanceDetector(child.probabilities_at_input_size, tutor_box_finder(tutor), child.labels)
-    for name, scenes in test_sets.items():
+def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, out: dict) -> None:
+    """AP50 of the paper's instance split (tutor boxes on the mosaic of masked regions) against
+    connected components, and the latency of the mosaic and of one whole masked image per class."""
+    results = {}
+    for way, mosaic in (("mosaic", True), ("per_class_images", False)):
+        detector = InstanceDetector(child.probabilities_at_input_size, tutor_box_finder(tutor), child.labels,
+                                    mosaic=mosaic)
+        detector.detect(scenes[0].image)  # warm-up
         latencies = []
 
         def with_tutor(image):
@@ -196,94 +202,126 @@ def instance_quality(child: ChildModel, tutor: TutorModel, test_sets, out: dict)
             latencies.append(1000 * (time.perf_counter() - start))
             return [PredictedInstance(i.class_id, i.score, detection.instance_labels == i.instance_id)
                     for i in detection.instances]
-        ours = average_precision_50(scenes, with_tutor, child.labels)
-        components = average_precision_50(scenes, lambda im: connected_component_instances(child.probabilities(im)),
-                                          child.labels)
-        out.setdefault("instances", {})[name] = {"tutor_boxes": ours, "connected_components": components,
-                                                 "latency_ms_p50": float(np.median(latencies)),
-                                                 "latency_ms_p90": float(np.percentile(latencies, 90))}
-        for k in range(2):
-            detection = detector.detect(scenes[k].image)
-            picture = overlay(scenes[k].image, detection.class_labels, child.labels,
-                              [(i.class_id, i.box) for i in detection.instances])
-            cv2.imwrite(str(RESULTS / f"child_detections_{name}_{k}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+        results[way] = {**average_precision_50(scenes, with_tutor, child.labels),
+                        "latency_ms_p50": float(np.median(latencies)),
+                        "latency_ms_p90": float(np.percentile(latencies, 90))}
+        if mosaic:
+            for k in range(2):
+                detection = detector.detect(scenes[k].image)
+                picture = overlay(scenes[k].image, detection.class_labels, child.labels,
+                                  [(i.class_id, i.box) for i in detection.instances])
+                cv2.imwrite(str(RESULTS / f"child_detections_{name}_{k}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    results["connected_components"] = average_precision_50(
+        scenes, lambda im: connected_component_instances(child.probabilities(im)), child.labels)
+    out.setdefault("instances", {})[name] = results
 
 
 def write_report(results: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "child.json").write_text(json.dumps(results, indent=1))
-    sets = results["test_sets"]
+    cells = results["cells"]
     lines = ["# The child on this machine: quick learning, Table IV, forgetting, instances, speed", "",
              f"Measured by `bench/child_learning.py` on {results['machine']} ({results['threads']} torch threads), "
              f"{results['date']}. Training at {TRAIN_SIZE[0]}x{TRAIN_SIZE[1]}, batch {BATCH}, bf16 autocast + "
              "channels_last; the clock counts training and waits for synthesis, never evaluation.", "",
              f"Teaching: the shipped tutor annotated {results['teaching']['annotated']} single-item images "
-             f"(turntable views of the 8 rendered items, platform composites of the 16 other novel items), "
-             f"its gate accepted {results['teaching']['accepted']}; only those reach the child. "
-             f"One child learns all {results['items']} items. mIoU is over the items present in each test set "
-             "(background excluded), from one confusion matrix per set:", "",
-             *[f"- **{name}**: {desc}" for name, desc in sets.items()], ""]
+             "(turntable views of the 8 rendered items, platform composites of the photos of the 16 other novel "
+             f"items), its gate accepted {results['teaching']['accepted']}; only those reach a child. As in a "
+             "cell, each test has its own child, taught the items that test holds. mIoU is over those items "
+             "(background excluded), from one confusion matrix per test set:", "",
+             *[f"- **{name}**: {cell['description']}" for name, cell in cells.items()], ""]
     quick = results.get("quick")
     if quick:
-        lines += ["## Quick learning (child, ResNet-18 from the tutor's backbone, lr 0.01, clutter 3+4+5)", "",
-                  "| minutes | images seen | images/s | " + " | ".join(f"{n} mIoU" for n in sets) + " |",
-                  "|---|---|---|" + "---|" * len(sets)]
-        for row in quick["rows"]:
-            lines.append(f"| {row['seconds'] / 60:g} | {row['images']} | {row['images_per_s']:.1f} | "
-                         + " | ".join(f"{row[n]['miou']:.1f}" for n in sets) + " |")
-        last = quick["rows"][-1]
-        lines += ["", "![quick learning](child_quick_learning.png)", "",
-                  f"Per item after {last['seconds'] / 60:g} min:", "",
-                  "| item | " + " | ".join(sets) + " |", "|---|" + "---|" * len(sets)]
-        items = sorted(set().union(*[last[n]["per_item"] for n in sets]))
-        for item in items:
-            lines.append(f"| {item} | " + " | ".join(f"{last[n]['per_item'][item]:.1f}" if item in last[n]["per_item"]
-                                                    else "" for n in sets) + " |")
-        lines.append("")
+        lines += ["## Quick learning (child ResNet-18 from the tutor's backbone, lr 0.01, clutter 3+4+5)", "",
+                  "mIoU of all the test's items; in brackets its `novel` items only (the rendered tote holds 4 "
+                  "`known` items, on which the tutor was trained class-agnostic).", "",
+                  "| test set | minutes | images seen | images/s | mIoU (novel only) |", "|---|---|---|---|---|"]
+        for name, rows in quick.items():
+            for row in rows:
+                lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['images']} | {row['images_per_s']:.1f} | "
+                             f"{row['miou']:.1f} ({row['novel_miou']:.1f}) |")
+        lines += ["", "![quick learning](child_quick_learning.png)", ""]
+        for name, rows in quick.items():
+            last = rows[-1]
+            lines += [f"Per item, {name}, after {last['seconds'] / 60:g} min:", "",
+                      "| item | IoU |", "|---|---|",
+                      *[f"| {item} | {value:.1f} |" for item, value in sorted(last["per_item"].items())], ""]
     if "instances" in results:
-        lines += ["## Instances (the quick-learning child at its last mark)", "",
+        lines += ["## Instances (each test's child at its last quick-learning mark)", "",
                   "| test set | mask AP50 tutor boxes | box AP50 tutor boxes | mask AP50 connected components | "
-                  "box AP50 connected components | detection ms p50 / p90 |", "|---|---|---|---|---|---|"]
+                  "box AP50 connected components | detection ms p50 / p90, mosaic | same, one masked image per class |",
+                  "|---|---|---|---|---|---|---|"]
         for name, r in results["instances"].items():
-            lines.append(f"| {name} | {r['tutor_boxes']['mask_ap50']:.1f} | {r['tutor_boxes']['box_ap50']:.1f} | "
-                         f"{r['connected_components']['mask_ap50']:.1f} | {r['connected_components']['box_ap50']:.1f} | "
-                         f"{r['latency_ms_p50']:.0f} / {r['latency_ms_p90']:.0f} |")
-        lines += ["", "Detection latency is all stages for one 640x480 image: child at 320x240, one batched tutor "
-                  "pass over every present class's masked image, instance split at 320x240, label images "
-                  "brought back to 640x480.", "",
+            m, c, b = r["mosaic"], r["connected_components"], r["per_class_images"]
+            lines.append(f"| {name} | {m['mask_ap50']:.1f} | {m['box_ap50']:.1f} | {c['mask_ap50']:.1f} | "
+                         f"{c['box_ap50']:.1f} | {m['latency_ms_p50']:.0f} / {m['latency_ms_p90']:.0f} | "
+                         f"{b['latency_ms_p50']:.0f} / {b['latency_ms_p90']:.0f} (AP50 {b['mask_ap50']:.1f}) |")
+        lines += ["", "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240, "
+                  "the tutor's boxes for every present class, the instance split, label images brought back "
+                  "to 640x480. Mosaic: each class's masked region cut out and packed into one image, one tutor "
+                  "pass whose cost follows the area the items cover; beside it, the paper's one whole masked "
+                  "image per class in one batch, measured in the same run.", "",
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
-                  "| minutes | old items mIoU (" + ", ".join(sets) + ") | late item IoU (" + ", ".join(sets) + ") |",
-                  "|---|---|---|"]
-        for row in forget["rows"]:
-            lines.append(f"| {row['seconds'] / 60:.1f} | " + " / ".join(f"{row['old'][n]:.1f}" for n in sets) + " | "
-                         + " / ".join(f"{row['late'][n]:.1f}" if row['late'][n] == row['late'][n] else "-"
-                                      for n in sets) + " |")
+                  "| test set | minutes | old items mIoU | late item IoU |", "|---|---|---|---|"]
+        for name, f in forget["cells"].items():
+            for row in f["rows"]:
+                late = f"{row['late']:.1f}" if row["late"] == row["late"] else "-"
+                lines.append(f"| {name} | {row['seconds'] / 60:.1f} | {row['old']:.1f} | {late} |")
         lines += ["", "Change of the old items' mIoU from the arrival to the end: "
-                  + ", ".join(f"{n} {forget['change'][n]:+.1f}" for n in sets)
+                  + ", ".join(f"{n} {f['change']:+.1f}" for n, f in forget["cells"].items())
                   + " points (target: no drop beyond 2 points).", ""]
     table = results.get("table4")
     if table:
         lines += [f"## Table IV: child vs PSPNet, {table['minutes']:g} min of training each, same stream", "",
-                  "| network | lr | clutter | images seen | images/s | " + " | ".join(f"{n} mIoU" for n in sets) + " |",
-                  "|---|---|---|---|---|" + "---|" * len(sets)]
+                  "| test set | network | lr | clutter | images seen | images/s | mIoU |",
+                  "|---|---|---|---|---|---|---|"]
         for row in table["rows"]:
-            lines.append(f"| {row['network']} | {row['lr']:g} | {row['clutter']} | {row['images']} | "
-                         f"{row['images_per_s']:.1f} | " + " | ".join(f"{row[n]['miou']:.1f}" for n in sets) + " |")
+            lines.append(f"| {row['cell']} | {row['network']} | {row['lr']:g} | {row['clutter']} | {row['images']} | "
+                         f"{row['images_per_s']:.1f} | {row['miou']:.1f} |")
         lines.append("")
+    previous = results.get("previous_layout", {})
+    if previous.get("table4") and not table:
+        old = previous["table4"]
+        lines += [f"## Table IV, earlier layout: one child learning all 24 items, {old['minutes']:g} min per row", "",
+                  "Measured before the synthesis changes of this report (items sized to the grid cell, every "
+                  "cell filled, no item colour jitter); not rerun since.", "",
+                  "| network | lr | clutter | images seen | images/s | rendered_tote mIoU | novel_clutter mIoU |",
+                  "|---|---|---|---|---|---|---|"]
+        for row in old["rows"]:
+            lines.append(f"| {row['network']} | {row['lr']:g} | {row['clutter']} | {row['images']} | "
+                         f"{row['images_per_s']:.1f} | {row['rendered_tote']['miou']:.1f} | "
+                         f"{row['novel_clutter']['miou']:.1f} |")
+        lines.append("")
+    if previous.get("forget") and not forget:
+        old = previous["forget"]
+        lines += [f"## No forgetting, earlier layout: `{old['late_item']}` taught after {old['arrival_s'] / 60:g} "
+                  "min to the 24-item child", "",
+                  "Change of the old items' mIoU from the arrival to 4 minutes later: "
+                  + ", ".join(f"{n} {v:+.1f}" for n, v in old["change"].items()) + " points.", ""]
     (RESULTS / "child.md").write_text("\n".join(lines) + "\n")
+
+
+def cell_row(row: dict, name: str, novel: set[str]) -> dict:
+    """A run's row for one test set, with the mIoU of its novel items alone."""
+    scores = row[name]
+    novel_values = [v for item, v in scores["per_item"].items() if item in novel]
+    return {"seconds": row["seconds"], "images": row["images"], "images_per_s": row["images_per_s"],
+            "miou": scores["miou"], "per_item": scores["per_item"],
+            "novel_miou": float(np.nanmean(novel_values)) if novel_values else float("nan")}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
                         help="any of quick, instances, forget, table4; 'report' rewrites child.md from child.json")
-    parser.add_argument("--quick-minutes", default="2,5,10,20")
-    parser.add_argument("--forget-minutes", type=float, default=5.0, help="before and after the late item")
-    parser.add_argument("--table-minutes", type=float, default=2.0)
+    parser.add_argument("--quick-minutes", default="2,5,10")
+    parser.add_argument("--forget-minutes", type=float, default=4.0, help="before and after the late item")
+    parser.add_argument("--table-minutes", type=float, default=1.5)
+    parser.add_argument("--cells", default="rendered_tote,novel_clutter", help="test sets whose children run")
     args = parser.parse_args(argv)
     if args.phases == "report":
         write_report(json.loads((RESULTS / "child.json").read_text()))
@@ -294,64 +332,86 @@ def main(argv=None) -> int:
     tutor = TutorModel.load()
     print("teaching: the tutor labels every single-item image ...", flush=True)
     taught, counts, rendered, novel = teaching_set(tutor)
-    labels = {k + 1: label for k, label in enumerate(sorted(taught))}
-    print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(labels)} items", flush=True)
+    print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
     bases = [cv2.resize(b, TRAIN_SIZE, interpolation=cv2.INTER_AREA) for b, path in
              zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
              if path.stem not in TEST_BACKGROUNDS]
-    test_sets = {"rendered_tote": load_rendered_clutter(DATA / "rendered_dev" / "clutter"),
-                 "novel_clutter": make_scenes(DATA, count=30)}
+    cells = {  # test set -> (its items, its scenes, description)
+        "rendered_tote": (sorted(rendered), load_rendered_clutter(DATA / "rendered_dev" / "clutter"),
+                          "the 30 rendered tote scenes of rendered_dev/clutter (true 3D occlusion, repeated "
+                          "instances); its child learns the 8 rendered items (4 `known`, 4 `novel`) from their "
+                          "turntable views"),
+        "novel_clutter": (sorted(novel), make_scenes(DATA, count=30),
+                          "30 piles of the 20 `novel` items from bench/novel_clutter.py (no grid, real sizes, "
+                          "repeats, perspective, tinted light, backgrounds training never uses); its child learns "
+                          "the 20 novel items"),
+    }
+    novel_items = set(novel)
+    chosen = args.cells.split(",")
+    if set(chosen) - set(cells):
+        parser.error(f"--cells: unknown test set(s) {sorted(set(chosen) - set(cells))}; known: {sorted(cells)}")
     results_path = RESULTS / "child.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    if results and "cells" not in results:  # the earlier layout: one child for both tests, 24 items
+        results = {"previous_layout": {k: results[k] for k in ("table4", "forget", "date") if k in results}}
     results.update({
         "machine": f"{platform.machine()} {torch.get_num_threads()}-thread CPU", "threads": torch.get_num_threads(),
-        "date": time.strftime("%Y-%m-%d"), "teaching": counts, "items": len(labels),
-        "test_sets": {"rendered_tote": "the 30 rendered tote scenes of rendered_dev/clutter (8 items, true 3D "
-                                       "occlusion, repeated instances)",
-                      "novel_clutter": "30 piles of the 20 novel items from bench/novel_clutter.py (no grid, real "
-                                       "sizes, repeats, perspective, tinted light, backgrounds training never uses)"}})
+        "date": time.strftime("%Y-%m-%d"), "teaching": counts,
+        "cells": {name: {"items": items, "description": desc} for name, (items, _, desc) in cells.items()}})
+    cells = {name: cell for name, cell in cells.items() if name in chosen}
     phases = args.phases.split(",")
     if "quick" in phases:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
-        rows, losses, trainer = run("child", 0.01, "3+4+5", marks, taught, labels, bases, test_sets, keep_model=True)
-        results["quick"] = {"rows": rows}
+        results.setdefault("quick", {})
+        for name, (items, scenes, _) in cells.items():
+            labels = {k + 1: label for k, label in enumerate(items)}
+            rows, _, trainer = run("child", 0.01, "3+4+5", marks, taught, labels, bases, {name: scenes},
+                                   keep_model=True)
+            results["quick"][name] = [cell_row(r, name, novel_items) for r in rows]
+            for old in (CHILD_DIR / name).glob("child_*.pt"):
+                old.unlink()
+            trainer.save(CHILD_DIR / name)  # for the instances phase, which can be rerun alone
+            write_report(results)
         save_curves(RESULTS / "child_quick_learning.png",
-                    {f"{n} mIoU": ([r["seconds"] / 60 for r in rows], [r[n]["miou"] for r in rows])
-                     for n in test_sets}, "training minutes (2 CPU cores)", "mIoU (%)",
-                    "Child learning 24 items online")
-        trainer.save(CHILD_DIR)  # for the instances phase, which can be rerun alone
+                    {f"{name} mIoU": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
+                     for name, rows in results["quick"].items()},
+                    "training minutes (2 CPU cores)", "mIoU (%)", "Each test's child learning its items online")
         write_report(results)
     if "quick" in phases or "instances" in phases:
-        newest = max(CHILD_DIR.glob("child_*.pt"), default=None)
-        if newest is None:
-            raise SystemExit("the instances phase needs the quick phase's child: run --phases quick first")
-        instance_quality(ChildModel.load(newest, TRAIN_SIZE), tutor, test_sets, results)
-        write_report(results)
+        for name, (_, scenes, _) in cells.items():
+            newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
+            if newest is None:
+                raise SystemExit("the instances phase needs the quick phase's children: run --phases quick first")
+            instance_quality(ChildModel.load(newest, TRAIN_SIZE), tutor, name, scenes, results)
+            write_report(results)
     if "forget" in phases:
         late = "expo_eraser"  # in both test sets
         arrival = 60 * args.forget_minutes
-        order = [l for l in sorted(taught) if l != late] + [late]  # the late item gets the next class id
-        forget_labels = {k + 1: label for k, label in enumerate(order)}
-        rows, _, _ = run("child", 0.01, "3+4+5", [arrival - 1, 2 * arrival], taught, forget_labels, bases, test_sets,
-                         seed=1, arrivals={arrival: late})
-        table = []
-        for row in rows:
-            old = {n: float(np.nanmean([v for k, v in row[n]["per_item"].items() if k != late])) for n in test_sets}
-            table.append({"seconds": row["seconds"], "old": old,
-                          "late": {n: row[n]["per_item"].get(late, float("nan")) for n in test_sets}})
-        results["forget"] = {"late_item": late, "arrival_s": arrival, "rows": table,
-                             "change": {n: table[-1]["old"][n] - table[0]["old"][n] for n in test_sets}}
-        write_report(results)
+        earlier = results.get("forget", {}).get("cells", {})
+        results["forget"] = {"late_item": late, "arrival_s": arrival, "cells": earlier}
+        for name, (items, scenes, _) in cells.items():
+            order = [i for i in items if i != late] + [late]  # the late item gets the next class id
+            labels = {k + 1: label for k, label in enumerate(order)}
+            rows, _, _ = run("child", 0.01, "3+4+5", [arrival - 1, 2 * arrival], taught, labels, bases,
+                             {name: scenes}, seed=1, arrivals={arrival: late})
+            table = [{"seconds": r["seconds"],
+                      "old": float(np.nanmean([v for k, v in r[name]["per_item"].items() if k != late])),
+                      "late": r[name]["per_item"].get(late, float("nan"))} for r in rows]
+            results["forget"]["cells"][name] = {"rows": table, "change": table[-1]["old"] - table[0]["old"]}
+            write_report(results)
     if "table4" in phases:
         rows = []
-        for network in ("child", "pspnet"):
-            for lr in (0.01, 0.001):
-                for clutter in CLUTTER_LEVELS:
-                    (row,), _, _ = run(network, lr, clutter, [60 * args.table_minutes], taught, labels, bases,
-                                       test_sets, seed=2)
-                    rows.append({"network": network, "lr": lr, "clutter": clutter, **row})
-                    results["table4"] = {"minutes": args.table_minutes, "rows": rows}
-                    write_report(results)
+        for name, (items, scenes, _) in cells.items():
+            labels = {k + 1: label for k, label in enumerate(items)}
+            for network in ("child", "pspnet"):
+                for lr in (0.01, 0.001):
+                    for clutter in CLUTTER_LEVELS:
+                        (row,), _, _ = run(network, lr, clutter, [60 * args.table_minutes], taught, labels, bases,
+                                           {name: scenes}, seed=2)
+                        rows.append({"cell": name, "network": network, "lr": lr, "clutter": clutter,
+                                     **cell_row(row, name, novel_items)})
+                        results["table4"] = {"minutes": args.table_minutes, "rows": rows}
+                        write_report(results)
     write_report(results)
     print(f"wrote {RESULTS / 'child.md'}")
     return 0

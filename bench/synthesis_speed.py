@@ -27,6 +27,21 @@ from quickseg_ros.tutor_data import load_views, read_rgb  # noqa: E402
 PAPER_MS = {3: 135, 4: 220, 5: 290}
 
 
+def make_bank(views, items: list[str], scale: float) -> ItemBank:
+    """The views cut out along their masks, at ``scale`` (the clutter generator brings the
+    cameras' 640x480 crops to the scene's resolution)."""
+    bank = ItemBank()
+    for view in views:
+        item = ItemView.from_annotation(items.index(view.label) + 1, view.image, view.mask)
+        if item is not None and scale != 1:
+            image = cv2.resize(item.image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            item = ItemView(item.class_id, image, cv2.resize(item.mask, image.shape[1::-1],
+                                                             interpolation=cv2.INTER_NEAREST))
+        if item is not None:
+            bank.add(item)
+    return bank
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
@@ -36,28 +51,39 @@ def main() -> None:
     cv2.setNumThreads(1)
 
     items = sorted(p.name for p in (options.data / "rendered_dev" / "teach").iterdir())
-    bank = ItemBank()
-    for class_id, view in ((items.index(v.label) + 1, v) for v in load_views(options.data, items)):
-        if (item := ItemView.from_annotation(class_id, view.image, view.mask)) is not None:
-            bank.add(item)
+    views = load_views(options.data, items)
+    banks = {1.0: make_bank(views, items, 1.0), 0.5: make_bank(views, items, 0.5)}
+    bank = banks[1.0]
     bases = [read_rgb(options.data / "arc2017" / "backgrounds" / f"{name}.jpg") for name in ("tote", "bin", "box")]
     rng = np.random.default_rng(0)
     rows = []
-    default_fill = ClutterConfig().cell_fill
+    settings = {  # name -> ClutterConfig fields besides grid and size
+        "paper grid: items one cell large, every cell filled": dict(
+            size_from="cell", cell_fill=1.0, max_empty_cell_fraction=0.0, item_colour_jitter=0.0),
+        "items 1.5 cells (overlapping), every cell filled": dict(
+            size_from="cell", cell_fill=1.5, max_empty_cell_fraction=0.0, item_colour_jitter=0.0),
+        "default: items at their camera size, up to half the cells empty, item colour jitter": {},
+    }
+    default = list(settings)[-1]
     # 640x480 as the paper; 320x240 is what the clutter generator makes for the trainer by default
-    cases = [((640, 480), f, g) for f in sorted({1.0, default_fill}) for g in (3, 4, 5)] + \
-        [((320, 240), default_fill, g) for g in (3, 4, 5)]
-    for size, fill, grid in cases:
-        config = ClutterConfig(grid_sizes=(grid,), size=size, cell_fill=fill)
+    cases = [((640, 480), name, g) for name in settings for g in (3, 4, 5)]
+    cases += [((320, 240), default, g) for g in (3, 4, 5)]
+    for size, name, grid in cases:
+        config = ClutterConfig(grid_sizes=(grid,), size=size, **settings[name])
         sized_bases = [cv2.resize(b, size, interpolation=cv2.INTER_AREA) for b in bases]
+        sized_bank = banks[size[0] / 640]
         for _ in range(5):
-            synthesise(bank, sized_bases, rng, config)  # warm-up
-        removed, start = 0, time.perf_counter()
+            synthesise(sized_bank, sized_bases, rng, config)  # warm-up
+        removed = pasted = 0
+        start = time.perf_counter()
         for _ in range(options.scenes):
-            removed += synthesise(bank, sized_bases, rng, config).removed
+            scene = synthesise(sized_bank, sized_bases, rng, config)
+            removed += scene.removed
+            pasted += len(scene.objects) + scene.removed
         ms = 1000 * (time.perf_counter() - start) / options.scenes
-        rows.append((size, fill, grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, removed / options.scenes))
-        print(f"{size[0]}x{size[1]}, fill {fill:g}, M={grid}: {ms:.2f} ms per scene, {PAPER_MS[grid] / ms:.0f}x the "
+        rows.append((size, name, grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, pasted / options.scenes,
+                     removed / options.scenes))
+        print(f"{size[0]}x{size[1]}, {name}, M={grid}: {ms:.2f} ms per scene, {PAPER_MS[grid] / ms:.0f}x the "
               f"paper's {PAPER_MS[grid]} ms (at 640x480), {removed / options.scenes:.1f} objects dropped per scene",
               flush=True)
 
@@ -65,20 +91,19 @@ def main() -> None:
              f"Machine: {platform.processor() or platform.machine()}, OpenCV {cv2.__version__} on one thread, "
              f"{options.scenes} scenes per row, item bank of {len(bank)} views of {len(items)} items in "
              "RAM, tote/bin/box bases. Produced by `python bench/synthesis_speed.py`.", "",
-             "| scene size | item size (cell sizes) | grid M | ms per scene (this machine, 1 core) | paper, ms (640x480) | "
-             "speed-up | objects dropped per scene |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {z[0]}x{z[1]} | {f:g}{' (default)' if f == default_fill else ''} | {g} | {ms:.2f} | {p} | "
-              f"{s:.0f}x{'' if z == (640, 480) else ' (not comparable: smaller scenes)'} | {d:.1f} |"
-              for z, f, g, ms, p, s, d in rows]
-    best = max(s for z, f, g, ms, p, s, d in rows if z == (640, 480) and f == default_fill)
-    worst = min(s for z, f, g, ms, p, s, d in rows if z == (640, 480) and f == default_fill)
-    lines += ["", "Item size: an item's longer side before jitter, in cell sizes; at the default items overlap "
-              "as in a tote and the visibility rule drops some. Each item is warped once (RGB + alpha, "
-              "rotation + scale) into its rotated bounding box, channels are split and the mask thresholded "
-              "by OpenCV, labels are painted in uint8 and looked up with cv2.LUT; the warp is most of what "
-              f"is left. At 640x480 and the default item size: {worst:.0f}-{best:.0f}x the paper's speed per core "
-              f"(target 50x: {'reached' if worst >= 50 else 'not reached'}).", ""]
+             "| scene size | items | grid M | ms per scene (this machine, 1 core) | paper, ms (640x480) | "
+             "speed-up | items pasted per scene | dropped per scene |",
+             "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {z[0]}x{z[1]} | {n} | {g} | {ms:.2f} | {p} | "
+              f"{s:.0f}x{'' if z == (640, 480) else ' (not comparable: smaller scenes)'} | {c:.1f} | {d:.1f} |"
+              for z, n, g, ms, p, s, c, d in rows]
+    at_default = [s for z, n, g, ms, p, s, c, d in rows if z == (640, 480) and n == default]
+    lines += ["", "Each item is warped once (RGB + alpha, rotation + scale) into its rotated bounding box, channels "
+              "are split and the mask thresholded by OpenCV, labels are painted in uint8 and looked up with "
+              "cv2.LUT; the warp is most of what is left. Items keep the size the cameras saw them at by default "
+              "(in a tote a small item stays small), so the cost per item no longer grows with the cell. "
+              f"At 640x480 and the default settings: {min(at_default):.0f}-{max(at_default):.0f}x the paper's "
+              f"speed per core (target 50x: {'reached' if min(at_default) >= 50 else 'not reached'}).", ""]
     options.out.parent.mkdir(parents=True, exist_ok=True)
     options.out.write_text("\n".join(lines))
     print(f"wrote {options.out}")

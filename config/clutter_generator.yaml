@@ -7,7 +7,11 @@ clutter_generator:
     height: 240
     grid_sizes: [3, 4, 5]
     min_visible_fraction: 0.3
-    cell_fill: 1.5
+    size_from: view            # items keep the size the cameras saw them at; "cell": the paper's grid cell
+    scale_range: [0.7, 1.3]
+    cell_fill: 1.5             # used with size_from "cell"
+    max_empty_cell_fraction: 0.5
+    item_colour_jitter: 0.35
     rate_hz: 10.0
     workers: 1
     store_poll_s: 1.0

@@ -9,5 +9,6 @@ detection_server:
     max_pixels: 16777216
     min_instance_pixels: 80
     box_threshold: 0.3
+    tutor_mosaic: true         # one tutor pass over all classes' masked regions; false = one image per class
     frame_stale_s: 2.0
     torch_threads: 0

@@ -169,9 +169,9 @@ def connected_component_instances(probabilities: np.ndarray, min_pixels: int = 8
 
 
 def tutor_box_finder(tutor, box_threshold: float = 0.3) -> Callable:
-    """The instance detector's ``find_boxes`` from a TutorModel: one batched pass."""
+    """The instance detector's ``find_boxes`` from a TutorModel: boxes at each image's own scale."""
     def find_boxes(images: list[np.ndarray]):
-        return [(p.boxes, p.scores) for p in tutor.predict(images, box_threshold)]
+        return tutor.find_boxes(images, box_threshold)
     return find_boxes
 
 

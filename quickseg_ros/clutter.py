@@ -78,8 +78,19 @@ class ItemBank:
 class ClutterConfig:
     grid_sizes: tuple[int, ...] = (3, 4, 5)
     size: tuple[int, int] = (640, 480)  # output width, height
-    scale_range: tuple[float, float] = (0.8, 1.25)  # x the size that fills a cell
+    scale_range: tuple[float, float] = (0.7, 1.3)  # x the size the item is given (see size_from)
     cell_fill: float = 1.5  # an item's longer side, before jitter, in cell sizes: items overlap, as in a tote
+    # "view": items keep the size the cameras saw them at (x scale_range), so a small item stays
+    # small beside a big one, as in a tote; "cell": sized to the grid cell (x cell_fill), the
+    # paper's grid. On the rendered tote "view" and the two settings below took the child from
+    # 28 to 37 mIoU after 5 minutes (bench/results/child.md).
+    size_from: str = "view"
+    # Each scene leaves a random share (up to this) of its cells empty: a tote shows its floor
+    # and walls, and a child that never saw background between items labels them as items.
+    max_empty_cell_fraction: float = 0.5
+    # Each pasted item's colours scaled by a random brightness (1 +- this) and per-channel gain
+    # (1 +- half this): the cell's platform lighting is not the tote's.
+    item_colour_jitter: float = 0.35
     rotation_deg: float = 180.0  # rotation jitter, +-
     position_jitter: float = 0.25  # of a cell, +-
     min_visible_fraction: float = 0.3
@@ -88,6 +99,14 @@ class ClutterConfig:
     # fixed photos it took a tote it had never seen for items (bench/results/child.md).
     vary_bases: bool = True
     made_up_base_fraction: float = 0.25
+
+    def __post_init__(self):
+        if self.size_from not in ("view", "cell"):
+            raise ValueError(f"size_from must be 'view' or 'cell', got {self.size_from!r}")
+        if not 0.0 <= self.max_empty_cell_fraction < 1.0 or not 0.0 <= self.item_colour_jitter < 1.0:
+            raise ValueError("max_empty_cell_fraction and item_colour_jitter must be in [0, 1)")
+        if len(self.scale_range) != 2 or not 0.0 < self.scale_range[0] <= self.scale_range[1]:
+            raise ValueError(f"scale_range must be [low, high] with 0 < low <= high, got {list(self.scale_range)}")
 
 
 @dataclass
@@ -182,14 +201,25 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
             base = cv2.resize(base, (width, height), interpolation=cv2.INTER_AREA)
     grid = int(config.grid_sizes[rng.integers(len(config.grid_sizes))])
     cell_w, cell_h = width / grid, height / grid
+    empty_fraction = rng.uniform(0.0, config.max_empty_cell_fraction) if config.max_empty_cell_fraction else 0.0
     objects = []
     for row in range(grid):
         for col in range(grid):
+            if empty_fraction and rng.random() < empty_fraction:
+                continue
             view = bank.pick(rng)
             cx = (col + 0.5 + rng.uniform(-config.position_jitter, config.position_jitter)) * cell_w
             cy = (row + 0.5 + rng.uniform(-config.position_jitter, config.position_jitter)) * cell_h
-            longer = config.cell_fill * max(cell_w, cell_h) * rng.uniform(*config.scale_range)
+            if config.size_from == "view":
+                longer = max(view.mask.shape) * rng.uniform(*config.scale_range)
+            else:
+                longer = config.cell_fill * max(cell_w, cell_h) * rng.uniform(*config.scale_range)
             obj = place(view, width, height, cx, cy, longer, rng.uniform(-config.rotation_deg, config.rotation_deg))
+            if obj is not None and config.item_colour_jitter:
+                jitter = config.item_colour_jitter
+                gains = rng.uniform(1 - jitter, 1 + jitter) * rng.uniform(1 - jitter / 2, 1 + jitter / 2, 3)
+                table = np.clip(np.arange(256)[:, None] * gains, 0, 255).astype(np.uint8).reshape(1, 256, 3)
+                obj.image = cv2.LUT(obj.image, table)
             if obj is not None:
                 objects.append(obj)
     return drop_occluded(base, objects, config.min_visible_fraction, grid)

@@ -1,7 +1,11 @@
 """Instance detection (Kumar & Behera, Sec. III-E): the child's class labels give one masked
-image per present class, the tutor finds every instance's box in those images (one batched
-pass, so the cost does not grow with the number of classes present), and each instance is its
-box intersected with its class mask. Plain Python.
+image per present class, the tutor finds every instance's box in those images, and each
+instance is its box intersected with its class mask. Plain Python.
+
+The masked images are mostly black, and on a CPU the tutor's cost is its input's area, so
+each class's masked region is cut out and all of them are packed, apart, into one mosaic: one
+tutor pass whose cost follows the area the items cover, not the number of classes present
+(eight classes in a tote cost about two frames' worth instead of eight).
 """
 from __future__ import annotations
 
@@ -34,6 +38,81 @@ class Detection:
     class_labels: np.ndarray  # uint16 (H, W), 0 = background
     instance_labels: np.ndarray  # uint16 (H, W), 0 = none
     inference_ms: float
+
+
+@dataclass(frozen=True)
+class Tile:
+    """One class's masked region in the mosaic."""
+    class_id: int
+    x: int  # the region's left edge in the image
+    y: int
+    width: int
+    height: int
+    mosaic_x: int  # where it sits in the mosaic
+    mosaic_y: int
+
+    def holds(self, cx: float, cy: float) -> bool:
+        return (self.mosaic_x <= cx < self.mosaic_x + self.width) and (self.mosaic_y <= cy < self.mosaic_y + self.height)
+
+
+def shelf_pack(sizes: Sequence[tuple[int, int]], width: int, gap: int) -> tuple[list[tuple[int, int]], int]:
+    """(w, h) rectangles, each at most ``width`` wide -> their top-left corners in a strip of that
+    width, ``gap`` pixels apart (tallest first, left to right, shelf by shelf), and the strip's
+    height."""
+    order = sorted(range(len(sizes)), key=lambda k: -sizes[k][1])
+    corners: list[tuple[int, int]] = [(0, 0)] * len(sizes)
+    x = y = shelf_height = 0
+    for k in order:
+        w, h = sizes[k]
+        if w > width:
+            raise ValueError(f"a {w} pixel wide region does not fit a {width} pixel wide mosaic")
+        if x and x + w > width:
+            x, y, shelf_height = 0, y + shelf_height + gap, 0
+        corners[k] = (x, y)
+        x += w + gap
+        shelf_height = max(shelf_height, h)
+    return corners, (y + shelf_height if sizes else 0)
+
+
+def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Sequence[int], margin: int = 4,
+                  gap: int = 16, multiple: int = 32) -> tuple[np.ndarray, list[Tile]]:
+    """Each class's masked image cut to its mask's box (+ ``margin``), packed ``gap`` pixels
+    apart (black, so the tutor never joins two tiles) into one image as wide as ``image``,
+    padded to a multiple of ``multiple`` (the tutor's stride)."""
+    h, w = image.shape[:2]
+    regions = []
+    for mask in masks:
+        x, y, bw, bh = cv2.boundingRect(mask.astype(np.uint8))
+        x0, y0 = max(0, x - margin), max(0, y - margin)
+        regions.append((x0, y0, min(w, x + bw + margin) - x0, min(h, y + bh + margin) - y0))
+    width = -(-w // multiple) * multiple
+    corners, height = shelf_pack([(rw, rh) for _, _, rw, rh in regions], width, gap)
+    mosaic = np.zeros((max(multiple, -(-height // multiple) * multiple), width, 3), np.uint8)
+    tiles = []
+    for class_id, mask, (x0, y0, rw, rh), (mx, my) in zip(class_ids, masks, regions, corners):
+        window = (slice(y0, y0 + rh), slice(x0, x0 + rw))
+        cv2.copyTo(image[window], mask[window].astype(np.uint8), mosaic[my:my + rh, mx:mx + rw])
+        tiles.append(Tile(int(class_id), x0, y0, rw, rh, mx, my))
+    return mosaic, tiles
+
+
+def boxes_per_tile(tiles: Sequence[Tile], boxes: np.ndarray, scores: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The tutor's boxes on the mosaic -> each tile's boxes (those centred in it), clipped to it
+    and moved back to image coordinates."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    centres = boxes[:, :2] + boxes[:, 2:] / 2
+    result = []
+    for tile in tiles:
+        inside = [k for k, (cx, cy) in enumerate(centres) if tile.holds(cx, cy)]
+        picked = boxes[inside].copy()
+        x0 = np.clip(picked[:, 0], tile.mosaic_x, tile.mosaic_x + tile.width)
+        y0 = np.clip(picked[:, 1], tile.mosaic_y, tile.mosaic_y + tile.height)
+        x1 = np.clip(picked[:, 0] + picked[:, 2], tile.mosaic_x, tile.mosaic_x + tile.width)
+        y1 = np.clip(picked[:, 1] + picked[:, 3], tile.mosaic_y, tile.mosaic_y + tile.height)
+        moved = np.stack([x0 - tile.mosaic_x + tile.x, y0 - tile.mosaic_y + tile.y, x1 - x0, y1 - y0], axis=1)
+        result.append((moved, scores[inside]))
+    return result
 
 
 def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
@@ -89,12 +168,15 @@ class InstanceDetector:
     """child (image -> class probabilities) + tutor (masked images -> boxes) = instances."""
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Callable, labels: dict[int, str],
-                 min_pixels: int = 80, box_threshold: float = 0.3):
+                 min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True):
         """``segment``: RGB image -> (C, h, w) class probabilities (index = class id, 0 = background),
         at the image's size or smaller: then the detector works at (h, w) and brings the label
         images back to the image's size at the end (cheaper, and the boxes come out as fine).
-        ``find_boxes``: list of RGB images -> list of (boxes (K, 4), scores (K,)), one batched pass."""
-        self.segment, self.find_boxes, self.labels = segment, find_boxes, labels
+        ``find_boxes``: list of RGB images of any size -> list of (boxes (K, 4), scores (K,)) in
+        each image's own pixels; the detector calls it once, with one mosaic of every present
+        class's masked region; with ``mosaic`` off, with every class's whole masked image (a
+        GPU, whose cost is not the input's area, may prefer that)."""
+        self.segment, self.find_boxes, self.labels, self.mosaic = segment, find_boxes, labels, mosaic
         self.min_pixels, self.box_threshold = min_pixels, box_threshold
 
     def detect(self, image: np.ndarray, target_labels: Optional[Sequence[str]] = None,
@@ -112,8 +194,13 @@ class InstanceDetector:
             wanted = set(target_labels)
             present = [c for c in present if self.labels.get(c) in wanted]
         masks = [class_map == c for c in present]
-        masked = [np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks]
-        box_sets = self.find_boxes(masked) if masked else []
+        box_sets = []
+        if masks and self.mosaic:
+            mosaic, tiles = masked_mosaic(image, masks, present)
+            (boxes, scores), = self.find_boxes([mosaic])
+            box_sets = boxes_per_tile(tiles, boxes, scores)
+        elif masks:
+            box_sets = self.find_boxes([np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks])
         instance_labels = np.zeros(class_map.shape, np.uint16)
         found = [(0, 0.0)]  # instance id k -> (class id, score)
         for class_id, mask, (boxes, scores) in zip(present, masks, box_sets):

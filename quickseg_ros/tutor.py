@@ -109,7 +109,7 @@ class TutorModel:
 
     def predict(self, images: Sequence[np.ndarray], box_threshold: float = 0.3) -> list[TutorPrediction]:
         """One batched pass over whole images (any sizes): coarse masks and every instance's box,
-        at each image's own size. The instance detector uses this on masked images."""
+        at each image's own size, the image resized to the network's input size first."""
         if not images:
             return []
         W, H = self.input_size
@@ -123,6 +123,24 @@ class TutorModel:
             predictions.append(TutorPrediction(cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR),
                                                boxes, scores.numpy()))
         return predictions
+
+    @torch.inference_mode()
+    def find_boxes(self, images: Sequence[np.ndarray], box_threshold: float = 0.3) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Every instance's box in each image, run at the image's own size (padded with black to
+        a multiple of 32), so items keep their pixel scale: what the instance detector's mosaic
+        of masked regions needs. Images of one size share one batched pass."""
+        padded = [cv2.copyMakeBorder(im, 0, -im.shape[0] % 32, 0, -im.shape[1] % 32, cv2.BORDER_CONSTANT, value=0)
+                  for im in images]
+        results: list = [None] * len(images)
+        for shape in dict.fromkeys(p.shape for p in padded):
+            members = [k for k, p in enumerate(padded) if p.shape == shape]
+            x = normalise(torch.from_numpy(np.stack([padded[k] for k in members])))
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.use_bf16):
+                out = self.network(x.contiguous(memory_format=torch.channels_last))
+            decoded = decode_boxes(out["heatmap"], out["size"], out["offset"], Tutor.STRIDE, box_threshold)
+            for k, (boxes, scores) in zip(members, decoded):
+                results[k] = (boxes.numpy(), scores.numpy())
+        return results
 
     def annotate(self, images: Sequence[np.ndarray], zoom: float = 1.6,
                  box_threshold: float = 0.3) -> list[TutorPrediction]:

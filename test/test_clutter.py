@@ -22,7 +22,8 @@ def solid_bank(classes=(1, 2, 3)):
 
 
 BASES = [np.full((240, 320, 3), BASE_COLOUR, np.uint8)]
-CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=False)
+# exact colours: no base variation, no item colour jitter
+CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=False, item_colour_jitter=0.0)
 
 
 def test_every_pixel_label_matches_the_image():
@@ -41,6 +42,46 @@ def test_every_pixel_label_matches_the_image():
             own = scene.instance_labels == k
             assert own.any() and np.all(scene.class_labels[own] == obj.class_id)
         assert scene.class_ids == sorted(set(np.unique(scene.class_labels)) - {0})
+
+
+def test_item_colour_jitter_changes_each_items_colours_not_its_labels():
+    config = ClutterConfig(size=(320, 240), vary_bases=False, item_colour_jitter=0.35, max_empty_cell_fraction=0.0)
+    rng = np.random.default_rng(1)
+    changed = 0
+    for _ in range(5):
+        scene = synthesise(solid_bank(), BASES, rng, config)
+        assert np.all(scene.image[scene.class_labels == 0] == BASE_COLOUR)
+        for k, obj in enumerate(scene.objects, start=1):
+            pixels = scene.image[scene.instance_labels == k]
+            # interior pixels of a solid item: one colour, scaled from its class colour
+            colours, counts = np.unique(pixels, axis=0, return_counts=True)
+            main = colours[counts.argmax()]
+            truth = np.array(COLOURS[obj.class_id])
+            assert np.all((main == 0) == (truth == 0)), "a channel that was dark stays dark"
+            changed += int(not np.array_equal(main, truth))
+    assert changed > 10, "the jitter changed most items' colours"
+
+
+def test_items_keep_the_size_the_cameras_saw_and_some_cells_stay_empty():
+    bank = solid_bank(classes=(1,))
+    view_pixels = {int(v.mask.sum()) for v in bank._views[1]}
+    for grid in (3, 4):  # whatever the grid, each item as large as its view (cells' centres keep them in frame)
+        config = ClutterConfig(size=(320, 240), grid_sizes=(grid,), vary_bases=False, size_from="view",
+                               scale_range=(1.0, 1.0), rotation_deg=0.0, position_jitter=0.0, min_visible_fraction=0.0,
+                               max_empty_cell_fraction=0.0)
+        scene = synthesise(bank, BASES, np.random.default_rng(2), config)
+        assert len(scene.objects) == grid * grid
+        for obj in scene.objects:
+            assert min(abs(obj.pasted_pixels - p) / p for p in view_pixels) < 0.05
+    empty = ClutterConfig(size=(320, 240), vary_bases=False, max_empty_cell_fraction=0.9, min_visible_fraction=0.0)
+    rng = np.random.default_rng(3)
+    pasted = [(len(s.objects) + s.removed) / s.grid_size ** 2 for s in (synthesise(bank, BASES, rng, empty)
+                                                                        for _ in range(40))]
+    assert 0.35 < np.mean(pasted) < 0.75 and min(pasted) < 0.3, "on average about 45 % of the cells stay empty"
+    with pytest.raises(ValueError, match="size_from"):
+        ClutterConfig(size_from="tote")
+    with pytest.raises(ValueError, match="scale_range"):
+        ClutterConfig(scale_range=(1.2, 0.8))
 
 
 def square(class_id, x, y, size, colour_class=None):
@@ -122,7 +163,7 @@ def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running
 
 def test_varied_bases_change_the_background_and_never_the_labels():
     rng = np.random.default_rng(2)
-    config = ClutterConfig(size=(320, 240), min_visible_fraction=0.3)  # bases varied: the default
+    config = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, item_colour_jitter=0.0)  # bases varied
     photo = [np.dstack([np.tile(np.arange(320, dtype=np.uint8)[None], (240, 1))] * 3)]
     backgrounds = set()
     for _ in range(12):

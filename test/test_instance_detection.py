@@ -1,7 +1,8 @@
 """Instances from class labels and boxes: shared pixels go to one instance, misses are kept."""
 import numpy as np
+import pytest
 
-from quickseg_ros.instance_detection import InstanceDetector, split_class_mask
+from quickseg_ros.instance_detection import InstanceDetector, boxes_per_tile, masked_mosaic, shelf_pack, split_class_mask
 
 
 def test_two_touching_items_of_one_class_become_two_instances():
@@ -32,28 +33,36 @@ def test_mask_pixels_outside_every_box_form_their_own_instance():
     assert instances[1][1] < instances[0][1]
 
 
+def colour_tutor(scores_by_colour: dict[tuple[int, int, int], float], calls: list):
+    """A perfect tutor for painted test images: one box around each non-black colour it is
+    shown, wherever the mosaic put it, scored by colour."""
+    def find_boxes(images):
+        calls.append([image.shape for image in images])
+        results = []
+        for image in images:
+            boxes, scores = [], []
+            for colour, score in scores_by_colour.items():
+                ys, xs = np.nonzero((image == colour).all(axis=2))
+                if len(xs):
+                    boxes.append([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1])
+                    scores.append(score)
+            results.append((np.array(boxes, float).reshape(-1, 4), np.array(scores, float)))
+        return results
+    return find_boxes
+
+
 def test_detector_uses_one_tutor_pass_for_all_classes_and_filters_labels():
     image = np.full((30, 60, 3), 200, np.uint8)
+    image[5:15, 5:15], image[5:15, 15:25], image[18:28, 35:50] = (255, 0, 0), (0, 255, 0), (0, 0, 255)
     probabilities = np.zeros((3, 30, 60), np.float32)
     probabilities[0] = 1.0
     probabilities[1, 5:15, 5:25], probabilities[0, 5:15, 5:25] = 0.9, 0.1  # two touching class-1 items
     probabilities[2, 18:28, 35:50], probabilities[0, 18:28, 35:50] = 0.8, 0.2
     calls = []
-
-    def find_boxes(masked_images):
-        calls.append(len(masked_images))
-        results = []
-        for masked in masked_images:
-            if masked[10, 10].any():
-                results.append((np.array([[5, 5, 10, 10], [15, 5, 10, 10]], float), np.array([0.9, 0.7])))
-            else:
-                results.append((np.array([[35, 18, 15, 10]], float), np.array([0.95])))
-        return results
-
-    detector = InstanceDetector(lambda _image: probabilities, find_boxes, {1: "windex", 2: "duct_tape"},
-                                min_pixels=10)
+    tutor = colour_tutor({(255, 0, 0): 0.9, (0, 255, 0): 0.7, (0, 0, 255): 0.95}, calls)
+    detector = InstanceDetector(lambda _image: probabilities, tutor, {1: "windex", 2: "duct_tape"}, min_pixels=10)
     detection = detector.detect(image)
-    assert calls == [2], "one batched tutor call for every class present"
+    assert len(calls) == 1 and len(calls[0]) == 1, "one tutor call on one mosaic for every class present"
     # by descending score = box score x mean class probability: 0.81, 0.76, 0.63
     assert [(i.label, i.box, i.pixels) for i in detection.instances] == [
         ("windex", (5, 5, 10, 10), 100), ("duct_tape", (35, 18, 15, 10), 150), ("windex", (15, 5, 10, 10), 100)]
@@ -62,27 +71,59 @@ def test_detector_uses_one_tutor_pass_for_all_classes_and_filters_labels():
     assert ids == {1, 2, 3} and set(np.unique(detection.instance_labels)) == {0, 1, 2, 3}
     assert set(np.unique(detection.class_labels)) == {0, 1, 2}
     only = detector.detect(image, target_labels=["windex"], min_score=0.65)
-    assert [i.label for i in only.instances] == ["windex"] and calls[-1] == 1
+    assert [i.label for i in only.instances] == ["windex"] and len(calls) == 2
 
 
 def test_detector_working_at_the_networks_size_returns_labels_at_the_images_size():
     image = np.full((40, 80, 3), 200, np.uint8)
+    image[10:20, 8:28] = (255, 0, 0)
     probabilities = np.zeros((2, 20, 40), np.float32)  # the child's output at half the image's size
     probabilities[0] = 1.0
     probabilities[1, 5:10, 4:14], probabilities[0, 5:10, 4:14] = 0.9, 0.1
-    seen_sizes = []
-
-    def find_boxes(masked_images):
-        seen_sizes.extend(m.shape for m in masked_images)
-        return [(np.array([[4, 5, 10, 5]], float), np.array([0.8]))]
-
-    detection = InstanceDetector(lambda _image: probabilities, find_boxes, {1: "windex"}, min_pixels=40).detect(image)
-    assert seen_sizes == [(20, 40, 3)], "the tutor sees masked images at the working size"
+    calls = []
+    detection = InstanceDetector(lambda _image: probabilities, colour_tutor({(255, 0, 0): 0.8}, calls), {1: "windex"},
+                                 min_pixels=40).detect(image)
+    assert calls == [[(32, 64, 3)]], "the tutor sees the mosaic of the working size, padded to its stride"
     assert detection.class_labels.shape == detection.instance_labels.shape == (40, 80)
     (found,) = detection.instances
     assert (found.label, found.box, found.pixels) == ("windex", (8, 10, 20, 10), 200)
     assert (detection.instance_labels == found.instance_id).sum() == 200
     assert set(np.unique(detection.class_labels)) == {0, 1}
+
+
+def test_shelf_pack_places_regions_apart_tallest_first():
+    corners, height = shelf_pack([(10, 5), (20, 12), (30, 8), (25, 3)], width=64, gap=4)
+    # tallest first: (20, 12) at 0, (30, 8) after it, (10, 5) no longer fits the first shelf
+    assert corners == [(0, 16), (0, 0), (24, 0), (14, 16)] and height == 21
+    with pytest.raises(ValueError, match="does not fit"):
+        shelf_pack([(65, 1)], width=64, gap=4)
+    assert shelf_pack([], width=64, gap=4) == ([], 0)
+
+
+def test_mosaic_holds_each_class_masked_and_boxes_come_back_to_image_coordinates():
+    rng = np.random.default_rng(0)
+    image = rng.integers(1, 255, (48, 64, 3), dtype=np.uint8)
+    a = np.zeros((48, 64), bool)
+    a[30:40, 40:60] = True
+    b = np.zeros((48, 64), bool)
+    b[2:10, 3:9] = True
+    b[20:22, 3:5] = True
+    mosaic, tiles = masked_mosaic(image, [a, b], [1, 2], margin=1, gap=8)
+    assert mosaic.shape == (32, 64, 3)
+    ta, tb = tiles
+    assert (ta.class_id, ta.x, ta.y, ta.width, ta.height) == (1, 39, 29, 22, 12)
+    assert (tb.class_id, tb.x, tb.y, tb.width, tb.height) == (2, 2, 1, 8, 22)
+    for tile, mask in ((ta, a), (tb, b)):
+        window = mosaic[tile.mosaic_y:tile.mosaic_y + tile.height, tile.mosaic_x:tile.mosaic_x + tile.width]
+        source = mask[tile.y:tile.y + tile.height, tile.x:tile.x + tile.width]
+        crop = image[tile.y:tile.y + tile.height, tile.x:tile.x + tile.width]
+        assert (window[source] == crop[source]).all() and not window[~source].any()
+    assert int((mosaic.max(axis=2) > 0).sum()) == int(a.sum() + b.sum()), "nothing but the masked pixels"
+    # a box centred in tile b, sticking out of it, is clipped and moved; one in no tile is dropped
+    boxes = np.array([[tb.mosaic_x + 1, tb.mosaic_y + 1, 12, 5], [63, 31, 1, 1]], float)
+    (boxes_a, _), (boxes_b, scores_b) = boxes_per_tile(tiles, boxes, np.array([0.9, 0.5]))
+    assert len(boxes_a) == 0
+    assert np.allclose(boxes_b, [[3, 2, 7, 5]]) and np.allclose(scores_b, [0.9])
 
 
 def test_a_component_with_one_box_stays_whole_and_duplicate_boxes_count_once():

@@ -156,3 +156,28 @@ def test_shipped_tutor_is_small_known_only_and_labels_novel_items():
 
 def camera_of(path: Path) -> str:
     return path.parent.parent.name
+
+
+def test_find_boxes_runs_each_image_at_its_own_size():
+    """What the instance detector's mosaic needs: boxes in each image's own pixels, whatever its
+    size (padded to the stride, not resized), equal sizes batched without changing the answer."""
+    import cv2
+
+    model = TutorModel.load(SHIPPED_TUTOR)
+    recording = load_recording(SAMPLE_RECORDING)
+    item = next(i for i in recording.items if i.split == "novel")
+    path = recording.images("cam2", item)[3]
+    frame = cv2.resize(cv2.imread(str(path))[:, :, ::-1], (320, 240), interpolation=cv2.INTER_AREA)
+    truth = cv2.resize((cv2.imread(str(recording.mask("cam2", item, path)), cv2.IMREAD_GRAYSCALE) > 127)
+                       .astype(np.uint8), (320, 240), interpolation=cv2.INTER_NEAREST)
+    x, y, w, h = mask_box(truth > 0)
+    odd = np.ascontiguousarray(frame[max(0, y - 30):y + h + 17, max(0, x - 25):x + w + 9])  # no multiple of 32
+    together = model.find_boxes([frame, odd, frame])
+    alone = [model.find_boxes([image])[0] for image in (frame, odd)]
+    for (boxes, scores), (single_boxes, single_scores) in zip(together, alone + alone[:1]):
+        assert len(boxes) >= 1 and len(boxes) == len(single_boxes)
+        assert np.allclose(boxes, single_boxes, atol=2.0) and np.allclose(scores, single_scores, atol=0.05)
+    assert box_iou(tuple(together[0][0][0]), (x, y, w, h)) > 0.5
+    ox, oy = max(0, x - 25), max(0, y - 30)  # the crop's box, back in the frame, is the same item
+    cx, cy, cw, ch = together[1][0][0]
+    assert box_iou((cx + ox, cy + oy, cw, ch), (x, y, w, h)) > 0.5

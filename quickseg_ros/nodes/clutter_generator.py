@@ -59,8 +59,17 @@ class ClutterGenerator(Node):
             grid_sizes=grids, size=(width, height),
             min_visible_fraction=float(declare(self, "min_visible_fraction", ClutterConfig.min_visible_fraction,
                                                "Objects less visible than this are removed")),
+            size_from=str(declare(self, "size_from", ClutterConfig.size_from,
+                                  "'view': items keep the size the cameras saw; 'cell': sized to the grid cell")),
+            scale_range=tuple(float(v) for v in declare(self, "scale_range", list(ClutterConfig.scale_range),
+                                                        "Random size factor range [low, high]")),
             cell_fill=float(declare(self, "cell_fill", ClutterConfig.cell_fill,
-                                    "An item's longer side, in cells (above 1: items overlap)")))
+                                    "With size_from 'cell': an item's longer side, in cells")),
+            max_empty_cell_fraction=float(declare(self, "max_empty_cell_fraction",
+                                                  ClutterConfig.max_empty_cell_fraction,
+                                                  "Up to this share of a scene's cells left empty (background)")),
+            item_colour_jitter=float(declare(self, "item_colour_jitter", ClutterConfig.item_colour_jitter,
+                                             "Per item brightness 1 +- this, per-channel gain 1 +- half")))
         self.rate_hz = float(declare(self, "rate_hz", 10.0, "Most scenes published per second"))
         workers = int(declare(self, "workers", 1, "Synthesis worker processes"))
         self.poll_s = float(declare(self, "store_poll_s", 1.0, "Seconds between looks for new store records"))

@@ -63,6 +63,8 @@ class DetectionServer(Node):
                                       "Images with more pixels are refused before any allocation"))
         self.min_pixels = int(declare(self, "min_instance_pixels", 80, "Smallest instance reported"))
         self.box_threshold = float(declare(self, "box_threshold", 0.3, "Tutor box score threshold"))
+        self.mosaic = bool(declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked "
+                                                               "regions (CPU); false: one masked image per class"))
         self.frame_stale_s = float(declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale"))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
@@ -106,8 +108,10 @@ class DetectionServer(Node):
         except CheckpointError as error:
             self.get_logger().error(f"not using checkpoint: {error}")
             return False
-        detector = InstanceDetector(child.probabilities, tutor_box_finder(self.tutor, self.box_threshold),
-                                    child.labels, min_pixels=self.min_pixels)
+        # the detector works at the child's input size and brings labels back to the image's
+        detector = InstanceDetector(child.probabilities_at_input_size,
+                                    tutor_box_finder(self.tutor, self.box_threshold), child.labels,
+                                    min_pixels=self.min_pixels, mosaic=self.mosaic)
         self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}'")
         return True
@@ -139,12 +143,13 @@ class DetectionServer(Node):
 
     def _detect(self, request, response):
         start = time.perf_counter()
+        model = self.model  # this request's model, whatever is swapped in meanwhile
         try:
-            response.result = self.detect(request.image, list(request.target_labels), float(request.min_score))
+            response.result = self.detect(request.image, list(request.target_labels), float(request.min_score), model)
             response.success = True
             found = len(response.result.instances)
             response.message = f"{found} instance(s) by child version {response.result.model_version}"
-            unknown = sorted(set(request.target_labels) - set(self.model.child.labels.values()))
+            unknown = sorted(set(request.target_labels) - set(model.child.labels.values()))
             if unknown:
                 response.message += f"; not learnt: {', '.join(unknown)}"
         except (ValueError, ImageConversionError) as error:
@@ -162,8 +167,8 @@ class DetectionServer(Node):
         self.get_logger().debug(f"request served in {1000 * (time.perf_counter() - start):.0f} ms")
         return response
 
-    def detect(self, image_msg: Image, target_labels: list[str], min_score: float) -> InstanceArray:
-        model = self.model  # this request's model, whatever is swapped in meanwhile
+    def detect(self, image_msg: Image, target_labels: list[str], min_score: float,
+               model: Optional[LoadedModel]) -> InstanceArray:
         if model is None:
             raise ValueError("no child model yet: teach an item and let the trainer write a checkpoint")
         if not 0.0 <= min_score <= 1.0:
@@ -190,11 +195,12 @@ class DetectionServer(Node):
         while not self._stop.wait(period):
             with self._lock:
                 latest = self._latest_frame
-            if latest is None or latest[1].header.stamp == last_stamp or self.model is None:
+            model = self.model
+            if latest is None or latest[1].header.stamp == last_stamp or model is None:
                 continue
             last_stamp = latest[1].header.stamp
             try:
-                result = self.detect(latest[1], [], 0.0)
+                result = self.detect(latest[1], [], 0.0, model)
             except Exception as error:
                 self.get_logger().warning(f"streaming detection failed: {error}", throttle_duration_sec=5.0)
                 continue
@@ -205,7 +211,7 @@ class DetectionServer(Node):
                 image = rgb_from_msg(latest[1], self.max_pixels)
                 labels = image_msg_to_array(result.class_labels)
                 boxes = [(i.class_id, (i.x, i.y, i.width, i.height)) for i in result.instances]
-                self.overlay_pub.publish(array_to_image_msg(overlay(image, labels, self.model.child.labels, boxes),
+                self.overlay_pub.publish(array_to_image_msg(overlay(image, labels, model.child.labels, boxes),
                                                             "rgb8", latest[1].header))
 
     def _health(self):
