@@ -5,7 +5,8 @@ instance is its box intersected with its class mask. Plain Python.
 The masked images are mostly black, and on a CPU the tutor's cost is its input's area, so
 each class's masked region is cut out and all of them are packed, apart, into one mosaic: one
 tutor pass whose cost follows the area the items cover, not the number of classes present
-(eight classes in a tote cost about two frames' worth instead of eight).
+(a whole 640x480 detection on the rendered tote: 103 ms p50 against 164 ms with one masked
+image per class; bench/results/child.md).
 """
 from __future__ import annotations
 

@@ -66,10 +66,18 @@ def camera_info_msg(calibration: Optional[Calibration], width: int, height: int,
 
 def spin_until_shutdown(executor) -> None:
     """Spin until Ctrl-C or SIGTERM (rclpy's default handlers turn both into a shutdown)."""
+    from rclpy._rclpy_pybind11 import RCLError
+
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # A signal that lands between two waits shuts the context down before the executor
+        # builds its next wait set: rclpy raises "context is not valid" instead of
+        # ExternalShutdownException (seen once in CI from bag_record). A shutdown all the same.
+        if executor.context.ok():
+            raise
 
 
 def use_shipped_dds_profile() -> None:
