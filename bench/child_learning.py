@@ -305,6 +305,11 @@ def write_report(results: dict) -> None:
     (RESULTS / "child.md").write_text("\n".join(lines) + "\n")
 
 
+def class_table(items: list[str]) -> dict[int, str]:
+    """Class ids 1.. in the order given (0 is background), as the item store hands them out."""
+    return {k + 1: label for k, label in enumerate(items)}
+
+
 def cell_row(row: dict, name: str, novel: set[str]) -> dict:
     """A run's row for one test set, with the mIoU of its novel items alone."""
     scores = row[name]
@@ -364,7 +369,7 @@ def main(argv=None) -> int:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         results.setdefault("quick", {})
         for name, (items, scenes, _) in cells.items():
-            labels = {k + 1: label for k, label in enumerate(items)}
+            labels = class_table(items)
             rows, _, trainer = run("child", 0.01, "3+4+5", marks, taught, labels, bases, {name: scenes},
                                    keep_model=True)
             results["quick"][name] = [cell_row(r, name, novel_items) for r in rows]
@@ -391,7 +396,7 @@ def main(argv=None) -> int:
         results["forget"] = {"late_item": late, "arrival_s": arrival, "cells": earlier}
         for name, (items, scenes, _) in cells.items():
             order = [i for i in items if i != late] + [late]  # the late item gets the next class id
-            labels = {k + 1: label for k, label in enumerate(order)}
+            labels = class_table(order)
             rows, _, _ = run("child", 0.01, "3+4+5", [arrival - 1, 2 * arrival], taught, labels, bases,
                              {name: scenes}, seed=1, arrivals={arrival: late})
             table = [{"seconds": r["seconds"],
@@ -402,7 +407,7 @@ def main(argv=None) -> int:
     if "table4" in phases:
         rows = []
         for name, (items, scenes, _) in cells.items():
-            labels = {k + 1: label for k, label in enumerate(items)}
+            labels = class_table(items)
             for network in ("child", "pspnet"):
                 for lr in (0.01, 0.001):
                     for clutter in CLUTTER_LEVELS:

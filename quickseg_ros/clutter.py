@@ -215,13 +215,13 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
             else:
                 longer = config.cell_fill * max(cell_w, cell_h) * rng.uniform(*config.scale_range)
             obj = place(view, width, height, cx, cy, longer, rng.uniform(-config.rotation_deg, config.rotation_deg))
-            if obj is not None and config.item_colour_jitter:
+            if obj is None:
+                continue
+            if config.item_colour_jitter:
                 jitter = config.item_colour_jitter
                 gains = rng.uniform(1 - jitter, 1 + jitter) * rng.uniform(1 - jitter / 2, 1 + jitter / 2, 3)
-                table = np.clip(np.arange(256)[:, None] * gains, 0, 255).astype(np.uint8).reshape(1, 256, 3)
-                obj.image = cv2.LUT(obj.image, table)
-            if obj is not None:
-                objects.append(obj)
+                obj.image = scale_channels(obj.image, gains)
+            objects.append(obj)
     return drop_occluded(base, objects, config.min_visible_fraction, grid)
 
 
@@ -246,7 +246,11 @@ def varied_base(bases: Sequence[np.ndarray], width: int, height: int, rng: np.ra
     if flip != 2:
         crop = cv2.flip(crop, flip)
     image = cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
-    gains, offsets = rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3)
+    return scale_channels(image, rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3))
+
+
+def scale_channels(image: np.ndarray, gains, offsets=0.0) -> np.ndarray:
+    """RGB uint8 with each channel c mapped to clip(c x gain + offset), by one lookup table."""
     table = np.clip(np.arange(256)[:, None] * gains + offsets, 0, 255).astype(np.uint8)
     return cv2.LUT(image, table.reshape(1, 256, 3))
 

@@ -53,7 +53,8 @@ class Tile:
     mosaic_y: int
 
     def holds(self, cx: float, cy: float) -> bool:
-        return (self.mosaic_x <= cx < self.mosaic_x + self.width) and (self.mosaic_y <= cy < self.mosaic_y + self.height)
+        return (self.mosaic_x <= cx < self.mosaic_x + self.width
+                and self.mosaic_y <= cy < self.mosaic_y + self.height)
 
 
 def shelf_pack(sizes: Sequence[tuple[int, int]], width: int, gap: int) -> tuple[list[tuple[int, int]], int]:
@@ -97,7 +98,8 @@ def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Seq
     return mosaic, tiles
 
 
-def boxes_per_tile(tiles: Sequence[Tile], boxes: np.ndarray, scores: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def boxes_per_tile(tiles: Sequence[Tile], boxes: np.ndarray,
+                   scores: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """The tutor's boxes on the mosaic -> each tile's boxes (those centred in it), clipped to it
     and moved back to image coordinates."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
@@ -106,7 +108,7 @@ def boxes_per_tile(tiles: Sequence[Tile], boxes: np.ndarray, scores: np.ndarray)
     result = []
     for tile in tiles:
         inside = [k for k, (cx, cy) in enumerate(centres) if tile.holds(cx, cy)]
-        picked = boxes[inside].copy()
+        picked = boxes[inside]
         x0 = np.clip(picked[:, 0], tile.mosaic_x, tile.mosaic_x + tile.width)
         y0 = np.clip(picked[:, 1], tile.mosaic_y, tile.mosaic_y + tile.height)
         x1 = np.clip(picked[:, 0] + picked[:, 2], tile.mosaic_x, tile.mosaic_x + tile.width)

@@ -96,13 +96,17 @@ class TutorModel:
                                   f"{str(error).splitlines()[0]}") from None
         return cls(network, tuple(payload["input_size"]), payload.get("metadata", {}))
 
+    def _forward(self, batch: np.ndarray) -> dict:
+        """(N, H, W, 3) uint8, H and W multiples of 32 -> the network's raw outputs (bf16 where it can)."""
+        x = normalise(torch.from_numpy(batch)).contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.use_bf16):
+            return self.network(x)
+
     @torch.inference_mode()
     def _run(self, batch: np.ndarray, box_threshold: float):
         """(N, H, W, 3) uint8 at the input size -> mask probabilities (N, H, W), decoded boxes."""
         H, W = batch.shape[1:3]
-        x = normalise(torch.from_numpy(batch)).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.use_bf16):
-            out = self.network(x)
+        out = self._forward(batch)
         mask_prob = torch.sigmoid(F.interpolate(out["mask"].float(), size=(H, W), mode="bilinear",
                                                 align_corners=False))[:, 0].numpy()
         return mask_prob, decode_boxes(out["heatmap"], out["size"], out["offset"], Tutor.STRIDE, box_threshold)
@@ -125,7 +129,8 @@ class TutorModel:
         return predictions
 
     @torch.inference_mode()
-    def find_boxes(self, images: Sequence[np.ndarray], box_threshold: float = 0.3) -> list[tuple[np.ndarray, np.ndarray]]:
+    def find_boxes(self, images: Sequence[np.ndarray],
+                   box_threshold: float = 0.3) -> list[tuple[np.ndarray, np.ndarray]]:
         """Every instance's box in each image, run at the image's own size (padded with black to
         a multiple of 32), so items keep their pixel scale: what the instance detector's mosaic
         of masked regions needs. Images of one size share one batched pass."""
@@ -134,9 +139,7 @@ class TutorModel:
         results: list = [None] * len(images)
         for shape in dict.fromkeys(p.shape for p in padded):
             members = [k for k, p in enumerate(padded) if p.shape == shape]
-            x = normalise(torch.from_numpy(np.stack([padded[k] for k in members])))
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.use_bf16):
-                out = self.network(x.contiguous(memory_format=torch.channels_last))
+            out = self._forward(np.stack([padded[k] for k in members]))
             decoded = decode_boxes(out["heatmap"], out["size"], out["offset"], Tutor.STRIDE, box_threshold)
             for k, (boxes, scores) in zip(members, decoded):
                 results[k] = (boxes.numpy(), scores.numpy())

@@ -82,6 +82,10 @@ def test_items_keep_the_size_the_cameras_saw_and_some_cells_stay_empty():
         ClutterConfig(size_from="tote")
     with pytest.raises(ValueError, match="scale_range"):
         ClutterConfig(scale_range=(1.2, 0.8))
+    with pytest.raises(ValueError, match="max_empty_cell_fraction"):
+        ClutterConfig(max_empty_cell_fraction=1.0)
+    with pytest.raises(ValueError, match="item_colour_jitter"):
+        ClutterConfig(item_colour_jitter=-0.1)
 
 
 def square(class_id, x, y, size, colour_class=None):
