@@ -4,8 +4,10 @@ paper's Table IV (child vs PSPNet, two learning rates, four clutter levels, equa
 no forgetting when an item arrives late, instance AP50 against connected components, training
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
-    python bench/child_learning.py [--phases quick,instances,forget,table4] [--quick-minutes 2,5,10]
-                                   [--table-minutes 1.5] [--forget-minutes 4]
+    python bench/child_learning.py [--phases quick,instances,forget,table4,choices,pspnet_quick]
+                                   [--quick-minutes 2,5,10]
+                                   [--table-minutes 1.5] [--forget-minutes 4] [--forget-after 4,8]
+                                   [--choice-minutes 4] [--choice-rows all]
 
 Teaching is the product's: the shipped tutor labels single-item images, its gate decides, and
 only accepted (image, fused mask) pairs reach a child. The 8 rendered items are taught from
@@ -15,6 +17,12 @@ taught the items it holds: (a) the 30 rendered tote scenes (never used in traini
 from the 8 rendered items' turntable views; (b) 30 cluttered scenes of the 20 novel items from
 bench/novel_clutter.py, which shares no code with the training synthesiser. The clock counts
 training and synthesis waits, never evaluation.
+
+The `choices` phase (not run by default: about 45 minutes) measures the child's design choices
+on the rendered tote at equal time, one change from a baseline per row (start, frozen stages,
+training size, bf16), the baseline three times to show the run-to-run noise. The
+`pspnet_quick` phase (not run by default: about 25 minutes) trains Table IV's PSPNet for the
+quick phase's minutes on the same stream, beside the child's curve.
 """
 from __future__ import annotations
 
@@ -54,15 +62,29 @@ CHILD_DIR = ROOT / "reports" / "bench_child"  # the quick-learning child's check
 TRAIN_SIZE = (320, 240)
 BATCH = 4
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
+# The child's design choices the brief asks the numbers to make, one change from a baseline
+# per row (the defaults before this table chose frozen_stages 0). Runs of one choice are
+# reported side by side: the baseline's runs show the noise.
+CHOICE_BASELINE = {"frozen_stages": 1}
+CHOICES = [
+    ("baseline", {}, True),
+    ("no tutor start (backbone from scratch)", {}, False),
+    ("frozen_stages 0 (all stages learn): the default now", {"frozen_stages": 0}, True),
+    ("frozen_stages 2", {"frozen_stages": 2}, True),
+    ("frozen_stages 3", {"frozen_stages": 3}, True),
+    ("train_size 256x192", {"train_size": (256, 192)}, True),
+    ("train_size 384x288", {"train_size": (384, 288)}, True),
+    ("fp32 (no bf16)", {"bf16": False}, True),
+]
 
 
 # ------------------------------------------------------------------ teaching
-def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5):
-    """label -> accepted (image, fused mask) pairs, and the gate's counts."""
+def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5, needed=None):
+    """label -> accepted (image, fused mask) pairs, and the gate's counts. ``needed``: the items
+    to annotate (default all); the composites are drawn for all, so each item's are the same."""
     annotator = Annotator(tutor)
-    split = load_split(DATA)
-    rendered = sorted(p.name for p in (DATA / "rendered_dev" / "teach").iterdir() if p.is_dir())
-    photo_items = [i for i in split["novel"] if i not in rendered]
+    rendered, novel = item_lists()
+    photo_items = [i for i in novel if i not in rendered]
     images_by_item: dict[str, list[np.ndarray]] = {}
     views = load_views(DATA, rendered)
     for view in views:
@@ -78,6 +100,8 @@ def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5
             images_by_item.setdefault(item, []).append(canvas)
     taught, counts = {}, {"annotated": 0, "accepted": 0}
     for item, images in sorted(images_by_item.items()):
+        if needed is not None and item not in needed:
+            continue
         accepted = []
         for start in range(0, len(images), 5):  # five cameras' frames per tutor call, as in the cell
             batch = images[start:start + 5]
@@ -87,7 +111,13 @@ def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5
                     accepted.append((image, annotation.fused.mask))
         counts["accepted"] += len(accepted)
         taught[item] = accepted
-    return taught, counts, rendered, split["novel"]
+    return taught, counts
+
+
+def item_lists() -> tuple[list[str], list[str]]:
+    """The 8 rendered items (turntable views), and the 20 `novel` items."""
+    rendered = sorted(p.name for p in (DATA / "rendered_dev" / "teach").iterdir() if p.is_dir())
+    return rendered, load_split(DATA)["novel"]
 
 
 # ------------------------------------------------------------------ training
@@ -115,9 +145,9 @@ class PSPNetTrainer:
 
 
 @torch.inference_mode()
-def probabilities_of(model: torch.nn.Module, image: np.ndarray) -> np.ndarray:
+def probabilities_of(model: torch.nn.Module, image: np.ndarray, size=TRAIN_SIZE) -> np.ndarray:
     model.eval()
-    small = cv2.resize(image, TRAIN_SIZE, interpolation=cv2.INTER_AREA)
+    small = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
     x = normalise(torch.from_numpy(small[None])).contiguous(memory_format=torch.channels_last)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         logits = model(x).float()
@@ -125,34 +155,39 @@ def probabilities_of(model: torch.nn.Module, image: np.ndarray) -> np.ndarray:
     return torch.softmax(logits, dim=1)[0].numpy()
 
 
-def evaluate(model, labels, test_sets) -> dict:
-    predict = lambda image: probabilities_of(model, image).argmax(axis=0).astype(np.uint16)  # noqa: E731
+def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
+    predict = lambda image: probabilities_of(model, image, size).argmax(axis=0).astype(np.uint16)  # noqa: E731
     return {name: semantic_scores(scenes, predict, labels) for name, scenes in test_sets.items()}
 
 
 def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], taught, labels: dict[int, str],
-        bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False):
+        bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False,
+        child_options: dict | None = None, tutor_start: bool = True):
     """Train one network on the 1:3 stream for max(marks_s) seconds of its own clock, evaluate
-    at every mark. ``arrivals``: second -> label taught only then (classes grow in place)."""
+    at every mark. ``arrivals``: second -> label taught only then (classes grow in place).
+    ``child_options``: ChildConfig fields that differ from the bench's (backbone, train_size, ...)."""
     arrivals = dict(arrivals or {})
     late = set(arrivals.values())
     class_of = {label: class_id for class_id, label in labels.items()}
     start_labels = {c: l for c, l in labels.items() if l not in late}
+    options = {"learning_rate": learning_rate, "train_size": TRAIN_SIZE, "batch_size": BATCH, **(child_options or {})}
+    size = tuple(options["train_size"])
     if network == "child":
-        trainer = ChildTrainer(ChildConfig(learning_rate=learning_rate, train_size=TRAIN_SIZE, batch_size=BATCH),
-                               start_labels, tutor_checkpoint=SHIPPED_TUTOR)
+        trainer = ChildTrainer(ChildConfig(**options), start_labels,
+                               tutor_checkpoint=SHIPPED_TUTOR if tutor_start else None)
     else:
         trainer = PSPNetTrainer(max(labels) + 1, learning_rate)
     grids = CLUTTER_LEVELS[clutter]
-    mixer = BatchMixer(TRAIN_SIZE, (1, 3) if grids else (1, 0), seed=seed)
-    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=TRAIN_SIZE), workers=1,
+    mixer = BatchMixer(size, (1, 3) if grids else (1, 0), seed=seed)
+    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=size), workers=1,
                              seed=seed) if grids else None
+    view_scale = size[0] / 640  # taught images are the cameras' 640x480
 
     def teach(label: str) -> None:
         for image, mask in taught[label]:
             mixer.add_single(image, mask, class_of[label])
             if workers is not None and (view := ItemView.from_annotation(class_of[label], image, mask)) is not None:
-                small = cv2.resize(view.image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+                small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
                 workers.add_view(ItemView(view.class_id, small,
                                           cv2.resize(view.mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)))
     for label in start_labels.values():
@@ -169,13 +204,13 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
                     if network == "child":
                         trainer.set_labels({c: l for c, l in labels.items() if l not in arrivals.values()})
             tick = time.perf_counter()
-            images, targets, _ = mixer.batch(BATCH, lambda: workers.get(timeout=60))
+            images, targets, _ = mixer.batch(options["batch_size"], lambda: workers.get(timeout=60))
             losses.append((clock, trainer.train_step(images, targets)))
             clock += time.perf_counter() - tick
             progress.update(min(clock, max(marks_s)), f"loss {np.mean([l for _, l in losses[-20:]]):.3f}")
             if clock >= pending[0]:
                 seen = trainer.state.images_seen if network == "child" else trainer.images_seen
-                scores = evaluate(trainer.model, labels, test_sets)
+                scores = evaluate(trainer.model, labels, test_sets, size)
                 rows.append({"seconds": pending.pop(0), "images": seen, "images_per_s": seen / clock, **scores})
                 print(f"  at {rows[-1]['seconds'] / 60:.1f} min: "
                       + "  ".join(f"{k} mIoU {v['miou']:.1f}" for k, v in scores.items()), flush=True)
@@ -232,14 +267,19 @@ def write_report(results: dict) -> None:
              *[f"- **{name}**: {cell['description']}" for name, cell in cells.items()], ""]
     quick = results.get("quick")
     if quick:
-        lines += ["## Quick learning (child ResNet-18 from the tutor's backbone, lr 0.01, clutter 3+4+5)", "",
+        lines += ["## Quick learning (child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, "
+                  "clutter 3+4+5)", "",
                   "mIoU of all the test's items; in brackets its `novel` items only (the rendered tote holds 4 "
                   "`known` items, on which the tutor was trained class-agnostic).", "",
-                  "| test set | minutes | images seen | images/s | mIoU (novel only) |", "|---|---|---|---|---|"]
+                  "| test set | minutes | images seen | images/s | mIoU (novel only) | PSPNet mIoU, same stream "
+                  "and minutes (images seen) |", "|---|---|---|---|---|---|"]
         for name, rows in quick.items():
+            baseline = {r["seconds"]: r for r in results.get("pspnet_quick", {}).get(name, [])}
             for row in rows:
+                other = baseline.get(row["seconds"])
                 lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['images']} | {row['images_per_s']:.1f} | "
-                             f"{row['miou']:.1f} ({row['novel_miou']:.1f}) |")
+                             f"{row['miou']:.1f} ({row['novel_miou']:.1f}) | "
+                             + (f"{other['miou']:.1f} ({other['images']}) |" if other else "not run |"))
         lines += ["", "![quick learning](child_quick_learning.png)", ""]
         for name, rows in quick.items():
             last = rows[-1]
@@ -274,9 +314,31 @@ def write_report(results: dict) -> None:
         lines += ["", "Change of the old items' mIoU from the arrival to the end: "
                   + ", ".join(f"{n} {f['change']:+.1f}" for n, f in forget["cells"].items())
                   + " points (target: no drop beyond 2 points).", ""]
+    choices = results.get("choices")
+    if choices:
+        lines += [f"## Design choices: one change from a baseline per row, {choices['minutes']:g} min each, "
+                  f"{choices['cell']}", "",
+                  "Baseline: ResNet-18 from the tutor's backbone, stem + 1 stage frozen, 320x240, batch 4, bf16, "
+                  "lr 0.01, clutter 3+4+5. Same seed for every run; runs of one choice differ by the machine's "
+                  "timing (how many images fit in the minutes, which scenes arrive when): the baseline's runs "
+                  "show that noise.", "",
+                  "| choice | runs | images seen | images/s | mIoU per run | mean mIoU (novel only) |",
+                  "|---|---|---|---|---|---|"]
+        by_choice: dict[str, list[dict]] = {}
+        for row in choices["rows"]:
+            by_choice.setdefault(row["choice"], []).append(row)
+        for title, runs in by_choice.items():
+            per_run = " / ".join(f"{r['miou']:.1f}" for r in runs)
+            lines.append(f"| {title} | {len(runs)} | {np.mean([r['images'] for r in runs]):.0f} | "
+                         f"{np.mean([r['images_per_s'] for r in runs]):.1f} | {per_run} | "
+                         f"{np.mean([r['miou'] for r in runs]):.1f} ({np.mean([r['novel_miou'] for r in runs]):.1f}) |")
+        lines.append("")
     table = results.get("table4")
     if table:
         lines += [f"## Table IV: child vs PSPNet, {table['minutes']:g} min of training each, same stream", "",
+                  "Each test set's own child (its items only) and a PSPNet on the same stream: ResNet-50 dilated "
+                  "with pyramid pooling 1/2/3/6, from scratch (no pretrained ResNet-50 exists here), its BN "
+                  "learning.", "",
                   "| test set | network | lr | clutter | images seen | images/s | mIoU |",
                   "|---|---|---|---|---|---|---|"]
         for row in table["rows"]:
@@ -284,11 +346,13 @@ def write_report(results: dict) -> None:
                          f"{row['images_per_s']:.1f} | {row['miou']:.1f} |")
         lines.append("")
     previous = results.get("previous_layout", {})
-    if previous.get("table4") and not table:
+    if previous.get("table4"):
         old = previous["table4"]
         lines += [f"## Table IV, earlier layout: one child learning all 24 items, {old['minutes']:g} min per row", "",
-                  "Measured before the synthesis changes of this report (items sized to the grid cell, every "
-                  "cell filled, no item colour jitter); not rerun since.", "",
+                  "Measured before the synthesis and frozen-stage changes of this report (items sized to the "
+                  "grid cell, every cell filled, no item colour jitter, one frozen backbone stage)"
+                  + ("; the table above is the same on the current layout for " + ", ".join(
+                      sorted({r["cell"] for r in table["rows"]})) if table else "; not rerun since") + ".", "",
                   "| network | lr | clutter | images seen | images/s | rendered_tote mIoU | novel_clutter mIoU |",
                   "|---|---|---|---|---|---|---|"]
         for row in old["rows"]:
@@ -303,6 +367,15 @@ def write_report(results: dict) -> None:
                   "Change of the old items' mIoU from the arrival to 4 minutes later: "
                   + ", ".join(f"{n} {v:+.1f}" for n, v in old["change"].items()) + " points.", ""]
     (RESULTS / "child.md").write_text("\n".join(lines) + "\n")
+
+
+def save_quick_curves(results: dict) -> None:
+    curves = {f"{name} child": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
+              for name, rows in results.get("quick", {}).items()}
+    curves.update({f"{name} PSPNet": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
+                   for name, rows in results.get("pspnet_quick", {}).items()})
+    save_curves(RESULTS / "child_quick_learning.png", curves, "training minutes (2 CPU cores)", "mIoU (%)",
+                "Each test's child learning its items online (PSPNet on the same stream)")
 
 
 def class_table(items: list[str]) -> dict[int, str]:
@@ -322,10 +395,16 @@ def cell_row(row: dict, name: str, novel: set[str]) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
-                        help="any of quick, instances, forget, table4; 'report' rewrites child.md from child.json")
+                        help="any of quick, instances, forget, table4, choices, pspnet_quick; "
+                             "'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10")
-    parser.add_argument("--forget-minutes", type=float, default=4.0, help="before and after the late item")
+    parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
+    parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
     parser.add_argument("--table-minutes", type=float, default=1.5)
+    parser.add_argument("--choice-minutes", type=float, default=4.0, help="per run in the design-choice table")
+    parser.add_argument("--choice-rows", default="all",
+                        help="'all' (every choice, then the defaults again), or indices into CHOICES to run "
+                             "once more, added to the runs so far")
     parser.add_argument("--cells", default="rendered_tote,novel_clutter", help="test sets whose children run")
     args = parser.parse_args(argv)
     if args.phases == "report":
@@ -335,9 +414,7 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     cv2.setNumThreads(1)
     tutor = TutorModel.load()
-    print("teaching: the tutor labels every single-item image ...", flush=True)
-    taught, counts, rendered, novel = teaching_set(tutor)
-    print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
+    rendered, novel = item_lists()
     bases = [cv2.resize(b, TRAIN_SIZE, interpolation=cv2.INTER_AREA) for b, path in
              zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
              if path.stem not in TEST_BACKGROUNDS]
@@ -361,9 +438,14 @@ def main(argv=None) -> int:
         results = {"previous_layout": {k: results[k] for k in ("table4", "forget", "date") if k in results}}
     results.update({
         "machine": f"{platform.machine()} {torch.get_num_threads()}-thread CPU", "threads": torch.get_num_threads(),
-        "date": time.strftime("%Y-%m-%d"), "teaching": counts,
+        "date": time.strftime("%Y-%m-%d"),
         "cells": {name: {"items": items, "description": desc} for name, (items, _, desc) in cells.items()}})
     cells = {name: cell for name, cell in cells.items() if name in chosen}
+    print("teaching: the tutor labels every single-item image ...", flush=True)
+    taught, counts = teaching_set(tutor, needed={item for items, _, _ in cells.values() for item in items})
+    print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
+    if len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results:
+        results["teaching"] = counts  # the report's teaching figures count every item where it can
     phases = args.phases.split(",")
     if "quick" in phases:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
@@ -377,11 +459,16 @@ def main(argv=None) -> int:
                 old.unlink()
             trainer.save(CHILD_DIR / name)  # for the instances phase, which can be rerun alone
             write_report(results)
-        save_curves(RESULTS / "child_quick_learning.png",
-                    {f"{name} mIoU": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
-                     for name, rows in results["quick"].items()},
-                    "training minutes (2 CPU cores)", "mIoU (%)", "Each test's child learning its items online")
+        save_quick_curves(results)
         write_report(results)
+    if "pspnet_quick" in phases:  # Table IV's baseline at the quick phase's budget, same stream and seed
+        marks = [60 * float(m) for m in args.quick_minutes.split(",")]
+        results.setdefault("pspnet_quick", {})
+        for name, (items, scenes, _) in cells.items():
+            rows, _, _ = run("pspnet", 0.01, "3+4+5", marks, taught, class_table(items), bases, {name: scenes})
+            results["pspnet_quick"][name] = [cell_row(r, name, novel_items) for r in rows]
+            write_report(results)
+        save_quick_curves(results)
     if "quick" in phases or "instances" in phases:
         for name, (_, scenes, _) in cells.items():
             newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
@@ -397,20 +484,47 @@ def main(argv=None) -> int:
         for name, (items, scenes, _) in cells.items():
             order = [i for i in items if i != late] + [late]  # the late item gets the next class id
             labels = class_table(order)
-            rows, _, _ = run("child", 0.01, "3+4+5", [arrival - 1, 2 * arrival], taught, labels, bases,
+            marks = [arrival - 1] + [arrival + 60 * float(m) for m in args.forget_after.split(",")]
+            rows, _, _ = run("child", 0.01, "3+4+5", marks, taught, labels, bases,
                              {name: scenes}, seed=1, arrivals={arrival: late})
             table = [{"seconds": r["seconds"],
                       "old": float(np.nanmean([v for k, v in r[name]["per_item"].items() if k != late])),
                       "late": r[name]["per_item"].get(late, float("nan"))} for r in rows]
             results["forget"]["cells"][name] = {"rows": table, "change": table[-1]["old"] - table[0]["old"]}
             write_report(results)
+    if "choices" in phases:
+        name = "rendered_tote"  # the modality the cell sees
+        items, scenes, _ = cells.get(name) or parser.error("--phases choices needs the rendered_tote cell")
+        # bases at the cameras' size, so that no row's training size is upscaled from a smaller one
+        full_bases = [cv2.resize(b, (640, 480), interpolation=cv2.INTER_AREA) for b, path in
+                      zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
+                      if path.stem not in TEST_BACKGROUNDS]
+        earlier = results.get("choices", {})
+        same_setting = earlier.get("cell") == name and earlier.get("minutes") == args.choice_minutes
+        rows = earlier["rows"] if same_setting and args.choice_rows != "all" else []
+        # all: every choice, then the baseline once more; or indices into CHOICES, added to the runs so far
+        order = list(range(len(CHOICES))) + [0] if args.choice_rows == "all" else \
+            [int(k) for k in args.choice_rows.split(",")]
+        for index in order:
+            title, options, tutor_start = CHOICES[index]
+            (row,), _, _ = run("child", 0.01, "3+4+5", [60 * args.choice_minutes], taught, class_table(items),
+                               full_bases, {name: scenes}, seed=3, child_options={**CHOICE_BASELINE, **options},
+                               tutor_start=tutor_start)
+            rows.append({"choice": title, **cell_row(row, name, novel_items)})
+            results["choices"] = {"cell": name, "minutes": args.choice_minutes, "rows": rows}
+            write_report(results)
     if "table4" in phases:
-        rows = []
+        # rows measured earlier with the same budget stay: an interrupted table goes on where it stopped
+        earlier = results.get("table4", {})
+        rows = earlier["rows"] if earlier.get("minutes") == args.table_minutes else []
+        done = {(r["cell"], r["network"], r["lr"], r["clutter"]) for r in rows}
         for name, (items, scenes, _) in cells.items():
             labels = class_table(items)
             for network in ("child", "pspnet"):
                 for lr in (0.01, 0.001):
                     for clutter in CLUTTER_LEVELS:
+                        if (name, network, lr, clutter) in done:
+                            continue
                         (row,), _, _ = run(network, lr, clutter, [60 * args.table_minutes], taught, labels, bases,
                                            {name: scenes}, seed=2)
                         rows.append({"cell": name, "network": network, "lr": lr, "clutter": clutter,

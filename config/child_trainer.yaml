@@ -12,7 +12,7 @@ child_trainer:
     learning_rate: 0.01
     lr_step_iterations: 2000
     lr_gamma: 0.5
-    frozen_stages: 1
+    frozen_stages: 0          # stem + this many stages frozen (faster steps, lower mIoU here)
     bf16: true
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5

@@ -34,7 +34,9 @@ class ChildConfig:
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
     lr_gamma: float = 0.5
-    frozen_stages: int = 1  # stem + this many backbone stages frozen (cheaper steps)
+    # stem + this many backbone stages frozen: cheaper steps, but on the rendered tote letting
+    # every stage learn beat one frozen stage by 4 mIoU at equal time (bench/results/child.md)
+    frozen_stages: int = 0
     bf16: bool = True
 
 

@@ -60,6 +60,36 @@ def test_every_parameter_file_names_its_node_and_only_declared_parameters():
         importlib.import_module(declared_in[part.group][:-3].replace("/", "."))
 
 
+def declared_defaults(module_path: str) -> dict:
+    """name -> default of every ``declare(self, "name", default, ...)`` in a node's source, the
+    default evaluated in the node module's namespace (ClutterConfig.size_from, 4096 * 4096, ...)."""
+    import importlib
+
+    module = importlib.import_module(module_path[:-3].replace("/", "."))
+    tree = ast.parse((ROOT / module_path).read_text())
+    return {call.args[1].value: eval(compile(ast.Expression(call.args[2]), module_path, "eval"), vars(module))
+            for call in ast.walk(tree)
+            if isinstance(call, ast.Call) and getattr(call.func, "id", "") == "declare" and len(call.args) >= 3}
+
+
+def test_parameter_files_hold_the_nodes_defaults_and_the_trainer_defaults_are_the_libraries():
+    # Three places carry a default (the library's config, the node's declare, config/*.yaml):
+    # they must agree, or a launch with the shipped files runs something else than the docs measured.
+    from quickseg_ros.child import ChildConfig
+
+    for group in ("tutor_annotator", "clutter_generator", "child_trainer", "detection_server"):
+        defaults = declared_defaults(f"quickseg_ros/nodes/{group}.py")
+        (spec,) = yaml.safe_load((ROOT / "config" / f"{group}.yaml").read_text()).values()
+        for name, value in spec["ros__parameters"].items():
+            assert defaults[name] == value, f"{group}.yaml {name}: {value!r}, the node's default {defaults[name]!r}"
+    trainer = declared_defaults("quickseg_ros/nodes/child_trainer.py")
+    library = ChildConfig()
+    assert (trainer["width"], trainer["height"]) == library.train_size
+    for name in ("backbone", "head_channels", "batch_size", "learning_rate", "lr_step_iterations", "lr_gamma",
+                 "frozen_stages", "bf16"):
+        assert trainer[name] == getattr(library, name), name
+
+
 def test_overrides_are_checked():
     assert parse_override("child_trainer:width:=160") == ("child_trainer", "width", 160)
     assert parse_override("cameras:trigger:=platform_step") == ("cameras", "trigger", "platform_step")

@@ -67,7 +67,7 @@ class ChildTrainerNode(Node):
             learning_rate=float(declare(self, "learning_rate", 0.01, "SGD learning rate (step policy)")),
             lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
-            frozen_stages=int(declare(self, "frozen_stages", 1, "Backbone stages frozen entirely")),
+            frozen_stages=int(declare(self, "frozen_stages", 0, "Backbone stages frozen entirely")),
             bf16=bool(declare(self, "bf16", True, "bfloat16 autocast (fast on CPUs with AMX/AVX512-bf16)")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
