@@ -96,6 +96,47 @@ def use_shipped_dds_profile() -> None:
             pass
 
 
+_SHM_SEGMENT_LOCK = re.compile(r"^fastrtps_[0-9a-f]{16}_el$")  # Fast DDS 2.x, one per participant
+
+
+def remove_zombie_shm_segments(shm_dir: str = "/dev/shm", min_age_s: float = 30.0) -> tuple[int, int]:
+    """Delete the Fast DDS shared-memory segments of processes that died without closing them.
+
+    Each participant maps a segment (32 MB with the shipped profile) and holds an flock on its
+    ``_el`` file for life; a node killed by SIGKILL or the OOM killer leaves both behind, in RAM,
+    for ever (a fault-test run here left 1.5 GB). A lock file that is old and that nobody holds
+    belongs to a dead process. Segments younger than ``min_age_s`` are left alone: their owner
+    may be about to lock them. Returns (segments removed, bytes freed).
+    """
+    import fcntl
+    import time
+
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return 0, 0
+    removed = freed = 0
+    try:
+        names = os.listdir(shm_dir)
+    except OSError:
+        return 0, 0
+    for name in names:
+        if not _SHM_SEGMENT_LOCK.match(name):
+            continue
+        lock_path, segment_path = os.path.join(shm_dir, name), os.path.join(shm_dir, name[:-3])
+        try:
+            if time.time() - os.stat(lock_path).st_mtime < min_age_s:
+                continue
+            with open(lock_path, "rb") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # OSError: its owner is alive
+                size = os.stat(segment_path).st_size if os.path.exists(segment_path) else 0
+                if os.path.exists(segment_path):
+                    os.remove(segment_path)
+                os.remove(lock_path)
+        except OSError:
+            continue  # alive, or gone meanwhile, or not ours to delete
+        removed, freed = removed + 1, freed + size
+    return removed, freed
+
+
 def declare(node, name: str, default, description: str):
     """Declare a parameter with its description (shown by `ros2 param describe`) and return its value."""
     from rcl_interfaces.msg import ParameterDescriptor
@@ -173,6 +214,7 @@ def run_node(factory, name: str, args=None) -> None:
     import rclpy
 
     use_shipped_dds_profile()
+    remove_zombie_shm_segments()
     rclpy.init(args=args)
     try:
         node = factory()

@@ -19,7 +19,8 @@ from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
 from ..bag_io import STORAGES, BagError, BagWriter
-from ..ros_helpers import import_message_type, spin_until_shutdown, subscription_qos_for, use_shipped_dds_profile
+from ..ros_helpers import (import_message_type, remove_zombie_shm_segments, spin_until_shutdown, subscription_qos_for,
+                           use_shipped_dds_profile)
 
 
 class BagRecorder(Node):
@@ -94,6 +95,7 @@ def main(args=None) -> None:
         print(f"bag_record: {error}", file=sys.stderr)
         sys.exit(2)
     use_shipped_dds_profile()
+    remove_zombie_shm_segments()
     rclpy.init(args=["bag_record"] + argv)
     node = BagRecorder(writer, options.topics, options.all)
     executor = SingleThreadedExecutor()

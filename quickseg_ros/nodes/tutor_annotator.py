@@ -83,6 +83,7 @@ class TutorAnnotator(Node):
         self.rejections = collections.Counter()  # reason -> frames
         self._rejection_kinds = collections.Counter()
         self._last_frame: dict[str, float] = {}
+        self._started = time.monotonic()  # a camera is not stale before stale_after_s have passed at all
         self._learnt: set[int] = set()
         self._paused_warned = False
         self.annotate_rate = RateMeter()
@@ -254,7 +255,7 @@ class TutorAnnotator(Node):
     def stale_cameras(self) -> list[str]:
         now = time.monotonic()
         with self._lock:
-            return [c for c in self.cameras if now - self._last_frame.get(c, -1e9) > self.stale_after_s]
+            return [c for c in self.cameras if now - self._last_frame.get(c, self._started) > self.stale_after_s]
 
     def _watch_cameras(self) -> None:
         stale = self.stale_cameras()
