@@ -6,7 +6,7 @@ throughput and detection latency. Writes bench/results/child.md, child.json and 
 
     python bench/child_learning.py [--phases quick,instances,forget,table4,choices,pspnet_quick]
                                    [--quick-minutes 2,5,10]
-                                   [--table-minutes 1.5] [--forget-minutes 4] [--forget-after 4,8]
+                                   [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
 
 Teaching is the product's: the shipped tutor labels single-item images, its gate decides, and
@@ -369,11 +369,17 @@ def write_report(results: dict) -> None:
     (RESULTS / "child.md").write_text("\n".join(lines) + "\n")
 
 
+def training_bases(size) -> list[np.ndarray]:
+    """The background photos synthesis may use (the test scenes' backgrounds left out), at ``size``."""
+    return [cv2.resize(b, size, interpolation=cv2.INTER_AREA) for b, path in
+            zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
+            if path.stem not in TEST_BACKGROUNDS]
+
+
 def save_quick_curves(results: dict) -> None:
-    curves = {f"{name} child": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
-              for name, rows in results.get("quick", {}).items()}
-    curves.update({f"{name} PSPNet": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
-                   for name, rows in results.get("pspnet_quick", {}).items()})
+    curves = {f"{name} {network}": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
+              for key, network in (("quick", "child"), ("pspnet_quick", "PSPNet"))
+              for name, rows in results.get(key, {}).items()}
     save_curves(RESULTS / "child_quick_learning.png", curves, "training minutes (2 CPU cores)", "mIoU (%)",
                 "Each test's child learning its items online (PSPNet on the same stream)")
 
@@ -401,6 +407,8 @@ def main(argv=None) -> int:
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
     parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
     parser.add_argument("--table-minutes", type=float, default=1.5)
+    parser.add_argument("--table-resume", action="store_true",
+                        help="keep Table IV rows already in child.json (same budget) and run only the missing ones")
     parser.add_argument("--choice-minutes", type=float, default=4.0, help="per run in the design-choice table")
     parser.add_argument("--choice-rows", default="all",
                         help="'all' (every choice, then the defaults again), or indices into CHOICES to run "
@@ -415,9 +423,7 @@ def main(argv=None) -> int:
     cv2.setNumThreads(1)
     tutor = TutorModel.load()
     rendered, novel = item_lists()
-    bases = [cv2.resize(b, TRAIN_SIZE, interpolation=cv2.INTER_AREA) for b, path in
-             zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
-             if path.stem not in TEST_BACKGROUNDS]
+    bases = training_bases(TRAIN_SIZE)
     cells = {  # test set -> (its items, its scenes, description)
         "rendered_tote": (sorted(rendered), load_rendered_clutter(DATA / "rendered_dev" / "clutter"),
                           "the 30 rendered tote scenes of rendered_dev/clutter (true 3D occlusion, repeated "
@@ -496,9 +502,7 @@ def main(argv=None) -> int:
         name = "rendered_tote"  # the modality the cell sees
         items, scenes, _ = cells.get(name) or parser.error("--phases choices needs the rendered_tote cell")
         # bases at the cameras' size, so that no row's training size is upscaled from a smaller one
-        full_bases = [cv2.resize(b, (640, 480), interpolation=cv2.INTER_AREA) for b, path in
-                      zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
-                      if path.stem not in TEST_BACKGROUNDS]
+        full_bases = training_bases((640, 480))
         earlier = results.get("choices", {})
         same_setting = earlier.get("cell") == name and earlier.get("minutes") == args.choice_minutes
         rows = earlier["rows"] if same_setting and args.choice_rows != "all" else []
@@ -514,9 +518,9 @@ def main(argv=None) -> int:
             results["choices"] = {"cell": name, "minutes": args.choice_minutes, "rows": rows}
             write_report(results)
     if "table4" in phases:
-        # rows measured earlier with the same budget stay: an interrupted table goes on where it stopped
+        # --table-resume: rows measured earlier with the same budget stay, an interrupted table goes on
         earlier = results.get("table4", {})
-        rows = earlier["rows"] if earlier.get("minutes") == args.table_minutes else []
+        rows = earlier["rows"] if args.table_resume and earlier.get("minutes") == args.table_minutes else []
         done = {(r["cell"], r["network"], r["lr"], r["clutter"]) for r in rows}
         for name, (items, scenes, _) in cells.items():
             labels = class_table(items)

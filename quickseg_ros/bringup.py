@@ -147,15 +147,14 @@ def run_threads(config_dir: Optional[Path], overrides, without) -> int:
     from .nodes.clutter_generator import ClutterGenerator
     from .nodes.detection_server import DetectionServer
     from .nodes.tutor_annotator import TutorAnnotator
-    from .ros_helpers import remove_zombie_shm_segments, spin_until_shutdown, use_shipped_dds_profile
+    from .ros_helpers import prepare_dds, spin_until_shutdown
 
     parts = [p for p in GRAPH if p.group not in without]
     args = ["quickseg_bringup", "--ros-args"]
     for part in parts:
         args += ["--params-file", str(Path(config_dir) / part.params_file if config_dir
                                       else config_file(part.params_file))]
-    use_shipped_dds_profile()
-    remove_zombie_shm_segments()
+    prepare_dds()
     rclpy.init(args=args)
     factories = {"tutor_annotator": TutorAnnotator, "clutter_generator": ClutterGenerator,
                  "child_trainer": ChildTrainerNode, "detection_server": DetectionServer}

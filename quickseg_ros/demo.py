@@ -49,7 +49,7 @@ from .image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
 from .plots import save_panels
 from .progress import Progress, format_duration
 from .recording import SAMPLE_RECORDING, load_recording
-from .ros_helpers import latched_qos, reliable_qos, use_shipped_dds_profile
+from .ros_helpers import latched_qos, prepare_dds, reliable_qos
 from .tutor_eval import iou
 
 
@@ -278,7 +278,7 @@ def main(argv=None) -> None:
           f"{recording.steps_per_revolution} platform steps, {options.minutes:g} min of learning in all; "
           f"store and checkpoints in {home}", flush=True)
 
-    use_shipped_dds_profile()
+    prepare_dds()
     import os
 
     env = dict(os.environ, QUICKSEG_HOME=str(home))

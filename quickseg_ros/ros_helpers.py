@@ -80,6 +80,13 @@ def spin_until_shutdown(executor) -> None:
             raise
 
 
+def prepare_dds() -> None:
+    """Set this process up for Fast DDS before rclpy.init(): the shipped profile, and the
+    shared memory of killed participants freed (see remove_zombie_shm_segments)."""
+    use_shipped_dds_profile()
+    remove_zombie_shm_segments()
+
+
 def use_shipped_dds_profile() -> None:
     """Point Fast DDS at config/fastdds_large_images.xml unless the user chose a profile.
 
@@ -127,9 +134,11 @@ def remove_zombie_shm_segments(shm_dir: str = "/dev/shm", min_age_s: float = 30.
                 continue
             with open(lock_path, "rb") as lock:
                 fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # OSError: its owner is alive
-                size = os.stat(segment_path).st_size if os.path.exists(segment_path) else 0
-                if os.path.exists(segment_path):
+                try:
+                    size = os.stat(segment_path).st_size
                     os.remove(segment_path)
+                except FileNotFoundError:
+                    size = 0
                 os.remove(lock_path)
         except OSError:
             continue  # alive, or gone meanwhile, or not ours to delete
@@ -213,8 +222,7 @@ def run_node(factory, name: str, args=None) -> None:
 
     import rclpy
 
-    use_shipped_dds_profile()
-    remove_zombie_shm_segments()
+    prepare_dds()
     rclpy.init(args=args)
     try:
         node = factory()

@@ -19,10 +19,9 @@ import pytest
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
-from quickseg_ros.ros_helpers import remove_zombie_shm_segments, use_shipped_dds_profile  # noqa: E402
+from quickseg_ros.ros_helpers import prepare_dds  # noqa: E402
 
-use_shipped_dds_profile()
-remove_zombie_shm_segments()  # the fault tests SIGKILL nodes: their segments stay in RAM otherwise
+prepare_dds()  # also frees the shared memory of nodes the fault tests SIGKILLed
 
 import rclpy  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402

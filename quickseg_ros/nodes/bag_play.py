@@ -16,7 +16,7 @@ from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
 from ..bag_io import BagError, bag_topics, read_messages
-from ..ros_helpers import import_message_type, reliable_qos, use_shipped_dds_profile
+from ..ros_helpers import import_message_type, prepare_dds, reliable_qos
 
 
 class BagPlayer(Node):
@@ -71,7 +71,7 @@ def main(args=None) -> None:
     options = parser.parse_args(remove_ros_args(["bag_play"] + argv)[1:])
     if options.rate <= 0:
         parser.error("--rate must be > 0")
-    use_shipped_dds_profile()
+    prepare_dds()
     rclpy.init(args=["bag_play"] + argv)
     try:
         node = BagPlayer(options.bag, options.topics)

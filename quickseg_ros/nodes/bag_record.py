@@ -19,8 +19,7 @@ from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
 from ..bag_io import STORAGES, BagError, BagWriter
-from ..ros_helpers import (import_message_type, remove_zombie_shm_segments, spin_until_shutdown, subscription_qos_for,
-                           use_shipped_dds_profile)
+from ..ros_helpers import import_message_type, prepare_dds, spin_until_shutdown, subscription_qos_for
 
 
 class BagRecorder(Node):
@@ -94,8 +93,7 @@ def main(args=None) -> None:
     except BagError as error:
         print(f"bag_record: {error}", file=sys.stderr)
         sys.exit(2)
-    use_shipped_dds_profile()
-    remove_zombie_shm_segments()
+    prepare_dds()
     rclpy.init(args=["bag_record"] + argv)
     node = BagRecorder(writer, options.topics, options.all)
     executor = SingleThreadedExecutor()

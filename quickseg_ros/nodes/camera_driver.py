@@ -35,7 +35,7 @@ from ..calibration import CalibrationError, load_calibration
 from ..camera_sources import BagSource, FolderSource, Frame, OpenCVSource, RawFrame, SourceError
 from ..image_conversion import array_to_image_msg
 from ..recording import SAMPLE_RECORDING, RecordingError, load_recording
-from ..ros_helpers import camera_info_msg, reliable_qos, run_node, spin_until_shutdown, use_shipped_dds_profile
+from ..ros_helpers import camera_info_msg, prepare_dds, reliable_qos, run_node, spin_until_shutdown
 
 SOURCE_TYPES = ("sample", "folder", "bag", "opencv")
 TRIGGERS = ("timer", "platform_step")
@@ -249,7 +249,7 @@ def main_multi(args=None) -> None:
     parser.add_argument("--cameras", nargs="+", help="camera names (default: the cameras of the sample recording)")
     options = parser.parse_args(ros_args)
     cameras = options.cameras or load_recording(SAMPLE_RECORDING).cameras
-    use_shipped_dds_profile()
+    prepare_dds()
     rclpy.init(args=["camera_drivers"] + argv)
     try:
         nodes = [CameraDriver(f"{camera}_driver", default_camera=camera) for camera in cameras]

@@ -12,7 +12,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import UInt32
 
-from ..ros_helpers import reliable_qos, remove_zombie_shm_segments, spin_until_shutdown, use_shipped_dds_profile
+from ..ros_helpers import prepare_dds, reliable_qos, spin_until_shutdown
 
 
 class PlatformStepper(Node):
@@ -42,8 +42,7 @@ class PlatformStepper(Node):
 
 
 def main(args=None) -> None:
-    use_shipped_dds_profile()
-    remove_zombie_shm_segments()
+    prepare_dds()
     rclpy.init(args=args)
     node = PlatformStepper()
     executor = SingleThreadedExecutor()
