@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
+from rclpy.time import Time
 from std_msgs.msg import UInt32
 
 from conftest import RosGraph, call_service, wait_until
@@ -220,11 +221,15 @@ def test_a_killed_trainer_resumes_with_its_class_table_while_detection_keeps_ans
             table = list(cell.checkpoint_msgs[-1].class_labels)
         cell.trainer.send_signal(signal.SIGKILL)
         cell.trainer.wait()
+        restarted_ns = cell.client.get_clock().now().nanoseconds
         cell.start_trainer()
         assert wait_until(lambda: "resumed from" in cell.trainer_output(), timeout=60), cell.trainer_output()
-        assert wait_until(lambda: cell.latest_status() is not None
-                          and list(cell.latest_status().class_labels) == table
-                          and cell.latest_status().images_per_second > 0, timeout=60)
+
+        def training_again() -> bool:  # a status of the new process: the killed one's last stays in the list
+            status = cell.latest_status()
+            return (status is not None and Time.from_msg(status.header.stamp).nanoseconds > restarted_ns
+                    and list(status.class_labels) == table and status.images_per_second > 0)
+        assert wait_until(training_again, timeout=60)
     finally:
         stop.set()
         asker.join()
