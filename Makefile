@@ -18,7 +18,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/cmake/*.cmake msg_defs/msg/*.msg msg_defs/srv/*.srv)
 
-.PHONY: all env demo test bench tutor clean distclean
+.PHONY: all env demo test bench tutor child_start clean distclean
 
 all: env
 
@@ -63,6 +63,10 @@ DATA ?= ../shared/data
 tutor: env
 	$(VENV)/bin/train_tutor --data $(DATA) --minutes 40 --samples 6000 --backbone resnet18 \
 	  --out quickseg_ros/data/tutor.pt
+
+# Pretrain the shipped child start on `known` items only, from the shipped tutor (about 27 minutes).
+child_start: env
+	$(VENV)/bin/pretrain_child --data $(DATA) --minutes 25 --out quickseg_ros/data/child_start.pt
 
 clean:
 	rm -rf $(BUILD)

@@ -38,6 +38,7 @@ setup(
             "bag_play = quickseg_ros.nodes.bag_play:main",
             "quickseg_demo = quickseg_ros.demo:main",
             "train_tutor = quickseg_ros.tutor_training:main",
+            "pretrain_child = quickseg_ros.child_pretraining:main",
             "tutor_annotator = quickseg_ros.nodes.tutor_annotator:main",
             "clutter_generator = quickseg_ros.nodes.clutter_generator:main",
             "child_trainer = quickseg_ros.nodes.child_trainer:main",

@@ -42,9 +42,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from novel_clutter import TEST_BACKGROUNDS, make_scenes  # noqa: E402
+from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import Annotator  # noqa: E402
-from quickseg_ros.child import ChildConfig, ChildModel, ChildTrainer  # noqa: E402
+from quickseg_ros.child import SHIPPED_START, ChildConfig, ChildModel, ChildTrainer  # noqa: E402
+from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (PredictedInstance, average_precision_50, connected_component_instances,  # noqa: E402
                                      load_rendered_clutter, overlay, semantic_scores, tutor_box_finder)
 from quickseg_ros.clutter import ClutterConfig, ClutterWorkers, ItemView  # noqa: E402
@@ -54,27 +55,42 @@ from quickseg_ros.plots import save_curves  # noqa: E402
 from quickseg_ros.progress import Progress  # noqa: E402
 from quickseg_ros.training_stream import BatchMixer  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
-from quickseg_ros.tutor_data import empty_platforms, load_backgrounds, load_photo_cutouts, load_split, load_views, paste  # noqa: E402
+from quickseg_ros.tutor_data import empty_platforms, load_photo_cutouts, load_split, load_views, paste  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "bench" / "results"
 CHILD_DIR = ROOT / "reports" / "bench_child"  # the quick-learning child's checkpoint (not committed)
 TRAIN_SIZE = (320, 240)
 BATCH = 4
+DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
+QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
+               f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5")
+EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
 # per row (the defaults before this table chose frozen_stages 0). Runs of one choice are
 # reported side by side: the baseline's runs show the noise.
 CHOICE_BASELINE = {"frozen_stages": 1}
-CHOICES = [
-    ("baseline", {}, True),
-    ("no tutor start (backbone from scratch)", {}, False),
-    ("frozen_stages 0 (all stages learn): the default now", {"frozen_stages": 0}, True),
-    ("frozen_stages 2", {"frozen_stages": 2}, True),
-    ("frozen_stages 3", {"frozen_stages": 3}, True),
-    ("train_size 256x192", {"train_size": (256, 192)}, True),
-    ("train_size 384x288", {"train_size": (384, 288)}, True),
-    ("fp32 (no bf16)", {"bf16": False}, True),
+CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fields])
+    ("baseline", {}, SHIPPED_TUTOR),
+    ("no tutor start (backbone from scratch)", {}, None),
+    ("frozen_stages 0 (all stages learn): the default now", {"frozen_stages": 0}, SHIPPED_TUTOR),
+    ("frozen_stages 2", {"frozen_stages": 2}, SHIPPED_TUTOR),
+    ("frozen_stages 3", {"frozen_stages": 3}, SHIPPED_TUTOR),
+    ("train_size 256x192", {"train_size": (256, 192)}, SHIPPED_TUTOR),
+    ("train_size 384x288", {"train_size": (384, 288)}, SHIPPED_TUTOR),
+    ("fp32 (no bf16)", {"bf16": False}, SHIPPED_TUTOR),
+    ("head_channels 64, all stages learn", {"frozen_stages": 0, "head_channels": 64}, SHIPPED_TUTOR),
+    ("head_channels 64 and head from the tutor, all stages learn",
+     {"frozen_stages": 0, "head_channels": 64, "start_head": True}, SHIPPED_TUTOR),
+    ("start pretrained on the known items (child_start.pt: backbone + head), all stages learn",
+     {"frozen_stages": 0}, SHIPPED_START),
+    ("learning_rate 0.02, all stages learn", {"frozen_stages": 0, "learning_rate": 0.02}, SHIPPED_TUTOR),
+    ("learning_rate 0.04, all stages learn", {"frozen_stages": 0, "learning_rate": 0.04}, SHIPPED_TUTOR),
+    ("scale_range 0.4-1.3 (wider), all stages learn", {"frozen_stages": 0}, SHIPPED_TUTOR,
+     {"scale_range": (0.4, 1.3)}),
+    ("start pretrained on the known items and learning_rate 0.02, all stages learn",
+     {"frozen_stages": 0, "learning_rate": 0.02}, SHIPPED_START),
 ]
 
 
@@ -162,10 +178,12 @@ def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
 
 def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], taught, labels: dict[int, str],
         bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False,
-        child_options: dict | None = None, tutor_start: bool = True):
+        child_options: dict | None = None, start: Path | None = SHIPPED_START, clutter_options: dict | None = None):
     """Train one network on the 1:3 stream for max(marks_s) seconds of its own clock, evaluate
     at every mark. ``arrivals``: second -> label taught only then (classes grow in place).
-    ``child_options``: ChildConfig fields that differ from the bench's (backbone, train_size, ...)."""
+    ``child_options``: ChildConfig fields that differ from the bench's (backbone, train_size, ...);
+    ``start``: the checkpoint a new child starts from (the product's default, a tutor, or none);
+    ``clutter_options``: ClutterConfig fields that differ from the defaults."""
     arrivals = dict(arrivals or {})
     late = set(arrivals.values())
     class_of = {label: class_id for class_id, label in labels.items()}
@@ -174,12 +192,12 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
     size = tuple(options["train_size"])
     if network == "child":
         trainer = ChildTrainer(ChildConfig(**options), start_labels,
-                               tutor_checkpoint=SHIPPED_TUTOR if tutor_start else None)
+                               start_checkpoint=start)
     else:
         trainer = PSPNetTrainer(max(labels) + 1, learning_rate)
     grids = CLUTTER_LEVELS[clutter]
     mixer = BatchMixer(size, (1, 3) if grids else (1, 0), seed=seed)
-    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=size), workers=1,
+    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=size, **(clutter_options or {})), workers=1,
                              seed=seed) if grids else None
     view_scale = size[0] / 640  # taught images are the cameras' 640x480
 
@@ -267,8 +285,7 @@ def write_report(results: dict) -> None:
              *[f"- **{name}**: {cell['description']}" for name, cell in cells.items()], ""]
     quick = results.get("quick")
     if quick:
-        lines += ["## Quick learning (child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, "
-                  "clutter 3+4+5)", "",
+        lines += [f"## Quick learning ({results.get('quick_setup', EARLIER_QUICK_SETUP)})", "",
                   "mIoU of all the test's items; in brackets its `novel` items only (the rendered tote holds 4 "
                   "`known` items, on which the tutor was trained class-agnostic).", "",
                   "| test set | minutes | images seen | images/s | mIoU (novel only) | PSPNet mIoU, same stream "
@@ -281,6 +298,17 @@ def write_report(results: dict) -> None:
                              f"{row['miou']:.1f} ({row['novel_miou']:.1f}) | "
                              + (f"{other['miou']:.1f} ({other['images']}) |" if other else "not run |"))
         lines += ["", "![quick learning](child_quick_learning.png)", ""]
+        before = results.get("quick_before")
+        if before:
+            lines += [f"Before, with the earlier defaults ({before['setup']}), same stream and seed:", "",
+                      "| test set | minutes | mIoU now (novel only) | mIoU before (novel only) |", "|---|---|---|---|"]
+            for name, rows in quick.items():
+                earlier = {r["seconds"]: r for r in before["rows"].get(name, [])}
+                for row in rows:
+                    old = earlier.get(row["seconds"])
+                    lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['miou']:.1f} ({row['novel_miou']:.1f}) | "
+                                 + (f"{old['miou']:.1f} ({old['novel_miou']:.1f}) |" if old else "- |"))
+            lines.append("")
         for name, rows in quick.items():
             last = rows[-1]
             lines += [f"Per item, {name}, after {last['seconds'] / 60:g} min:", "",
@@ -336,9 +364,10 @@ def write_report(results: dict) -> None:
     table = results.get("table4")
     if table:
         lines += [f"## Table IV: child vs PSPNet, {table['minutes']:g} min of training each, same stream", "",
-                  "Each test set's own child (its items only) and a PSPNet on the same stream: ResNet-50 dilated "
-                  "with pyramid pooling 1/2/3/6, from scratch (no pretrained ResNet-50 exists here), its BN "
-                  "learning.", "",
+                  "Each test set's own child (its items only; started from "
+                  f"{table.get('start', 'the tutor backbone of tutor.pt')}) and a PSPNet on the same stream: "
+                  "ResNet-50 dilated with pyramid pooling 1/2/3/6, from scratch (no pretrained ResNet-50 exists "
+                  "here), its BN learning.", "",
                   "| test set | network | lr | clutter | images seen | images/s | mIoU |",
                   "|---|---|---|---|---|---|---|"]
         for row in table["rows"]:
@@ -371,9 +400,7 @@ def write_report(results: dict) -> None:
 
 def training_bases(size) -> list[np.ndarray]:
     """The background photos synthesis may use (the test scenes' backgrounds left out), at ``size``."""
-    return [cv2.resize(b, size, interpolation=cv2.INTER_AREA) for b, path in
-            zip(load_backgrounds(DATA), sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg")))
-            if path.stem not in TEST_BACKGROUNDS]
+    return pretraining_bases(DATA, size)
 
 
 def save_quick_curves(results: dict) -> None:
@@ -455,10 +482,15 @@ def main(argv=None) -> int:
     phases = args.phases.split(",")
     if "quick" in phases:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
+        if results.get("quick") and results.get("quick_setup", EARLIER_QUICK_SETUP) != QUICK_SETUP:
+            # the product's defaults changed: keep the earlier curve beside the new one
+            results["quick_before"] = {"setup": results.get("quick_setup", EARLIER_QUICK_SETUP),
+                                       "rows": results.pop("quick")}
+        results["quick_setup"] = QUICK_SETUP
         results.setdefault("quick", {})
         for name, (items, scenes, _) in cells.items():
             labels = class_table(items)
-            rows, _, trainer = run("child", 0.01, "3+4+5", marks, taught, labels, bases, {name: scenes},
+            rows, _, trainer = run("child", DEFAULT_LR, "3+4+5", marks, taught, labels, bases, {name: scenes},
                                    keep_model=True)
             results["quick"][name] = [cell_row(r, name, novel_items) for r in rows]
             for old in (CHILD_DIR / name).glob("child_*.pt"):
@@ -491,7 +523,7 @@ def main(argv=None) -> int:
             order = [i for i in items if i != late] + [late]  # the late item gets the next class id
             labels = class_table(order)
             marks = [arrival - 1] + [arrival + 60 * float(m) for m in args.forget_after.split(",")]
-            rows, _, _ = run("child", 0.01, "3+4+5", marks, taught, labels, bases,
+            rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, labels, bases,
                              {name: scenes}, seed=1, arrivals={arrival: late})
             table = [{"seconds": r["seconds"],
                       "old": float(np.nanmean([v for k, v in r[name]["per_item"].items() if k != late])),
@@ -510,10 +542,11 @@ def main(argv=None) -> int:
         order = list(range(len(CHOICES))) + [0] if args.choice_rows == "all" else \
             [int(k) for k in args.choice_rows.split(",")]
         for index in order:
-            title, options, tutor_start = CHOICES[index]
+            title, options, start, *clutter = CHOICES[index]
+            clutter_options = clutter[0] if clutter else {}
             (row,), _, _ = run("child", 0.01, "3+4+5", [60 * args.choice_minutes], taught, class_table(items),
                                full_bases, {name: scenes}, seed=3, child_options={**CHOICE_BASELINE, **options},
-                               tutor_start=tutor_start)
+                               start=start, clutter_options=clutter_options)
             rows.append({"choice": title, **cell_row(row, name, novel_items)})
             results["choices"] = {"cell": name, "minutes": args.choice_minutes, "rows": rows}
             write_report(results)
@@ -533,7 +566,8 @@ def main(argv=None) -> int:
                                            {name: scenes}, seed=2)
                         rows.append({"cell": name, "network": network, "lr": lr, "clutter": clutter,
                                      **cell_row(row, name, novel_items)})
-                        results["table4"] = {"minutes": args.table_minutes, "rows": rows}
+                        results["table4"] = {"minutes": args.table_minutes, "rows": rows,
+                                             "start": f"{SHIPPED_START.name} (backbone + head)"}
                         write_report(results)
     write_report(results)
     print(f"wrote {RESULTS / 'child.md'}")

@@ -14,9 +14,8 @@ import cv2
 import numpy as np
 
 from quickseg_ros.child_eval import InstanceScene
+from quickseg_ros.child_pretraining import HELD_OUT_BACKGROUNDS as TEST_BACKGROUNDS  # training never uses them
 from quickseg_ros.tutor_data import crop_to_mask, load_photo_cutouts, load_split, load_views, read_rgb
-
-TEST_BACKGROUNDS = ("surface_cardboard", "surface_brown_table")
 
 
 def _item_sizes(data_root: Path, items) -> dict[str, float]:

@@ -3,7 +3,7 @@ child_trainer:
   ros__parameters:
     checkpoint_dir: ""         # empty = $QUICKSEG_HOME/checkpoints
     store_dir: ""              # empty = $QUICKSEG_HOME/store; "none" = live annotated_images only
-    tutor_checkpoint: ""       # a new child starts from this tutor's backbone; empty = shipped
+    start_checkpoint: ""       # a new child starts from this child start or tutor; empty = shipped child start
     backbone: resnet18
     head_channels: 128
     width: 320

@@ -21,6 +21,8 @@ from .networks import Segmenter, normalise
 from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_checkpoint, save_checkpoint_atomically
 
 CHILD_FORMAT = "quickseg-child"
+START_FORMAT = "quickseg-child-start"  # backbone + head pretrained on known items (child_pretraining.py)
+SHIPPED_START = Path(__file__).resolve().parent / "data" / "child_start.pt"
 
 
 @dataclass
@@ -37,6 +39,10 @@ class ChildConfig:
     # stem + this many backbone stages frozen: cheaper steps, but on the rendered tote letting
     # every stage learn beat one frozen stage by 4 mIoU at equal time (bench/results/child.md)
     frozen_stages: int = 0
+    # with a tutor as the start, take its head (FSB/FIB/CEB) too (same head_channels needed); a
+    # child start always brings its head. Measured: the tutor's head is a worse start than a
+    # fresh one (35.0 against 41.1 mIoU on the rendered tote, bench/results/child.md)
+    start_head: bool = False
     bf16: bool = True
 
 
@@ -50,12 +56,12 @@ class TrainerState:
 
 class ChildTrainer:
     def __init__(self, config: Optional[ChildConfig] = None, labels: Optional[dict[int, str]] = None,
-                 tutor_checkpoint: Optional[Path] = None):
+                 start_checkpoint: Optional[Path] = None):
         self.config = config = config or ChildConfig()
         self.state = TrainerState(labels=dict(labels or {}))
         self.model = Segmenter(config.backbone, self._num_classes(self.state.labels), config.head_channels)
-        if tutor_checkpoint is not None:
-            self._start_from_tutor(Path(tutor_checkpoint))
+        if start_checkpoint is not None:
+            self._start_from(Path(start_checkpoint))
         self.model.freeze_backbone_batchnorm(config.frozen_stages)
         self.model = self.model.to(memory_format=torch.channels_last)
         self.optimizer = self._make_optimizer()
@@ -80,17 +86,23 @@ class ChildTrainer:
         return torch.optim.SGD([p for p in self.model.parameters() if p.requires_grad], lr=self.config.learning_rate,
                                momentum=self.config.momentum, weight_decay=self.config.weight_decay)
 
-    def _start_from_tutor(self, path: Path) -> None:
-        """The paper pretrains the child's backbone for class-agnostic segmentation: that is the tutor's."""
-        payload = load_checkpoint(path, TUTOR_FORMAT)
-        prefix = "backbone."
-        state = {k[len(prefix):]: v.float() if v.is_floating_point() else v
-                 for k, v in payload["state_dict"].items() if k.startswith(prefix)}
-        try:
-            self.model.backbone.load_state_dict(state, strict=True)
-        except RuntimeError as error:
-            raise CheckpointError(f"tutor '{path}' has a {payload['architecture'].get('backbone')} backbone, "
-                                  f"the child a {self.config.backbone}: {str(error).splitlines()[0]}") from None
+    def _start_from(self, path: Path) -> None:
+        """Start from a child start pretrained on known items (backbone and head), or from a
+        tutor: the paper pretrains the child's backbone for class-agnostic segmentation."""
+        payload = load_checkpoint(path, (START_FORMAT, TUTOR_FORMAT))
+        architecture = payload.get("architecture", {})
+        parts = [("backbone", self.model.backbone, f"a {architecture.get('backbone')} backbone, "
+                                                   f"the child a {self.config.backbone}")]
+        if self.config.start_head or payload["format"] == START_FORMAT:
+            parts.append(("head", self.model.head, f"{architecture.get('head_channels')} head channels, "
+                                                   f"the child {self.config.head_channels}"))
+        for prefix, module, mismatch in parts:
+            state = {k[len(prefix) + 1:]: v.float() if v.is_floating_point() else v
+                     for k, v in payload["state_dict"].items() if k.startswith(prefix + ".")}
+            try:
+                module.load_state_dict(state, strict=True)
+            except RuntimeError as error:
+                raise CheckpointError(f"start '{path}' has {mismatch}: {str(error).splitlines()[0]}") from None
 
     # ---------------------------------------------------------------- classes
     def set_labels(self, labels: dict[int, str]) -> list[int]:

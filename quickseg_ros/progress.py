@@ -17,10 +17,10 @@ def format_duration(seconds: float) -> str:
 
 class Progress:
     def __init__(self, phase: str, total: Optional[float], unit: str = "items", interval_s: float = 2.0,
-                 stream: TextIO = sys.stdout, show_rate: bool = True):
+                 stream: Optional[TextIO] = None, show_rate: bool = True):
         """``show_rate=False`` for a time budget (done = seconds elapsed), whose rate says nothing."""
         self.phase, self.total, self.unit, self.show_rate = phase, total, unit, show_rate
-        self.interval_s, self.stream = interval_s, stream
+        self.interval_s, self.stream = interval_s, stream  # None: sys.stdout as it is when printing
         self.start = time.monotonic()
         self._last_print = 0.0
         self.done = 0.0
@@ -48,4 +48,4 @@ class Progress:
         now = time.monotonic()
         if force or now - self._last_print >= self.interval_s:
             self._last_print = now
-            print(self.line(extra), file=self.stream, flush=True)
+            print(self.line(extra), file=self.stream or sys.stdout, flush=True)

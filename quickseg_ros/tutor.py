@@ -53,8 +53,10 @@ def save_checkpoint_atomically(payload: dict, path: Path) -> None:
         os.close(dir_fd)
 
 
-def load_checkpoint(path: Path, expected_format: str) -> dict:
+def load_checkpoint(path: Path, expected_format: str | tuple[str, ...]) -> dict:
+    """A checkpoint's payload, loaded with weights_only; ``expected_format``: one or several."""
     path = Path(path)
+    formats = (expected_format,) if isinstance(expected_format, str) else tuple(expected_format)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
@@ -62,9 +64,9 @@ def load_checkpoint(path: Path, expected_format: str) -> dict:
     except Exception as error:  # truncated zip, pickle with code (refused by weights_only), ...
         raise CheckpointError(f"checkpoint '{path}' cannot be loaded safely: {type(error).__name__}: "
                               f"{str(error).splitlines()[0] if str(error) else ''}") from None
-    if not isinstance(payload, dict) or payload.get("format") != expected_format:
+    if not isinstance(payload, dict) or payload.get("format") not in formats:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise CheckpointError(f"checkpoint '{path}' is not a {expected_format} checkpoint (format: {found!r})")
+        raise CheckpointError(f"checkpoint '{path}' is not a {' or '.join(formats)} checkpoint (format: {found!r})")
     return payload
 
 

@@ -1,4 +1,6 @@
 """Online child training: it learns, grows classes without restarting, resumes exactly."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -88,13 +90,19 @@ def test_wrong_labels_and_bad_checkpoints_are_refused(tmp_path):
         ChildModel.load(tmp_path / "cut.pt")
 
 
-def test_child_backbone_starts_from_the_tutor(tmp_path):
+def test_child_backbone_starts_from_the_tutor_and_the_head_too_when_asked(tmp_path):
     tutor = Tutor("resnet18_half", 16)
     payload = {"format": CHECKPOINT_FORMAT, "version": 1,
                "architecture": {"network": "Tutor", "backbone": "resnet18_half", "head_channels": 16},
                "input_size": [64, 48], "state_dict": tutor.state_dict(), "metadata": {}}
     save_checkpoint_atomically(payload, tmp_path / "tutor.pt")
-    child = ChildTrainer(TINY, {1: "red"}, tutor_checkpoint=tmp_path / "tutor.pt")
+    child = ChildTrainer(TINY, {1: "red"}, start_checkpoint=tmp_path / "tutor.pt")
     assert torch.equal(child.model.backbone.stem[0].weight, tutor.backbone.stem[0].weight)
+    assert not torch.equal(child.model.head.merge[0].weight, tutor.head.merge[0].weight)  # by default a fresh head
+    with_head = ChildTrainer(replace(TINY, start_head=True), {1: "red"}, start_checkpoint=tmp_path / "tutor.pt")
+    assert torch.equal(with_head.model.head.merge[0].weight, tutor.head.merge[0].weight)
+    with pytest.raises(CheckpointError, match="16 head channels, the child 8"):
+        ChildTrainer(replace(TINY, start_head=True, head_channels=8), {1: "red"}, start_checkpoint=tmp_path / "tutor.pt")
     with pytest.raises(CheckpointError, match="has a resnet18_half backbone, the child a resnet18"):
-        ChildTrainer(ChildConfig(backbone="resnet18", head_channels=16), {1: "red"}, tutor_checkpoint=tmp_path / "tutor.pt")
+        ChildTrainer(ChildConfig(backbone="resnet18", head_channels=16), {1: "red"},
+                     start_checkpoint=tmp_path / "tutor.pt")

@@ -28,14 +28,14 @@ from std_srvs.srv import Trigger
 
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
 
-from ..child import ChildConfig, ChildModel, ChildTrainer
+from ..child import SHIPPED_START, ChildConfig, ChildModel, ChildTrainer
 from ..child_eval import Confusion
 from ..clutter import Scene
 from ..image_conversion import ImageConversionError, image_msg_to_array
 from ..item_store import ItemStore
 from ..paths import data_home
 from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
-from ..tutor import SHIPPED_TUTOR, CheckpointError
+from ..tutor import CheckpointError
 from ..training_stream import BatchMixer
 from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_seconds
 
@@ -57,9 +57,10 @@ class ChildTrainerNode(Node):
         checkpoint_dir = declare(self, "checkpoint_dir", "", "Checkpoint folder; empty = $QUICKSEG_HOME/checkpoints")
         store_dir = declare(self, "store_dir", "", "Item store read at start; empty = $QUICKSEG_HOME/store; "
                                                     "'none' = only live annotated_images")
-        tutor = declare(self, "tutor_checkpoint", "", "Tutor whose backbone starts a new child; empty = shipped")
+        start = declare(self, "start_checkpoint", "", "What a new child starts from: a child start (backbone + "
+                                                       "head) or a tutor (backbone); empty = the shipped child start")
         self.config = ChildConfig(
-            backbone=declare(self, "backbone", "resnet18", "Child backbone (the tutor's, to start from it)"),
+            backbone=declare(self, "backbone", "resnet18", "Child backbone (the start checkpoint's)"),
             head_channels=int(declare(self, "head_channels", 128, "Channels of the paper's head")),
             train_size=(int(declare(self, "width", 320, "Training width")),
                         int(declare(self, "height", 240, "Training height"))),
@@ -89,8 +90,9 @@ class ChildTrainerNode(Node):
             leftover.unlink(missing_ok=True)
         self.trainer, resumed = newest_loadable_checkpoint(self.checkpoint_dir, self.get_logger())
         if self.trainer is None:
-            self.trainer = ChildTrainer(self.config, {}, tutor_checkpoint=Path(tutor) if tutor else SHIPPED_TUTOR)
-            self.get_logger().info(f"new child ({self.config.backbone}) from the tutor's backbone")
+            start_path = Path(start) if start else SHIPPED_START
+            self.trainer = ChildTrainer(self.config, {}, start_checkpoint=start_path)
+            self.get_logger().info(f"new child ({self.config.backbone}) started from '{start_path.name}'")
         else:
             self.config = self.trainer.config
             self.get_logger().info(f"resumed from '{resumed}': version {self.trainer.state.version}, iteration "

@@ -1,0 +1,142 @@
+"""Pretrain the child's start on `known` items: a better start for every new child.
+
+    pretrain_child --data ../shared/data --minutes 25 --out quickseg_ros/data/child_start.pt
+
+The tutor's backbone knows items from background; a child must also tell items apart. This
+trains the child's own network (backbone + the paper's head) on the product's stream (single
+item images and clutter scenes at 1:3, the same synthesis) to segment the `known` items one
+class each, from the tutor's backbone, with their exact masks. Only the backbone and head are
+kept: a cell's child starts from them with a fresh classifier for its own items. Plain Python.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import time
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from .child import START_FORMAT, ChildConfig, ChildTrainer
+from .clutter import ClutterConfig, ClutterWorkers, ItemView
+from .plots import save_curves
+from .progress import Progress
+from .tutor import SHIPPED_TUTOR, save_checkpoint_atomically
+from .training_stream import BatchMixer
+from .tutor_data import empty_platforms, load_backgrounds, load_photo_cutouts, load_split, load_views, paste
+
+# The backgrounds of bench/novel_clutter.py's test scenes: never in any training.
+HELD_OUT_BACKGROUNDS = ("surface_cardboard", "surface_brown_table")
+
+
+def known_item_images(data_root: Path, items: Sequence[str], composites_per_item: int = 24,
+                      seed: int = 0) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """label -> (RGB image, exact 0/1 mask) single-item images: rendered turntable views where
+    the item has them, else its photo cut out and placed on empty platforms at random sizes
+    and turns (what the cell's cameras would see)."""
+    images: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    views = load_views(data_root, items)
+    for view in views:
+        images.setdefault(view.label, []).append((view.image, view.mask))
+    platforms = empty_platforms(views[::6]) if views else load_backgrounds(data_root)
+    rng = np.random.default_rng(seed)
+    photo_items = [i for i in items if i not in images]
+    for item, cutout in zip(photo_items, load_photo_cutouts(data_root, photo_items)):
+        for _ in range(composites_per_item):
+            canvas = cv2.resize(platforms[rng.integers(len(platforms))], (640, 480))  # a new array
+            masks: list[np.ndarray] = []
+            scale = rng.uniform(0.18, 0.4) * 480 / max(cutout.mask.shape)
+            paste(canvas, masks, cutout, scale, int(rng.uniform(0.35, 0.65) * 640), int(rng.uniform(0.4, 0.7) * 480),
+                  rng.uniform(-180, 180))
+            if masks and masks[0].any():
+                images.setdefault(item, []).append((canvas, masks[0].astype(np.uint8)))
+    return images
+
+
+def training_bases(data_root: Path, size) -> list[np.ndarray]:
+    paths = sorted((data_root / "arc2017" / "backgrounds").glob("*.jpg"))
+    return [cv2.resize(b, tuple(size), interpolation=cv2.INTER_AREA) for b, path in
+            zip(load_backgrounds(data_root), paths) if path.stem not in HELD_OUT_BACKGROUNDS]
+
+
+def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequence[np.ndarray], minutes: float,
+             config: ChildConfig, tutor: Path | None, seed: int = 0):
+    """Train a child on every label of ``images`` for ``minutes`` of wall clock; returns the
+    trainer and its (seconds, loss) history."""
+    labels = {k + 1: label for k, label in enumerate(sorted(images))}
+    trainer = ChildTrainer(config, labels, start_checkpoint=tutor)
+    mixer = BatchMixer(config.train_size, (1, 3), seed=seed)
+    view_scale = config.train_size[0] / 640
+    history: list[tuple[float, float]] = []
+    with ClutterWorkers(bases, ClutterConfig(size=config.train_size), workers=1, seed=seed) as workers:
+        for class_id, label in labels.items():
+            for image, mask in images[label]:
+                mixer.add_single(image, mask, class_id)
+                view = ItemView.from_annotation(class_id, image, mask)
+                if view is not None:
+                    small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
+                    workers.add_view(ItemView(class_id, small, cv2.resize(view.mask, small.shape[1::-1],
+                                                                          interpolation=cv2.INTER_NEAREST)))
+        progress = Progress(f"pretraining the child on {len(labels)} known items", 60 * minutes, "s",
+                            show_rate=False)
+        start = time.perf_counter()
+        while (elapsed := time.perf_counter() - start) < 60 * minutes:
+            batch, targets, _ = mixer.batch(config.batch_size, lambda: workers.get(timeout=60))
+            history.append((elapsed, trainer.train_step(batch, targets)))
+            rate = trainer.state.images_seen / max(elapsed, 1e-6)
+            progress.update(elapsed, f"{trainer.state.images_seen} images, {rate:.1f} images/s, "
+                                     f"loss {np.mean([v for _, v in history[-50:]]):.3f}")
+    return trainer, history
+
+
+def start_payload(trainer: ChildTrainer, description: dict, history) -> dict:
+    """Backbone and head only (fp16, the classifier is the cell's own), with their provenance."""
+    state = {k: v.detach().half() if v.is_floating_point() else v.detach()
+             for k, v in trainer.model.state_dict().items() if not k.startswith("classifier.")}
+    return {
+        "format": START_FORMAT, "version": 1,
+        "architecture": {"network": "Segmenter", "backbone": trainer.config.backbone,
+                         "head_channels": trainer.config.head_channels},
+        "input_size": list(trainer.config.train_size),
+        "state_dict": state,
+        "metadata": {"training_data": description, "iterations": trainer.state.iteration,
+                     "images_seen": trainer.state.images_seen,
+                     "loss_history": [[float(t), float(v)] for t, v in history[::10]],
+                     "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="pretrain_child", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    parser.add_argument("--out", type=Path, default=Path("child_start.pt"))
+    parser.add_argument("--minutes", type=float, default=25.0, help="wall-clock training budget")
+    parser.add_argument("--tutor", type=Path, default=SHIPPED_TUTOR, help="whose backbone to start from")
+    parser.add_argument("--seed", type=int, default=0)
+    options = parser.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    config = ChildConfig()
+    known = load_split(options.data)["known"]
+    images = known_item_images(options.data, known, seed=options.seed)
+    print(f"child pretraining on {len(images)} known items, {sum(map(len, images.values()))} single-item images",
+          flush=True)
+    trainer, history = pretrain(images, training_bases(options.data, config.train_size), options.minutes, config,
+                                options.tutor, options.seed)
+    description = {"items": "known only (arc2017/split.json)", "known_items": sorted(images),
+                   "single_images": sum(map(len, images.values())), "minutes": options.minutes,
+                   "started_from": options.tutor.name}
+    save_checkpoint_atomically(start_payload(trainer, description, history), options.out)
+    print(f"wrote {options.out} ({options.out.stat().st_size / 1e6:.1f} MB)")
+    curve = options.out.with_name(options.out.stem + "_training.png")
+    save_curves(curve, {"training loss": ([t / 60 for t, _ in history], [v for _, v in history])},
+                "minutes", "cross-entropy", f"Child start on {len(images)} known items ({options.minutes:g} min)",
+                smooth=50)
+    print(f"wrote {curve}")
+
+
+if __name__ == "__main__":
+    main()

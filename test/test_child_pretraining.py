@@ -1,0 +1,100 @@
+"""The child's start pretrained on known items: its data, its checkpoint, the shipped one."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from quickseg_ros.child import SHIPPED_START, START_FORMAT, ChildConfig, ChildTrainer
+from quickseg_ros.child_pretraining import (HELD_OUT_BACKGROUNDS, known_item_images, pretrain, start_payload,
+                                            training_bases)
+from quickseg_ros.tutor import CheckpointError, load_checkpoint, save_checkpoint_atomically
+from quickseg_ros.tutor_data import load_split
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
+                   frozen_stages=0, bf16=False)
+needs_data = pytest.mark.skipif(not (DATA / "arc2017").is_dir(), reason="../shared/data is not here")
+
+
+@needs_data
+def test_known_item_images_are_views_or_platform_composites_with_exact_masks():
+    images = known_item_images(DATA, ["crayons", "avery_binder"], composites_per_item=3, seed=1)
+    assert sorted(images) == ["avery_binder", "crayons"]
+    assert len(images["crayons"]) == 60  # 5 cameras x 12 turntable steps
+    assert len(images["avery_binder"]) == 3  # no rendering: its photo on empty platforms
+    for pairs in images.values():
+        for image, mask in pairs:
+            assert image.shape == (480, 640, 3) and mask.shape == (480, 640)
+            assert set(np.unique(mask)) == {0, 1}
+            assert 0.002 < mask.mean() < 0.5
+    again = known_item_images(DATA, ["avery_binder"], composites_per_item=3, seed=1)
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(images["avery_binder"], again["avery_binder"]))
+
+
+@needs_data
+def test_training_bases_leave_out_the_test_scenes_backgrounds():
+    bases = training_bases(DATA, (64, 48))
+    every = sorted((DATA / "arc2017" / "backgrounds").glob("*.jpg"))
+    assert len(bases) == len(every) - len(HELD_OUT_BACKGROUNDS) and all(b.shape == (48, 64, 3) for b in bases)
+    assert all((DATA / "arc2017" / "backgrounds" / f"{name}.jpg").is_file() for name in HELD_OUT_BACKGROUNDS)
+
+
+def test_start_keeps_backbone_and_head_and_a_new_child_gets_a_classifier_of_its_own(tmp_path):
+    rng = np.random.default_rng(0)
+    images = {}
+    for label, colour in (("red", (220, 30, 30)), ("blue", (30, 30, 220))):
+        pairs = []
+        for _ in range(4):
+            image = np.full((480, 640, 3), 128, np.uint8)
+            mask = np.zeros((480, 640), np.uint8)
+            x, y = rng.integers(0, 500), rng.integers(0, 340)
+            image[y:y + 120, x:x + 120], mask[y:y + 120, x:x + 120] = colour, 1
+            pairs.append((image, mask))
+        images[label] = pairs
+    bases = [np.full((48, 64, 3), 90, np.uint8)]
+    trainer, history = pretrain(images, bases, minutes=0.05, config=TINY, tutor=None)
+    assert history and trainer.state.images_seen >= 4
+    payload = start_payload(trainer, {"items": "test"}, history)
+    assert payload["format"] == START_FORMAT
+    assert not any(k.startswith("classifier.") for k in payload["state_dict"])
+    save_checkpoint_atomically(payload, tmp_path / "start.pt")
+
+    child = ChildTrainer(TINY, {1: "a", 2: "b", 3: "c"}, start_checkpoint=tmp_path / "start.pt")
+    for name, module in (("backbone", child.model.backbone), ("head", child.model.head)):
+        for key, value in module.state_dict().items():
+            expected = trainer.model.state_dict()[f"{name}.{key}"]
+            assert torch.allclose(value.float(), expected.float(), atol=1e-2 * (1 + expected.abs().max())), key
+    assert child.model.num_classes == 4  # its own items, not the known ones
+
+    with pytest.raises(CheckpointError, match="16 head channels, the child 32"):
+        ChildTrainer(ChildConfig(backbone="resnet18_half", head_channels=32), {1: "a"},
+                     start_checkpoint=tmp_path / "start.pt")
+
+
+def test_shipped_start_is_small_loads_safely_and_saw_known_items_only():
+    assert SHIPPED_START.is_file(), "quickseg_ros/data/child_start.pt must ship with the package"
+    assert SHIPPED_START.stat().st_size <= 25 * 1024 * 1024
+    payload = load_checkpoint(SHIPPED_START, START_FORMAT)
+    assert payload["architecture"]["backbone"] == ChildConfig().backbone
+    assert payload["architecture"]["head_channels"] == ChildConfig().head_channels
+    trained_on = set(payload["metadata"]["training_data"]["known_items"])
+    if (DATA / "arc2017").is_dir():
+        split = load_split(DATA)
+        assert trained_on and trained_on <= set(split["known"]) and not trained_on & set(split["novel"])
+    child = ChildTrainer(ChildConfig(), {1: "novel item"}, start_checkpoint=SHIPPED_START)
+    assert child.model.num_classes == 2
+
+
+@needs_data
+def test_pretrain_child_command_writes_a_start_a_new_child_can_use(tmp_path, capsys):
+    from quickseg_ros.child_pretraining import main
+
+    main(["--data", str(DATA), "--minutes", "0.05", "--out", str(tmp_path / "start.pt")])
+    printed = capsys.readouterr().out
+    assert "child pretraining on 20 known items" in printed and "ETA" in printed
+    payload = load_checkpoint(tmp_path / "start.pt", START_FORMAT)
+    assert payload["metadata"]["training_data"]["known_items"] == sorted(load_split(DATA)["known"])
+    assert payload["metadata"]["images_seen"] > 0
+    assert (tmp_path / "start_training.png").stat().st_size > 1000
+    ChildTrainer(ChildConfig(), {1: "a"}, start_checkpoint=tmp_path / "start.pt")
