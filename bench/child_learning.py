@@ -55,7 +55,8 @@ from quickseg_ros.plots import save_curves  # noqa: E402
 from quickseg_ros.progress import Progress  # noqa: E402
 from quickseg_ros.training_stream import BatchMixer  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
-from quickseg_ros.tutor_data import empty_platforms, load_photo_cutouts, load_split, load_views, paste  # noqa: E402
+from quickseg_ros.tutor_data import (empty_platforms, load_photo_cutouts, load_split, load_views,  # noqa: E402
+                                     platform_composite)
 
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "bench" / "results"
@@ -109,11 +110,7 @@ def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5
     rng = np.random.default_rng(seed)
     for item, cutout in zip(photo_items, load_photo_cutouts(DATA, photo_items)):
         for _ in range(composites_per_item):
-            canvas = platforms[rng.integers(len(platforms))].copy()
-            scale = rng.uniform(0.18, 0.4) * 480 / max(cutout.mask.shape)
-            paste(canvas, [], cutout, scale, int(rng.uniform(0.35, 0.65) * 640), int(rng.uniform(0.4, 0.7) * 480),
-                  rng.uniform(-180, 180))
-            images_by_item.setdefault(item, []).append(canvas)
+            images_by_item.setdefault(item, []).append(platform_composite(platforms, cutout, rng)[0])
     taught, counts = {}, {"annotated": 0, "accepted": 0}
     for item, images in sorted(images_by_item.items()):
         if needed is not None and item not in needed:

@@ -11,7 +11,6 @@ kept: a cell's child starts from them with a fresh classifier for its own items.
 from __future__ import annotations
 
 import argparse
-import datetime
 import time
 from pathlib import Path
 from typing import Sequence
@@ -24,9 +23,10 @@ from .child import START_FORMAT, ChildConfig, ChildTrainer
 from .clutter import ClutterConfig, ClutterWorkers, ItemView
 from .plots import save_curves
 from .progress import Progress
-from .tutor import SHIPPED_TUTOR, save_checkpoint_atomically
+from .tutor import SHIPPED_TUTOR, half_precision, save_checkpoint_atomically, training_metadata
 from .training_stream import BatchMixer
-from .tutor_data import empty_platforms, load_backgrounds, load_photo_cutouts, load_split, load_views, paste
+from .tutor_data import (empty_platforms, load_backgrounds, load_photo_cutouts, load_split, load_views,
+                         platform_composite)
 
 # The backgrounds of bench/novel_clutter.py's test scenes: never in any training.
 HELD_OUT_BACKGROUNDS = ("surface_cardboard", "surface_brown_table")
@@ -41,18 +41,15 @@ def known_item_images(data_root: Path, items: Sequence[str], composites_per_item
     views = load_views(data_root, items)
     for view in views:
         images.setdefault(view.label, []).append((view.image, view.mask))
-    platforms = empty_platforms(views[::6]) if views else load_backgrounds(data_root)
+    platforms = empty_platforms(views[::6]) if views else \
+        [cv2.resize(b, (640, 480)) for b in load_backgrounds(data_root)]
     rng = np.random.default_rng(seed)
     photo_items = [i for i in items if i not in images]
     for item, cutout in zip(photo_items, load_photo_cutouts(data_root, photo_items)):
         for _ in range(composites_per_item):
-            canvas = cv2.resize(platforms[rng.integers(len(platforms))], (640, 480))  # a new array
-            masks: list[np.ndarray] = []
-            scale = rng.uniform(0.18, 0.4) * 480 / max(cutout.mask.shape)
-            paste(canvas, masks, cutout, scale, int(rng.uniform(0.35, 0.65) * 640), int(rng.uniform(0.4, 0.7) * 480),
-                  rng.uniform(-180, 180))
-            if masks and masks[0].any():
-                images.setdefault(item, []).append((canvas, masks[0].astype(np.uint8)))
+            canvas, mask = platform_composite(platforms, cutout, rng)
+            if mask is not None and mask.any():
+                images.setdefault(item, []).append((canvas, mask.astype(np.uint8)))
     return images
 
 
@@ -94,18 +91,14 @@ def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequ
 
 def start_payload(trainer: ChildTrainer, description: dict, history) -> dict:
     """Backbone and head only (fp16, the classifier is the cell's own), with their provenance."""
-    state = {k: v.detach().half() if v.is_floating_point() else v.detach()
-             for k, v in trainer.model.state_dict().items() if not k.startswith("classifier.")}
     return {
         "format": START_FORMAT, "version": 1,
         "architecture": {"network": "Segmenter", "backbone": trainer.config.backbone,
                          "head_channels": trainer.config.head_channels},
         "input_size": list(trainer.config.train_size),
-        "state_dict": state,
-        "metadata": {"training_data": description, "iterations": trainer.state.iteration,
-                     "images_seen": trainer.state.images_seen,
-                     "loss_history": [[float(t), float(v)] for t, v in history[::10]],
-                     "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
+        "state_dict": half_precision(trainer.model.state_dict(), drop_prefix="classifier."),
+        "metadata": training_metadata(description, history, iterations=trainer.state.iteration,
+                                      images_seen=trainer.state.images_seen),
     }
 
 

@@ -5,6 +5,7 @@ Checkpoints are plain dicts of tensors and primitives, loaded with
 """
 from __future__ import annotations
 
+import datetime
 import io
 import os
 import tempfile
@@ -51,6 +52,19 @@ def save_checkpoint_atomically(payload: dict, path: Path) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def half_precision(state_dict: dict, drop_prefix: str | None = None) -> dict:
+    """Weights for shipping: floating tensors in fp16 (half the size), ``drop_prefix`` keys left out."""
+    return {k: v.detach().half() if v.is_floating_point() else v.detach() for k, v in state_dict.items()
+            if drop_prefix is None or not k.startswith(drop_prefix)}
+
+
+def training_metadata(training_data: dict, history, **counts) -> dict:
+    """A shipped checkpoint's provenance: its data, counts, every 10th (seconds, loss), when."""
+    return {"training_data": training_data, **counts,
+            "loss_history": [[float(t), float(v)] for t, v in history[::10]],  # enough to redraw the curve
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 
 def load_checkpoint(path: Path, expected_format: str | tuple[str, ...]) -> dict:

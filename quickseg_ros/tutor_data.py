@@ -202,6 +202,18 @@ def paste(canvas: np.ndarray, instance_masks: list[np.ndarray], cutout: Cutout, 
     instance_masks.append(full)
 
 
+def platform_composite(platforms: Sequence[np.ndarray], cutout: Cutout, rng: np.random.Generator):
+    """A 640x480 single-item image for an item with no rendering: its photo cut out, placed near
+    the middle of a random empty platform at a random size and turn. Returns (image, mask),
+    mask None when the paste fell outside the frame."""
+    canvas = platforms[rng.integers(len(platforms))].copy()
+    masks: list[np.ndarray] = []
+    scale = rng.uniform(0.18, 0.4) * 480 / max(cutout.mask.shape)
+    paste(canvas, masks, cutout, scale, int(rng.uniform(0.35, 0.65) * 640), int(rng.uniform(0.4, 0.7) * 480),
+          rng.uniform(-180, 180))
+    return canvas, (masks[0] if masks else None)
+
+
 def zoom_region(box, factor: float, aspect: float) -> tuple[int, int, int, int]:
     """A region of the given aspect (w/h) around ``box``, ``factor`` times its size, as (x, y, w, h).
     It may extend past the image; crop_region pads."""

@@ -9,7 +9,6 @@ with the augmentations switched on, in bf16 on the CPU, for a wall-clock budget.
 from __future__ import annotations
 
 import argparse
-import datetime
 import math
 import time
 from pathlib import Path
@@ -21,7 +20,7 @@ import torch.nn.functional as F
 from .networks import BACKBONES, Tutor, normalise
 from .plots import save_curves
 from .progress import Progress, format_duration
-from .tutor import CHECKPOINT_FORMAT, TutorModel, save_checkpoint_atomically
+from .tutor import CHECKPOINT_FORMAT, TutorModel, half_precision, save_checkpoint_atomically, training_metadata
 from .tutor_eval import annotation_segmenter, rendered_test_set, score_masks
 from .tutor_data import (Augmentations, TutorSampler, centernet_targets, empty_platforms, load_backgrounds,
                          load_photo_cutouts, load_split, load_views, crop_to_mask, platform_centre)
@@ -108,18 +107,14 @@ def train(sampler: TutorSampler, minutes: float, samples: int, batch_size: int =
 
 
 def checkpoint_payload(network: Tutor, size, data_description: dict, stats: dict) -> dict:
-    state = {k: v.detach().half() if v.is_floating_point() else v.detach() for k, v in network.state_dict().items()}
     return {
         "format": CHECKPOINT_FORMAT, "version": 1,
         "architecture": {"network": "Tutor", "backbone": network.backbone.name,
                          "head_channels": network.head.out_channels},
         "input_size": list(size),
-        "state_dict": state,
-        "metadata": {"training_data": data_description, "steps": stats["steps"],
-                     "images_seen": stats["images_seen"],
-                     # every 10th step: (seconds, loss), enough to redraw the training curve
-                     "loss_history": [[float(t), float(v)] for t, v in stats["history"][::10]],
-                     "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
+        "state_dict": half_precision(network.state_dict()),
+        "metadata": training_metadata(data_description, stats["history"], steps=stats["steps"],
+                                      images_seen=stats["images_seen"]),
     }
 
 

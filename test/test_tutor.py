@@ -181,3 +181,17 @@ def test_find_boxes_runs_each_image_at_its_own_size():
     ox, oy = max(0, x - 25), max(0, y - 30)  # the crop's box, back in the frame, is the same item
     cx, cy, cw, ch = together[1][0][0]
     assert box_iou((cx + ox, cy + oy, cw, ch), (x, y, w, h)) > 0.5
+
+
+def test_training_checkpoint_is_fp16_with_its_provenance_and_loads(tmp_path):
+    from quickseg_ros.tutor_training import checkpoint_payload
+
+    history = [(0.5 * k, 3.0 - 0.01 * k) for k in range(25)]
+    payload = checkpoint_payload(Tutor("resnet18_half", 16), (64, 48), {"items": "test"},
+                                 {"steps": 25, "images_seen": 200, "history": history})
+    assert all(v.dtype == torch.float16 for v in payload["state_dict"].values() if v.is_floating_point())
+    metadata = payload["metadata"]
+    assert metadata["training_data"] == {"items": "test"} and metadata["steps"] == 25
+    assert metadata["images_seen"] == 200 and metadata["loss_history"] == [[0.0, 3.0], [5.0, 2.9], [10.0, 2.8]]
+    save_checkpoint_atomically(payload, tmp_path / "tutor.pt")
+    assert TutorModel.load(tmp_path / "tutor.pt").input_size == (64, 48)
