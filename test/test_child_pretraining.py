@@ -98,3 +98,12 @@ def test_pretrain_child_command_writes_a_start_a_new_child_can_use(tmp_path, cap
     assert payload["metadata"]["images_seen"] > 0
     assert (tmp_path / "start_training.png").stat().st_size > 1000
     ChildTrainer(ChildConfig(), {1: "a"}, start_checkpoint=tmp_path / "start.pt")
+
+
+def test_a_start_of_another_kind_is_refused_with_the_formats_it_may_be(tmp_path):
+    trainer = ChildTrainer(TINY, {1: "a"})
+    trainer.save(tmp_path)  # a child checkpoint, not a start
+    with pytest.raises(CheckpointError, match="is not a quickseg-child-start or quickseg-tutor checkpoint"):
+        ChildTrainer(TINY, {1: "a"}, start_checkpoint=tmp_path / "child_000001.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        ChildTrainer(TINY, {1: "a"}, start_checkpoint=tmp_path / "missing.pt")
