@@ -243,7 +243,8 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
     for way, mosaic in (("mosaic", True), ("per_class_images", False)):
         detector = InstanceDetector(child.probabilities_at_input_size, tutor_box_finder(tutor), child.labels,
                                     mosaic=mosaic)
-        detector.detect(scenes[0].image)  # warm-up
+        detector.warm_up(scenes[0].image.shape[1::-1])  # as the detection server does when it loads a child
+        detector.detect(scenes[0].image)
         latencies = []
 
         def with_tutor(image):
@@ -323,9 +324,12 @@ def write_report(results: dict) -> None:
                          f"{b['latency_ms_p50']:.0f} / {b['latency_ms_p90']:.0f} (AP50 {b['mask_ap50']:.1f}) |")
         lines += ["", "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240, "
                   "the tutor's boxes for every present class, the instance split, label images brought back "
-                  "to 640x480. Mosaic: each class's masked region cut out and packed into one image, one tutor "
-                  "pass whose cost follows the area the items cover; beside it, the paper's one whole masked "
-                  "image per class in one batch, measured in the same run.", "",
+                  "to 640x480. Mosaic: each connected piece of each class's mask cut out and packed into one image, "
+                  "one tutor pass whose cost follows the area the items cover, its height padded to a multiple of "
+                  "128 and the detector warmed up on each height first, as the detection server does when it "
+                  "loads a child (an input shape met for the first time costs the tutor about twice as much); "
+                  "beside it, the paper's one whole masked image per class in one batch, measured in the same "
+                  "run.", "",
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
     forget = results.get("forget")

@@ -3,10 +3,10 @@ image per present class, the tutor finds every instance's box in those images, a
 instance is its box intersected with its class mask. Plain Python.
 
 The masked images are mostly black, and on a CPU the tutor's cost is its input's area, so
-each class's masked region is cut out and all of them are packed, apart, into one mosaic: one
-tutor pass whose cost follows the area the items cover, not the number of classes present
-(a whole 640x480 detection on the rendered tote: 103 ms p50 against 164 ms with one masked
-image per class; bench/results/child.md).
+each connected piece of a class's mask is cut out and all of them are packed, apart, into one
+mosaic: one tutor pass whose cost follows the area the items cover, not the number of classes
+present (a whole 640x480 detection on the rendered tote: 65 ms p50 against 138 ms with one
+masked image per class; bench/results/child.md).
 """
 from __future__ import annotations
 
@@ -77,10 +77,12 @@ def shelf_pack(sizes: Sequence[tuple[int, int]], width: int, gap: int) -> tuple[
 
 
 def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Sequence[int], margin: int = 4,
-                  gap: int = 16, multiple: int = 32) -> tuple[np.ndarray, list[Tile]]:
-    """Each class's masked image cut to its mask's box (+ ``margin``), packed ``gap`` pixels
-    apart (black, so the tutor never joins two tiles) into one image as wide as ``image``,
-    padded to a multiple of ``multiple`` (the tutor's stride)."""
+                  gap: int = 16, multiple: int = 32, height_step: Optional[int] = None) -> tuple[np.ndarray, list[Tile]]:
+    """Each mask's masked image cut to the mask's box (+ ``margin``), packed ``gap`` pixels
+    apart (black, so the tutor never joins two tiles) into one image as wide as ``image``
+    padded to a multiple of ``multiple`` (the tutor's stride), and as tall as the tiles need,
+    padded to a multiple of ``height_step`` (default ``multiple``): few distinct heights, few
+    input shapes for the tutor (oneDNN prepares each new shape once, at a cost)."""
     h, w = image.shape[:2]
     regions = []
     for mask in masks:
@@ -89,7 +91,8 @@ def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Seq
         regions.append((x0, y0, min(w, x + bw + margin) - x0, min(h, y + bh + margin) - y0))
     width = -(-w // multiple) * multiple
     corners, height = shelf_pack([(rw, rh) for _, _, rw, rh in regions], width, gap)
-    mosaic = np.zeros((max(multiple, -(-height // multiple) * multiple), width, 3), np.uint8)
+    step = height_step or multiple
+    mosaic = np.zeros((max(step, -(-height // step) * step), width, 3), np.uint8)
     tiles = []
     for class_id, mask, (x0, y0, rw, rh), (mx, my) in zip(class_ids, masks, regions, corners):
         window = (slice(y0, y0 + rh), slice(x0, x0 + rw))
@@ -171,16 +174,29 @@ class InstanceDetector:
     """child (image -> class probabilities) + tutor (masked images -> boxes) = instances."""
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Callable, labels: dict[int, str],
-                 min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True):
+                 min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True, mosaic_height_step: int = 128):
         """``segment``: RGB image -> (C, h, w) class probabilities (index = class id, 0 = background),
         at the image's size or smaller: then the detector works at (h, w) and brings the label
         images back to the image's size at the end (cheaper, and the boxes come out as fine).
         ``find_boxes``: list of RGB images of any size -> list of (boxes (K, 4), scores (K,)) in
         each image's own pixels; the detector calls it once, with one mosaic of every present
         class's masked region; with ``mosaic`` off, with every class's whole masked image (a
-        GPU, whose cost is not the input's area, may prefer that)."""
+        GPU, whose cost is not the input's area, may prefer that). The mosaic holds one tile per
+        connected piece of a class's mask (an instance never spans two pieces: split_class_mask
+        works piece by piece), so scattered pixels of a class do not widen its tile; its height
+        is padded to a multiple of ``mosaic_height_step`` (see warm_up)."""
         self.segment, self.find_boxes, self.labels, self.mosaic = segment, find_boxes, labels, mosaic
-        self.min_pixels, self.box_threshold = min_pixels, box_threshold
+        self.min_pixels, self.box_threshold, self.mosaic_height_step = min_pixels, box_threshold, mosaic_height_step
+
+    def warm_up(self, image_size: tuple[int, int], max_mosaic_heights: int = 12) -> None:
+        """Run the child once and the tutor once on a black mosaic of every padded height up to
+        ``max_mosaic_heights`` steps, so that the first requests do not pay for preparing the
+        networks for new input shapes (on a CPU it doubled the tutor's time for a new height)."""
+        width, height = image_size
+        probabilities = self.segment(np.zeros((height, width, 3), np.uint8))
+        mosaic_width = -(-probabilities.shape[2] // 32) * 32
+        for k in range(1, max_mosaic_heights + 1):
+            self.find_boxes([np.zeros((k * self.mosaic_height_step, mosaic_width, 3), np.uint8)])
 
     def detect(self, image: np.ndarray, target_labels: Optional[Sequence[str]] = None,
                min_score: float = 0.0) -> Detection:
@@ -199,9 +215,21 @@ class InstanceDetector:
         masks = [class_map == c for c in present]
         box_sets = []
         if masks and self.mosaic:
-            mosaic, tiles = masked_mosaic(image, masks, present)
-            (boxes, scores), = self.find_boxes([mosaic])
-            box_sets = boxes_per_tile(tiles, boxes, scores)
+            pieces, owners = [], []  # each class's connected pieces, and the class index of each
+            for k, mask in enumerate(masks):
+                count, components, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8))
+                for c in range(1, count):
+                    if stats[c, cv2.CC_STAT_AREA] >= min_pixels:  # smaller ones make no instance
+                        pieces.append(components == c)
+                        owners.append(k)
+            box_sets = [(np.zeros((0, 4)), np.zeros(0)) for _ in masks]
+            if pieces:
+                mosaic, tiles = masked_mosaic(image, pieces, [present[k] for k in owners],
+                                              height_step=self.mosaic_height_step)
+                (boxes, scores), = self.find_boxes([mosaic])
+                for k, (tile_boxes, tile_scores) in zip(owners, boxes_per_tile(tiles, boxes, scores)):
+                    box_sets[k] = (np.concatenate([box_sets[k][0], tile_boxes]),
+                                   np.concatenate([box_sets[k][1], tile_scores]))
         elif masks:
             box_sets = self.find_boxes([np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks])
         instance_labels = np.zeros(class_map.shape, np.uint16)

@@ -1,4 +1,5 @@
 """Instances from class labels and boxes: shared pixels go to one instance, misses are kept."""
+import cv2
 import numpy as np
 import pytest
 
@@ -83,7 +84,8 @@ def test_detector_working_at_the_networks_size_returns_labels_at_the_images_size
     calls = []
     detection = InstanceDetector(lambda _image: probabilities, colour_tutor({(255, 0, 0): 0.8}, calls), {1: "windex"},
                                  min_pixels=40).detect(image)
-    assert calls == [[(32, 64, 3)]], "the tutor sees the mosaic of the working size, padded to its stride"
+    assert calls == [[(128, 64, 3)]], "the tutor sees the mosaic of the working size, padded to its stride " \
+        "across and to the detector's height step (128) down"
     assert detection.class_labels.shape == detection.instance_labels.shape == (40, 80)
     (found,) = detection.instances
     assert (found.label, found.box, found.pixels) == ("windex", (8, 10, 20, 10), 200)
@@ -135,3 +137,39 @@ def test_a_component_with_one_box_stays_whole_and_duplicate_boxes_count_once():
     instances = split_class_mask(mask, np.array([[5, 5, 30, 20], [6, 5, 29, 20]]), np.array([0.6, 0.9]),
                                  min_pixels=5)
     assert [(int(m.sum()), s) for m, s in instances] == [(600, 0.9)]
+
+
+def test_each_connected_piece_of_a_class_is_its_own_tile_and_its_boxes_reach_the_right_instance():
+    image = np.full((60, 120, 3), 200, np.uint8)
+    image[5:15, 5:15] = image[45:55, 100:110] = (255, 0, 0)  # one class in two far corners
+    image[30:32, 60:62] = (255, 0, 0)  # and a speck smaller than min_pixels
+    probabilities = np.zeros((2, 60, 120), np.float32)
+    probabilities[0] = 1.0
+    for window in ((slice(5, 15), slice(5, 15)), (slice(45, 55), slice(100, 110)), (slice(30, 32), slice(60, 62))):
+        probabilities[1][window], probabilities[0][window] = 0.9, 0.1
+    shown = []
+
+    def tutor(images):  # a box around each blob it is shown, score 0.8
+        shown.extend(images)
+        results = []
+        for picture in images:
+            count, _, stats, _ = cv2.connectedComponentsWithStats((picture.max(axis=2) > 0).astype(np.uint8))
+            results.append((stats[1:count, :4].astype(float), np.full(count - 1, 0.8)))
+        return results
+    detection = InstanceDetector(lambda _image: probabilities, tutor, {1: "windex"}, min_pixels=20,
+                                 mosaic_height_step=32).detect(image)
+    (mosaic,) = shown
+    # two 10x10 pieces (+ margins) side by side, not the class's 105x50 box; the speck is left out
+    assert mosaic.shape == (32, 128, 3) and int((mosaic.max(axis=2) > 0).sum()) == 200
+    assert sorted((i.box, i.pixels) for i in detection.instances) == [((5, 5, 10, 10), 100), ((100, 45, 10, 10), 100)]
+    assert {round(i.score, 5) for i in detection.instances} == {0.72}, "each piece got its box's score x 0.9"
+
+
+def test_warm_up_runs_the_child_once_and_the_tutor_on_every_mosaic_height():
+    probabilities = np.zeros((2, 24, 40), np.float32)
+    seen, calls = [], []
+    detector = InstanceDetector(lambda image: seen.append(image.shape) or probabilities,
+                                colour_tutor({}, calls), {1: "windex"}, mosaic_height_step=64)
+    detector.warm_up((80, 48), max_mosaic_heights=3)
+    assert seen == [(48, 80, 3)]
+    assert calls == [[(64, 64, 3)], [(128, 64, 3)], [(192, 64, 3)]], "widths padded to the stride, heights by step"

@@ -112,6 +112,7 @@ class DetectionServer(Node):
         detector = InstanceDetector(child.probabilities_at_input_size,
                                     tutor_box_finder(self.tutor, self.box_threshold), child.labels,
                                     min_pixels=self.min_pixels, mosaic=self.mosaic)
+        detector.warm_up((640, 480))  # before serving: the first requests would prepare the networks' shapes
         self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}'")
         return True
