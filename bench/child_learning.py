@@ -92,6 +92,10 @@ CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fiel
      {"scale_range": (0.4, 1.3)}),
     ("start pretrained on the known items and learning_rate 0.02, all stages learn",
      {"frozen_stages": 0, "learning_rate": 0.02}, SHIPPED_START),
+    ("start pretrained on the known items, half the pasted items' edges blended, all stages learn",
+     {"frozen_stages": 0}, SHIPPED_START, {"edge_blend_fraction": 0.5}),
+    ("start pretrained on the known items, every pasted item's edge blended, all stages learn",
+     {"frozen_stages": 0}, SHIPPED_START, {"edge_blend_fraction": 1.0}),
 ]
 
 
@@ -306,6 +310,18 @@ def write_report(results: dict) -> None:
                     old = earlier.get(row["seconds"])
                     lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['miou']:.1f} ({row['novel_miou']:.1f}) | "
                                  + (f"{old['miou']:.1f} ({old['novel_miou']:.1f}) |" if old else "- |"))
+            lines.append("")
+        for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
+            lines += [f"Tried and not kept: {variant['setup']}, same stream and seed (its images seen beside):", "",
+                      "| test set | minutes | mIoU of the defaults (novel only) | mIoU tried (novel only), images |",
+                      "|---|---|---|---|"]
+            for name, rows in quick.items():
+                tried = {r["seconds"]: r for r in variant["rows"].get(name, [])}
+                for row in rows:
+                    other = tried.get(row["seconds"])
+                    lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['miou']:.1f} ({row['novel_miou']:.1f}) | "
+                                 + (f"{other['miou']:.1f} ({other['novel_miou']:.1f}), {other['images']} |"
+                                    if other else "- |"))
             lines.append("")
         for name, rows in quick.items():
             last = rows[-1]

@@ -46,6 +46,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--scenes", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "synthesis_speed.md")
     options = parser.parse_args()
     cv2.setNumThreads(1)
@@ -58,49 +59,68 @@ def main() -> None:
     rng = np.random.default_rng(0)
     rows = []
     settings = {  # name -> ClutterConfig fields besides grid and size
-        "paper grid: items one cell large, every cell filled": dict(
-            size_from="cell", cell_fill=1.0, max_empty_cell_fraction=0.0, item_colour_jitter=0.0),
-        "items 1.5 cells (overlapping), every cell filled": dict(
-            size_from="cell", cell_fill=1.5, max_empty_cell_fraction=0.0, item_colour_jitter=0.0),
+        "paper grid: items one cell large, every cell filled, hard edges": dict(
+            size_from="cell", cell_fill=1.0, max_empty_cell_fraction=0.0, item_colour_jitter=0.0,
+            edge_blend_fraction=0.0),
+        "items 1.5 cells (overlapping), every cell filled, hard edges": dict(
+            size_from="cell", cell_fill=1.5, max_empty_cell_fraction=0.0, item_colour_jitter=0.0,
+            edge_blend_fraction=0.0),
+        "defaults but half the edges blended (edge_blend_fraction 0.5, tried, not kept)": dict(
+            edge_blend_fraction=0.5),
         "default: items at their camera size, up to half the cells empty, item colour jitter": {},
     }
     default = list(settings)[-1]
     # 640x480 as the paper; 320x240 is what the clutter generator makes for the trainer by default
     cases = [((640, 480), name, g) for name in settings for g in (3, 4, 5)]
-    cases += [((320, 240), default, g) for g in (3, 4, 5)]
+    cases += [((320, 240), name, g) for name in list(settings)[-2:] for g in (3, 4, 5)]
+    # Rounds: every case runs a share of its scenes in each round, so that a slow spell of this
+    # shared machine slows every case alike; each case's figure is its median round.
+    prepared = []
     for size, name, grid in cases:
         config = ClutterConfig(grid_sizes=(grid,), size=size, **settings[name])
         sized_bases = [cv2.resize(b, size, interpolation=cv2.INTER_AREA) for b in bases]
         sized_bank = banks[size[0] / 640]
         for _ in range(5):
             synthesise(sized_bank, sized_bases, rng, config)  # warm-up
-        removed = pasted = 0
-        start = time.perf_counter()
-        for _ in range(options.scenes):
-            scene = synthesise(sized_bank, sized_bases, rng, config)
-            removed += scene.removed
-            pasted += len(scene.objects) + scene.removed
-        ms = 1000 * (time.perf_counter() - start) / options.scenes
-        rows.append((size, name, grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, pasted / options.scenes,
-                     removed / options.scenes))
-        print(f"{size[0]}x{size[1]}, {name}, M={grid}: {ms:.2f} ms per scene, {PAPER_MS[grid] / ms:.0f}x the "
-              f"paper's {PAPER_MS[grid]} ms (at 640x480), {removed / options.scenes:.1f} objects dropped per scene",
-              flush=True)
+        prepared.append((config, sized_bases, sized_bank))
+    per_round = max(1, options.scenes // options.rounds)
+    round_ms = [[] for _ in cases]
+    pasted, removed = [0] * len(cases), [0] * len(cases)
+    for _ in range(options.rounds):
+        for k, (config, sized_bases, sized_bank) in enumerate(prepared):
+            start = time.perf_counter()
+            for _ in range(per_round):
+                scene = synthesise(sized_bank, sized_bases, rng, config)
+                removed[k] += scene.removed
+                pasted[k] += len(scene.objects) + scene.removed
+            round_ms[k].append(1000 * (time.perf_counter() - start) / per_round)
+    scenes = per_round * options.rounds
+    for k, (size, name, grid) in enumerate(cases):
+        ms = float(np.median(round_ms[k]))
+        rows.append((size, name, grid, ms, PAPER_MS[grid], PAPER_MS[grid] / ms, pasted[k] / scenes, removed[k] / scenes,
+                     min(round_ms[k]), max(round_ms[k])))
+        print(f"{size[0]}x{size[1]}, {name}, M={grid}: {ms:.2f} ms per scene (rounds {min(round_ms[k]):.2f}-"
+              f"{max(round_ms[k]):.2f}), {PAPER_MS[grid] / ms:.0f}x the paper's {PAPER_MS[grid]} ms (at 640x480), "
+              f"{removed[k] / scenes:.1f} objects dropped per scene", flush=True)
 
     lines = ["# Clutter synthesis speed, one core", "",
              f"Machine: {platform.processor() or platform.machine()}, OpenCV {cv2.__version__} on one thread, "
-             f"{options.scenes} scenes per row, item bank of {len(bank)} views of {len(items)} items in "
+             f"{scenes} scenes per row in {options.rounds} interleaved rounds (the figure is the median "
+             f"round, the range beside it), item bank of {len(bank)} views of {len(items)} items in "
              "RAM, tote/bin/box bases. Produced by `python bench/synthesis_speed.py`.", "",
-             "| scene size | items | grid M | ms per scene (this machine, 1 core) | paper, ms (640x480) | "
+             "| scene size | items | grid M | ms per scene (this machine, 1 core) | rounds, ms | paper, ms (640x480) | "
              "speed-up | items pasted per scene | dropped per scene |",
-             "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {z[0]}x{z[1]} | {n} | {g} | {ms:.2f} | {p} | "
+             "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {z[0]}x{z[1]} | {n} | {g} | {ms:.2f} | {lo:.2f}-{hi:.2f} | {p} | "
               f"{s:.0f}x{'' if z == (640, 480) else ' (not comparable: smaller scenes)'} | {c:.1f} | {d:.1f} |"
-              for z, n, g, ms, p, s, c, d in rows]
-    at_default = [s for z, n, g, ms, p, s, c, d in rows if z == (640, 480) and n == default]
+              for z, n, g, ms, p, s, c, d, lo, hi in rows]
+    at_default = [s for z, n, g, ms, p, s, c, d, lo, hi in rows if z == (640, 480) and n == default]
     lines += ["", "Each item is warped once (RGB + alpha, rotation + scale) into its rotated bounding box, channels "
               "are split and the mask thresholded by OpenCV, labels are painted in uint8 and looked up with "
-              "cv2.LUT; the warp is most of what is left. Items keep the size the cameras saw them at by default "
+              "cv2.LUT; colours are jittered by cv2.transform (a 3-channel cv2.LUT took a third of a scene's "
+              "time before: 13.1 ms at M = 5 then); the warp is most of what is left. Blending an item's edge "
+              "(cv2.blendLinear over its patch, with a blurred mask; an option, off by default) costs about as "
+              "much as its warp: the rows with half the edges blended, measured in the same rounds, show it. Items keep the size the cameras saw them at by default "
               "(in a tote a small item stays small), so the cost per item no longer grows with the cell. "
               f"At 640x480 and the default settings: {min(at_default):.0f}-{max(at_default):.0f}x the paper's "
               f"speed per core (target 50x: {'reached' if min(at_default) >= 50 else 'not reached'}).", ""]

@@ -12,6 +12,7 @@ clutter_generator:
     cell_fill: 1.5             # used with size_from "cell"
     max_empty_cell_fraction: 0.5
     item_colour_jitter: 0.35
+    edge_blend_fraction: 0.0   # share of pasted items whose edge is blended (soft), not cut hard
     rate_hz: 10.0
     workers: 1
     store_poll_s: 1.0

@@ -94,6 +94,13 @@ class ClutterConfig:
     rotation_deg: float = 180.0  # rotation jitter, +-
     position_jitter: float = 0.25  # of a cell, +-
     min_visible_fraction: float = 0.3
+    # Share of pasted items whose edge is blended (their mask softened by a Gaussian of 0.5-1.5
+    # px) instead of cut hard, as rendered and photographed items' edges are soft. Measured and
+    # not kept (bench/results/child.md): half of them took the rendered tote from 43.0 / 43.7 to
+    # 45.8 / 47.1 mIoU after 4 minutes (all of them: 41.2), but the whole quick curve came out
+    # lower at 10 minutes on both test sets (42.0 against 44.9, 55.7 against 58.0), and it costs
+    # synthesis time (bench/results/synthesis_speed.md).
+    edge_blend_fraction: float = 0.0
     # Base images varied per scene (crop, flip, colour) and some made up (colour gradients), so
     # the child learns that anything that is not a taught item is background; with a handful of
     # fixed photos it took a tote it had never seen for items (bench/results/child.md).
@@ -103,6 +110,8 @@ class ClutterConfig:
     def __post_init__(self):
         if self.size_from not in ("view", "cell"):
             raise ValueError(f"size_from must be 'view' or 'cell', got {self.size_from!r}")
+        if not 0.0 <= self.edge_blend_fraction <= 1.0:
+            raise ValueError(f"edge_blend_fraction must be in [0, 1], got {self.edge_blend_fraction}")
         if not 0.0 <= self.max_empty_cell_fraction < 1.0 or not 0.0 <= self.item_colour_jitter < 1.0:
             raise ValueError("max_empty_cell_fraction and item_colour_jitter must be in [0, 1)")
         if len(self.scale_range) != 2 or not 0.0 < self.scale_range[0] <= self.scale_range[1]:
@@ -118,6 +127,7 @@ class PastedObject:
     mask: np.ndarray  # uint8 0/1, the pasted pixels before occlusion
     image: np.ndarray  # RGB, valid where mask
     pasted_pixels: int
+    alpha: Optional[np.ndarray] = None  # float32 0..1 to blend the patch with what lies beneath, or a hard paste
 
     def region(self):
         h, w = self.mask.shape
@@ -165,28 +175,56 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     return PastedObject(view.class_id, x0, y0, mask, cv2.cvtColor(warped, cv2.COLOR_RGBA2RGB), pixels)
 
 
+def paint_instances(shape: tuple[int, int], objects: Sequence[PastedObject]) -> np.ndarray:
+    """Instance labels (k = objects[k-1]) of objects painted bottom to top: uint8 while it can (a
+    5x5 grid pastes 25: cheaper to paint and look up), else uint16."""
+    dtype = np.uint8 if len(objects) < 256 else np.uint16
+    instance_labels = np.zeros(shape, dtype)
+    for index, obj in enumerate(objects, start=1):
+        rows, cols = obj.region()
+        cv2.copyTo(np.full(obj.mask.shape, index, dtype), obj.mask, instance_labels[rows, cols])
+    return instance_labels
+
+
 def compose(base: np.ndarray, objects: Sequence[PastedObject], with_counts: bool = False):
     """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])
     and, with ``with_counts``, each object's visible pixels."""
     image = base.copy()
-    small = len(objects) < 256  # uint8 while it can (a 5x5 grid pastes 25): cheaper to paint, count, look up
-    dtype = np.uint8 if small else np.uint16
-    instance_labels = np.zeros(base.shape[:2], dtype)
-    for index, obj in enumerate(objects, start=1):
+    for obj in objects:
         rows, cols = obj.region()
-        cv2.copyTo(obj.image, obj.mask, image[rows, cols])
-        cv2.copyTo(np.full(obj.mask.shape, index, dtype), obj.mask, instance_labels[rows, cols])
+        if obj.alpha is None:
+            cv2.copyTo(obj.image, obj.mask, image[rows, cols])
+        else:
+            beneath = image[rows, cols]
+            beneath[:] = cv2.blendLinear(obj.image, beneath, obj.alpha, 1.0 - obj.alpha)
+    instance_labels = paint_instances(base.shape[:2], objects)
+    small = instance_labels.dtype == np.uint8
     class_of_instance = np.zeros(256 if small else len(objects) + 1, np.uint16)
     class_of_instance[1:len(objects) + 1] = [obj.class_id for obj in objects]
-    if small:
-        class_labels = cv2.LUT(instance_labels, class_of_instance)
-        counts = cv2.calcHist([instance_labels], [0], None, [256], [0, 256]).ravel()[1:len(objects) + 1] \
-            if with_counts else None
-    else:
-        class_labels = class_of_instance[instance_labels]
-        counts = np.bincount(instance_labels.ravel(), minlength=len(objects) + 1)[1:] if with_counts else None
+    class_labels = cv2.LUT(instance_labels, class_of_instance) if small else class_of_instance[instance_labels]
     result = (image, class_labels, instance_labels.astype(np.uint16))
-    return (*result, counts) if with_counts else result
+    return (*result, visible_pixels(objects, instance_labels)) if with_counts else result
+
+
+def visible_pixels(objects: Sequence[PastedObject], instance_labels: np.ndarray) -> list[int]:
+    """Each object's pixels left visible in ``instance_labels``: counted in its own patch, and
+    only where a later object's patch overlaps it (else all it pasted is visible). A count over
+    the whole frame took a tenth of a scene's time."""
+    if not objects:
+        return []
+    boxes = np.array([(o.x, o.y, o.x + o.mask.shape[1], o.y + o.mask.shape[0]) for o in objects])
+    x0, y0, x1, y1 = boxes.T
+    overlaps = (x0[None, :] < x1[:, None]) & (x0[:, None] < x1[None, :]) & \
+        (y0[None, :] < y1[:, None]) & (y0[:, None] < y1[None, :])
+    covered = np.triu(overlaps, 1).any(axis=1)  # by an object pasted after it
+    counts = []
+    for index, (obj, hidden) in enumerate(zip(objects, covered), start=1):
+        if hidden:
+            rows, cols = obj.region()
+            counts.append(cv2.countNonZero(cv2.compare(instance_labels[rows, cols], index, cv2.CMP_EQ)))
+        else:
+            counts.append(obj.pasted_pixels)
+    return counts
 
 
 def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Generator,
@@ -217,6 +255,8 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
             obj = place(view, width, height, cx, cy, longer, rng.uniform(-config.rotation_deg, config.rotation_deg))
             if obj is None:
                 continue
+            if config.edge_blend_fraction and rng.random() < config.edge_blend_fraction:
+                obj.alpha = cv2.GaussianBlur(obj.mask.astype(np.float32), (0, 0), rng.uniform(0.5, 1.5))
             if config.item_colour_jitter:
                 jitter = config.item_colour_jitter
                 gains = rng.uniform(1 - jitter, 1 + jitter) * rng.uniform(1 - jitter / 2, 1 + jitter / 2, 3)
@@ -245,24 +285,28 @@ def varied_base(bases: Sequence[np.ndarray], width: int, height: int, rng: np.ra
     flip = int(rng.integers(-1, 3))  # -1 both, 0 vertical, 1 horizontal, 2 none
     if flip != 2:
         crop = cv2.flip(crop, flip)
-    image = cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
-    return scale_channels(image, rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3))
+    # colours shifted before the resize: on the crop's fewer pixels (the two commute but for clipping)
+    crop = scale_channels(crop, rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3))
+    return cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
 def scale_channels(image: np.ndarray, gains, offsets=0.0) -> np.ndarray:
-    """RGB uint8 with each channel c mapped to clip(c x gain + offset), by one lookup table."""
-    table = np.clip(np.arange(256)[:, None] * gains + offsets, 0, 255).astype(np.uint8)
-    return cv2.LUT(image, table.reshape(1, 256, 3))
+    """RGB uint8 with each channel c mapped to clip(round(c x gain + offset)). cv2.transform with
+    a diagonal matrix: 5x faster than a 3-channel cv2.LUT (which was a third of a scene's time)
+    and 20x faster than cv2.multiply, in one-core micro-benchmarks at 640x480."""
+    matrix = np.zeros((3, 4))
+    matrix[:, :3] = np.diag(np.broadcast_to(np.asarray(gains, np.float64), 3))
+    matrix[:, 3] = np.broadcast_to(np.asarray(offsets, np.float64), 3)
+    return cv2.transform(image, matrix)
 
 
 def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible_fraction: float,
                   grid_size: int = 0) -> Scene:
-    """Compose, remove every object whose visible fraction is below the threshold (all judged
-    in the full scene, together), and compose again without them."""
-    image, class_labels, instance_labels, visible = compose(base, objects, with_counts=True)
+    """Remove every object whose visible fraction is below the threshold (all judged in the full
+    scene, together, from the labels alone), then paint the image once, without them."""
+    visible = visible_pixels(objects, paint_instances(base.shape[:2], objects))
     kept = [obj for obj, seen in zip(objects, visible) if seen >= min_visible_fraction * obj.pasted_pixels]
-    if len(kept) < len(objects):
-        image, class_labels, instance_labels = compose(base, kept)
+    image, class_labels, instance_labels = compose(base, kept)
     return Scene(image, class_labels, instance_labels, grid_size, kept, len(objects) - len(kept))
 
 

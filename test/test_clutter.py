@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, PastedObject, drop_occluded, synthesise
+from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, PastedObject, compose, drop_occluded, synthesise
 
 COLOURS = {1: (255, 0, 0), 2: (0, 255, 0), 3: (0, 0, 255), 4: (255, 255, 0)}
 BASE_COLOUR = (10, 20, 30)
@@ -22,8 +22,9 @@ def solid_bank(classes=(1, 2, 3)):
 
 
 BASES = [np.full((240, 320, 3), BASE_COLOUR, np.uint8)]
-# exact colours: no base variation, no item colour jitter
-CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=False, item_colour_jitter=0.0)
+# exact colours: no base variation, no item colour jitter, no blended edges
+CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=False, item_colour_jitter=0.0,
+                       edge_blend_fraction=0.0)
 
 
 def test_every_pixel_label_matches_the_image():
@@ -45,7 +46,8 @@ def test_every_pixel_label_matches_the_image():
 
 
 def test_item_colour_jitter_changes_each_items_colours_not_its_labels():
-    config = ClutterConfig(size=(320, 240), vary_bases=False, item_colour_jitter=0.35, max_empty_cell_fraction=0.0)
+    config = ClutterConfig(size=(320, 240), vary_bases=False, item_colour_jitter=0.35, max_empty_cell_fraction=0.0,
+                           edge_blend_fraction=0.0)
     rng = np.random.default_rng(1)
     changed = 0
     for _ in range(5):
@@ -86,6 +88,8 @@ def test_items_keep_the_size_the_cameras_saw_and_some_cells_stay_empty():
         ClutterConfig(max_empty_cell_fraction=1.0)
     with pytest.raises(ValueError, match="item_colour_jitter"):
         ClutterConfig(item_colour_jitter=-0.1)
+    with pytest.raises(ValueError, match="edge_blend_fraction"):
+        ClutterConfig(edge_blend_fraction=1.5)
 
 
 def square(class_id, x, y, size, colour_class=None):
@@ -167,7 +171,8 @@ def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running
 
 def test_varied_bases_change_the_background_and_never_the_labels():
     rng = np.random.default_rng(2)
-    config = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, item_colour_jitter=0.0)  # bases varied
+    config = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, item_colour_jitter=0.0,
+                           edge_blend_fraction=0.0)  # bases varied
     photo = [np.dstack([np.tile(np.arange(320, dtype=np.uint8)[None], (240, 1))] * 3)]
     backgrounds = set()
     for _ in range(12):
@@ -179,3 +184,43 @@ def test_varied_bases_change_the_background_and_never_the_labels():
         assert background.any()
         backgrounds.add(tuple(np.round(scene.image[background].mean(axis=0)).astype(int)))
     assert len(backgrounds) == 12, "every scene's background differs"
+
+
+def test_visible_pixels_counted_only_where_patches_overlap_equal_a_count_over_the_frame():
+    rng = np.random.default_rng(4)
+    bank = ItemBank()
+    for class_id in (1, 2, 3):
+        mask = (rng.random((30, 40)) < 0.8).astype(np.uint8)
+        bank.add(ItemView(class_id, rng.integers(1, 255, (30, 40, 3), dtype=np.uint8), mask))
+    base = np.zeros((120, 160, 3), np.uint8)
+    for grid in (3, 5):
+        config = ClutterConfig(grid_sizes=(grid,), size=(160, 120), size_from="cell", min_visible_fraction=0.0)
+        for _ in range(10):
+            objects = synthesise(bank, [base], rng, config).objects
+            _, _, instance_labels, visible = compose(base, objects, with_counts=True)
+            truth = np.bincount(instance_labels.ravel(), minlength=len(objects) + 1)[1:]
+            assert list(visible) == list(truth)
+
+
+def test_a_blended_edge_mixes_item_and_base_colours_while_the_labels_stay_the_hard_mask():
+    base = np.full((40, 40, 3), BASE_COLOUR, np.uint8)
+    hard = PastedObject(1, 10, 10, np.zeros((20, 20), np.uint8), np.full((20, 20, 3), COLOURS[1], np.uint8), 100)
+    hard.mask[5:15, 5:15] = 1
+    soft = PastedObject(1, 10, 10, hard.mask.copy(), hard.image.copy(), 100,
+                        alpha=cv2.GaussianBlur(hard.mask.astype(np.float32), (0, 0), 1.0))
+    hard_image, hard_labels, _ = compose(base, [hard])
+    soft_image, soft_labels, _ = compose(base, [soft])
+    assert (soft_labels == hard_labels).all() and int((soft_labels == 1).sum()) == 100
+    assert (soft_image[18:22, 18:22] == hard_image[18:22, 18:22]).all(), "the item's inside is the item"
+    edge = soft_image[15, 18].astype(int)  # the item's first row: part item, part base
+    low, high = np.minimum(COLOURS[1], BASE_COLOUR), np.maximum(COLOURS[1], BASE_COLOUR)
+    assert (edge >= low).all() and (edge <= high).all() and (edge != COLOURS[1]).any()
+    assert (soft_image[14, 18] != BASE_COLOUR).any(), "the blend reaches the pixel beyond the mask"
+    assert (hard_image[14, 18] == BASE_COLOUR).all()
+
+    # in synthesis: with every edge blended each kept object carries its soft alpha, none without
+    rng = np.random.default_rng(5)
+    for fraction in (0.0, 1.0):
+        config = ClutterConfig(size=(320, 240), vary_bases=False, edge_blend_fraction=fraction)
+        objects = synthesise(solid_bank(), BASES, rng, config).objects
+        assert objects and all((obj.alpha is not None) == bool(fraction) for obj in objects)

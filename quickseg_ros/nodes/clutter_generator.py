@@ -69,7 +69,9 @@ class ClutterGenerator(Node):
                                                   ClutterConfig.max_empty_cell_fraction,
                                                   "Up to this share of a scene's cells left empty (background)")),
             item_colour_jitter=float(declare(self, "item_colour_jitter", ClutterConfig.item_colour_jitter,
-                                             "Per item brightness 1 +- this, per-channel gain 1 +- half")))
+                                             "Per item brightness 1 +- this, per-channel gain 1 +- half")),
+            edge_blend_fraction=float(declare(self, "edge_blend_fraction", ClutterConfig.edge_blend_fraction,
+                                              "Share of pasted items whose edge is blended, not cut hard")))
         self.rate_hz = float(declare(self, "rate_hz", 10.0, "Most scenes published per second"))
         workers = int(declare(self, "workers", 1, "Synthesis worker processes"))
         self.poll_s = float(declare(self, "store_poll_s", 1.0, "Seconds between looks for new store records"))

@@ -77,6 +77,7 @@ class DetectionServer(Node):
         self.served, self.failed = 0, 0
         self.request_rate = RateMeter()
         self._pending: Optional[Path] = None
+        self._warmed_up = False
         self._load_wanted = threading.Event()
         self._stop = threading.Event()
 
@@ -112,7 +113,11 @@ class DetectionServer(Node):
         detector = InstanceDetector(child.probabilities_at_input_size,
                                     tutor_box_finder(self.tutor, self.box_threshold), child.labels,
                                     min_pixels=self.min_pixels, mosaic=self.mosaic)
-        detector.warm_up((640, 480))  # before serving: the first requests would prepare the networks' shapes
+        if not self._warmed_up:
+            # before serving, or the first requests would pay for preparing the networks' input
+            # shapes; those preparations are the process's, so later children need none
+            detector.warm_up((640, 480))
+            self._warmed_up = True
         self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}'")
         return True
