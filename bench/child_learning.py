@@ -384,12 +384,17 @@ def write_report(results: dict) -> None:
                   "Each test set's own child (its items only; started from "
                   f"{table.get('start', 'the tutor backbone of tutor.pt')}) and a PSPNet on the same stream: "
                   "ResNet-50 dilated with pyramid pooling 1/2/3/6, from scratch (no pretrained ResNet-50 exists "
-                  "here), its BN learning.", "",
-                  "| test set | network | lr | clutter | images seen | images/s | mIoU |",
-                  "|---|---|---|---|---|---|---|"]
-        for row in table["rows"]:
+                  "here), its BN learning. PSPNet's rows do not depend on the child's start and were kept from "
+                  "the run before; the last column is the child started from the tutor's backbone, that run.", "",
+                  "| test set | network | lr | clutter | images seen | images/s | mIoU | mIoU, child from the tutor's "
+                  "backbone |", "|---|---|---|---|---|---|---|---|"]
+        earlier = {(r["cell"], r["lr"], r["clutter"]): r for r in results.get("table4_tutor_start_child_rows", [])}
+        for row in sorted(table["rows"], key=lambda r: (r["cell"] != "rendered_tote", r["network"], -r["lr"],
+                                                        list(CLUTTER_LEVELS).index(r["clutter"]))):
+            old = earlier.get((row["cell"], row["lr"], row["clutter"])) if row["network"] == "child" else None
+            before = f"{old['miou']:.1f}" if old else "-"
             lines.append(f"| {row['cell']} | {row['network']} | {row['lr']:g} | {row['clutter']} | {row['images']} | "
-                         f"{row['images_per_s']:.1f} | {row['miou']:.1f} |")
+                         f"{row['images_per_s']:.1f} | {row['miou']:.1f} | {before} |")
         lines.append("")
     previous = results.get("previous_layout", {})
     if previous.get("table4"):
