@@ -120,7 +120,8 @@ def main() -> None:
               "cv2.LUT; colours are jittered by cv2.transform (a 3-channel cv2.LUT took a third of a scene's "
               "time before: 13.1 ms at M = 5 then); the warp is most of what is left. Blending an item's edge "
               "(cv2.blendLinear over its patch, with a blurred mask; an option, off by default) costs about as "
-              "much as its warp: the rows with half the edges blended, measured in the same rounds, show it. Items keep the size the cameras saw them at by default "
+              "much as its warp: the rows with half the edges blended, measured in the same rounds, show it. "
+              "Items keep the size the cameras saw them at by default "
               "(in a tote a small item stays small), so the cost per item no longer grows with the cell. "
               f"At 640x480 and the default settings: {min(at_default):.0f}-{max(at_default):.0f}x the paper's "
               f"speed per core (target 50x: {'reached' if min(at_default) >= 50 else 'not reached'}).", ""]

@@ -77,7 +77,8 @@ def shelf_pack(sizes: Sequence[tuple[int, int]], width: int, gap: int) -> tuple[
 
 
 def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Sequence[int], margin: int = 4,
-                  gap: int = 16, multiple: int = 32, height_step: Optional[int] = None) -> tuple[np.ndarray, list[Tile]]:
+                  gap: int = 16, multiple: int = 32,
+                  height_step: Optional[int] = None) -> tuple[np.ndarray, list[Tile]]:
     """Each mask's masked image cut to the mask's box (+ ``margin``), packed ``gap`` pixels
     apart (black, so the tutor never joins two tiles) into one image as wide as ``image``
     padded to a multiple of ``multiple`` (the tutor's stride), and as tall as the tiles need,
@@ -174,7 +175,8 @@ class InstanceDetector:
     """child (image -> class probabilities) + tutor (masked images -> boxes) = instances."""
 
     def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Callable, labels: dict[int, str],
-                 min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True, mosaic_height_step: int = 128):
+                 min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True,
+                 mosaic_height_step: int = 128):
         """``segment``: RGB image -> (C, h, w) class probabilities (index = class id, 0 = background),
         at the image's size or smaller: then the detector works at (h, w) and brings the label
         images back to the image's size at the end (cheaper, and the boxes come out as fine).
