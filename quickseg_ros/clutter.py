@@ -186,9 +186,8 @@ def paint_instances(shape: tuple[int, int], objects: Sequence[PastedObject]) -> 
     return instance_labels
 
 
-def compose(base: np.ndarray, objects: Sequence[PastedObject], with_counts: bool = False):
-    """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])
-    and, with ``with_counts``, each object's visible pixels."""
+def compose(base: np.ndarray, objects: Sequence[PastedObject]):
+    """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])."""
     image = base.copy()
     for obj in objects:
         rows, cols = obj.region()
@@ -202,8 +201,7 @@ def compose(base: np.ndarray, objects: Sequence[PastedObject], with_counts: bool
     class_of_instance = np.zeros(256 if small else len(objects) + 1, np.uint16)
     class_of_instance[1:len(objects) + 1] = [obj.class_id for obj in objects]
     class_labels = cv2.LUT(instance_labels, class_of_instance) if small else class_of_instance[instance_labels]
-    result = (image, class_labels, instance_labels.astype(np.uint16))
-    return (*result, visible_pixels(objects, instance_labels)) if with_counts else result
+    return image, class_labels, instance_labels.astype(np.uint16)
 
 
 def visible_pixels(objects: Sequence[PastedObject], instance_labels: np.ndarray) -> list[int]:

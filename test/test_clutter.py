@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, PastedObject, compose, drop_occluded, synthesise
+from quickseg_ros.clutter import (ClutterConfig, ItemBank, ItemView, PastedObject, compose, drop_occluded,
+                                  paint_instances, synthesise, visible_pixels)
 
 COLOURS = {1: (255, 0, 0), 2: (0, 255, 0), 3: (0, 0, 255), 4: (255, 255, 0)}
 BASE_COLOUR = (10, 20, 30)
@@ -197,7 +198,8 @@ def test_visible_pixels_counted_only_where_patches_overlap_equal_a_count_over_th
         config = ClutterConfig(grid_sizes=(grid,), size=(160, 120), size_from="cell", min_visible_fraction=0.0)
         for _ in range(10):
             objects = synthesise(bank, [base], rng, config).objects
-            _, _, instance_labels, visible = compose(base, objects, with_counts=True)
+            _, _, instance_labels = compose(base, objects)
+            visible = visible_pixels(objects, paint_instances(base.shape[:2], objects))
             truth = np.bincount(instance_labels.ravel(), minlength=len(objects) + 1)[1:]
             assert list(visible) == list(truth)
 
