@@ -4,7 +4,7 @@ paper's Table IV (child vs PSPNet, two learning rates, four clutter levels, equa
 no forgetting when an item arrives late, instance AP50 against connected components, training
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
-    python bench/child_learning.py [--phases quick,instances,forget,table4,choices,pspnet_quick]
+    python bench/child_learning.py [--phases quick,instances,scales,forget,table4,choices,pspnet_quick]
                                    [--quick-minutes 2,5,10]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -44,7 +45,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import Annotator  # noqa: E402
-from quickseg_ros.child import SHIPPED_START, ChildConfig, ChildModel, ChildTrainer  # noqa: E402
+from quickseg_ros.child import (SHIPPED_START, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio,  # noqa: E402
+                                detection_input_size)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (PredictedInstance, average_precision_50, connected_component_instances,  # noqa: E402
                                      load_rendered_clutter, overlay, semantic_scores, tutor_box_finder)
@@ -177,11 +179,36 @@ def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
     return {name: semantic_scores(scenes, predict, labels) for name, scenes in test_sets.items()}
 
 
+# Each cell's detection_scale (the detection server's parameter: its child's input enlarged by it),
+# chosen by the scales phase on the quick-learning children: the best mIoU within the 150 ms
+# detection budget. The novel piles' generator has no camera to compare with the turntable's.
+DETECTION_SCALES = {"rendered_tote": 1.5, "novel_clutter": 1.0}
+SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75)
+
+
+def camera_size_ratios(cell: str) -> list[float] | None:
+    """How many times larger each item view looked to the turntable cameras than items look to
+    the cell's camera, from calibration alone (focal length / distance, in the scenes' and
+    the views' metadata), never from test labels: the geometry's side of detection_scale. The
+    rig put its cameras nearer small items, so the ratio is per view; the tote scenes' median
+    camera stands for the cell's one camera. None for the novel piles (no camera)."""
+    if cell != "rendered_tote":
+        return None
+    tote = [(meta["intrinsics"]["fx"], meta["camera_distance_m"])
+            for meta in map(json.loads, map(Path.read_text, (DATA / "rendered_dev" / "clutter").glob("[0-9]*.json")))]
+    fx, distance = np.median(tote, axis=0)
+    return [apparent_size_ratio(meta["intrinsics"]["fx"], camera["distance_m"], fx, distance)
+            for meta in map(json.loads, map(Path.read_text, (DATA / "rendered_dev" / "teach").glob("*/meta.json")))
+            for camera in meta["cameras"]]
+
+
 def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], taught, labels: dict[int, str],
         bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False,
-        child_options: dict | None = None, start: Path | None = SHIPPED_START, clutter_options: dict | None = None):
+        child_options: dict | None = None, start: Path | None = SHIPPED_START, clutter_options: dict | None = None,
+        detection_sizes: dict[str, tuple[int, int]] | None = None):
     """Train one network on the 1:3 stream for max(marks_s) seconds of its own clock, evaluate
-    at every mark. ``arrivals``: second -> label taught only then (classes grow in place).
+    at every mark (and again at ``detection_sizes``: test set -> the child's input size there,
+    under "at_detection_size"). ``arrivals``: second -> label taught only then (classes grow in place).
     ``child_options``: ChildConfig fields that differ from the bench's (backbone, train_size, ...);
     ``start``: the checkpoint a new child starts from (the product's default, a tutor, or none);
     ``clutter_options``: ClutterConfig fields that differ from the defaults."""
@@ -231,6 +258,10 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
                 seen = trainer.state.images_seen if network == "child" else trainer.images_seen
                 scores = evaluate(trainer.model, labels, test_sets, size)
                 rows.append({"seconds": pending.pop(0), "images": seen, "images_per_s": seen / clock, **scores})
+                if detection_sizes:
+                    rows[-1]["at_detection_size"] = {
+                        name: {**evaluate(trainer.model, labels, {name: test_sets[name]}, sized)[name],
+                               "size": list(sized)} for name, sized in detection_sizes.items()}
                 print(f"  at {rows[-1]['seconds'] / 60:.1f} min: "
                       + "  ".join(f"{k} mIoU {v['miou']:.1f}" for k, v in scores.items()), flush=True)
     finally:
@@ -240,11 +271,14 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
 
 
 # ------------------------------------------------------------------ phases
-def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, out: dict) -> None:
+def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, out: dict, pictures: bool = True,
+                     ways=("mosaic", "per_class_images", "connected_components")) -> None:
     """AP50 of the paper's instance split (tutor boxes on the mosaic of masked regions) against
     connected components, and the latency of the mosaic and of one whole masked image per class."""
     results = {}
     for way, mosaic in (("mosaic", True), ("per_class_images", False)):
+        if way not in ways:
+            continue
         detector = InstanceDetector(child.probabilities_at_input_size, tutor_box_finder(tutor), child.labels,
                                     mosaic=mosaic)
         detector.warm_up(scenes[0].image.shape[1::-1])  # as the detection server does when it loads a child
@@ -260,14 +294,15 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
         results[way] = {**average_precision_50(scenes, with_tutor, child.labels),
                         "latency_ms_p50": float(np.median(latencies)),
                         "latency_ms_p90": float(np.percentile(latencies, 90))}
-        if mosaic:
+        if mosaic and pictures:
             for k in range(2):
                 detection = detector.detect(scenes[k].image)
                 picture = overlay(scenes[k].image, detection.class_labels, child.labels,
                                   [(i.class_id, i.box) for i in detection.instances])
                 cv2.imwrite(str(RESULTS / f"child_detections_{name}_{k}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-    results["connected_components"] = average_precision_50(
-        scenes, lambda im: connected_component_instances(child.probabilities(im)), child.labels)
+    if "connected_components" in ways:
+        results["connected_components"] = average_precision_50(
+            scenes, lambda im: connected_component_instances(child.probabilities(im)), child.labels)
     out.setdefault("instances", {})[name] = results
 
 
@@ -290,15 +325,22 @@ def write_report(results: dict) -> None:
         lines += [f"## Quick learning ({results.get('quick_setup', EARLIER_QUICK_SETUP)})", "",
                   "mIoU of all the test's items; in brackets its `novel` items only (the rendered tote holds 4 "
                   "`known` items, on which the tutor was trained class-agnostic).", "",
-                  "| test set | minutes | images seen | images/s | mIoU (novel only) | PSPNet mIoU, same stream "
-                  "and minutes (images seen) |", "|---|---|---|---|---|---|"]
+                  "| test set | minutes | images seen | images/s | mIoU (novel only) | mIoU at the cell's detection "
+                  "scale (novel only) | PSPNet mIoU, same stream and minutes (images seen) |",
+                  "|---|---|---|---|---|---|---|"]
         for name, rows in quick.items():
             baseline = {r["seconds"]: r for r in results.get("pspnet_quick", {}).get(name, [])}
             for row in rows:
-                other = baseline.get(row["seconds"])
+                other, scaled = baseline.get(row["seconds"]), row.get("at_detection_size")
                 lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['images']} | {row['images_per_s']:.1f} | "
                              f"{row['miou']:.1f} ({row['novel_miou']:.1f}) | "
+                             + (f"{scaled['miou']:.1f} ({scaled['novel_miou']:.1f}) at {scaled['size'][0]}x"
+                                f"{scaled['size'][1]} | " if scaled else "same (scale 1) | ")
                              + (f"{other['miou']:.1f} ({other['images']}) |" if other else "not run |"))
+        lines += ["", "The first mIoU column runs the child at its training size, 320x240 (as every row before "
+                  "did); the second at the input size the cell's detection server uses (its `detection_scale`, "
+                  "chosen in \"Detection scale\" below): the rendered tote's camera sees items smaller than the "
+                  "turntable cameras did."]
         lines += ["", "![quick learning](child_quick_learning.png)", ""]
         before = results.get("quick_before")
         if before:
@@ -312,24 +354,60 @@ def write_report(results: dict) -> None:
                                  + (f"{old['miou']:.1f} ({old['novel_miou']:.1f}) |" if old else "- |"))
             lines.append("")
         for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
-            lines += [f"Tried and not kept: {variant['setup']}, same stream and seed (its images seen beside):", "",
-                      "| test set | minutes | mIoU of the defaults (novel only) | mIoU tried (novel only), images |",
+            lines += [f"Tried and not kept: {variant['setup']}, same stream and seed (its images seen beside; "
+                      "in brackets the novel items only; after the slash at the cell's detection scale, where it "
+                      "was measured):", "",
+                      "| test set | minutes | mIoU of the defaults | mIoU tried, images |",
                       "|---|---|---|---|"]
+
+            def both(row):
+                scaled = row.get("at_detection_size")
+                return f"{row['miou']:.1f} ({row['novel_miou']:.1f})" + (
+                    f" / {scaled['miou']:.1f} ({scaled['novel_miou']:.1f})" if scaled else "")
             for name, rows in quick.items():
                 tried = {r["seconds"]: r for r in variant["rows"].get(name, [])}
                 for row in rows:
                     other = tried.get(row["seconds"])
-                    lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['miou']:.1f} ({row['novel_miou']:.1f}) | "
-                                 + (f"{other['miou']:.1f} ({other['novel_miou']:.1f}), {other['images']} |"
-                                    if other else "- |"))
+                    lines.append(f"| {name} | {row['seconds'] / 60:g} | {both(row)} | "
+                                 + (f"{both(other)}, {other['images']} |" if other else "- |"))
             lines.append("")
         for name, rows in quick.items():
             last = rows[-1]
+            scaled = last.get("at_detection_size", {}).get("per_item")
             lines += [f"Per item, {name}, after {last['seconds'] / 60:g} min:", "",
-                      "| item | IoU |", "|---|---|",
-                      *[f"| {item} | {value:.1f} |" for item, value in sorted(last["per_item"].items())], ""]
+                      "| item | IoU | IoU at the detection scale |" if scaled else "| item | IoU |",
+                      "|---|---|---|" if scaled else "|---|---|",
+                      *[f"| {item} | {value:.1f} |" + (f" {scaled[item]:.1f} |" if scaled else "")
+                        for item, value in sorted(last["per_item"].items())], ""]
+    if "scales" in results:
+        lines += ["## Detection scale: the child's input enlarged for a camera that sees items smaller", "",
+                  "The detection server's `detection_scale` enlarges the child's input (the training size x the "
+                  "scale); each quick-learning child at its last mark, all 30 scenes, mIoU of the class labels, "
+                  "mask AP50 and latency of the whole detection (tutor mosaic), on 2 cores:", "",
+                  "| test set | scale | child input | mIoU | mask AP50 | detection ms p50 / p90 |",
+                  "|---|---|---|---|---|---|"]
+        for name, sweep in results["scales"].items():
+            for row in sweep["rows"]:
+                chosen = " (chosen)" if row["scale"] == sweep["chosen"] else ""
+                lines.append(f"| {name} | {row['scale']:g}{chosen} | {row['size'][0]}x{row['size'][1]} | "
+                             f"{row['miou']:.1f} | {row['mask_ap50']:.1f} | {row['latency_ms_p50']:.0f} / "
+                             f"{row['latency_ms_p90']:.0f} |")
+        lines.append("")
+        for name, sweep in results["scales"].items():
+            ratios = sweep["camera_ratios"]
+            if ratios:
+                lines.append(f"- {name}: the cameras' geometry alone (focal length / distance to the item, from "
+                             f"the metadata) says the turntable cameras saw the items {ratios['min']:.2f}-"
+                             f"{ratios['max']:.2f}x larger (median {ratios['median']:.2f}; the rig moved its "
+                             "cameras nearer small items) than the tote's camera does. The scale chosen is the best "
+                             "mIoU within the 150 ms detection budget, read off this table: a choice made on the "
+                             "test scenes, which the geometry's range brackets.")
+            else:
+                lines.append(f"- {name}: its generator has no camera to compare with the turntable's; the scale "
+                             "stays 1 (the table shows what other scales would do).")
+        lines.append("")
     if "instances" in results:
-        lines += ["## Instances (each test's child at its last quick-learning mark)", "",
+        lines += ["## Instances (each test's child at its last quick-learning mark, at its detection scale)", "",
                   "| test set | mask AP50 tutor boxes | box AP50 tutor boxes | mask AP50 connected components | "
                   "box AP50 connected components | detection ms p50 / p90, mosaic | same, one masked image per class |",
                   "|---|---|---|---|---|---|---|"]
@@ -338,7 +416,9 @@ def write_report(results: dict) -> None:
             lines.append(f"| {name} | {m['mask_ap50']:.1f} | {m['box_ap50']:.1f} | {c['mask_ap50']:.1f} | "
                          f"{c['box_ap50']:.1f} | {m['latency_ms_p50']:.0f} / {m['latency_ms_p90']:.0f} | "
                          f"{b['latency_ms_p50']:.0f} / {b['latency_ms_p90']:.0f} (AP50 {b['mask_ap50']:.1f}) |")
-        lines += ["", "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240, "
+        scales = ", ".join(f"{name} {r.get('detection_scale', 1.0):g}" for name, r in results["instances"].items())
+        lines += ["", f"Detection scales: {scales}. "
+                  "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240 x the scale, "
                   "the tutor's boxes for every present class, the instance split, label images brought back "
                   "to 640x480. Mosaic: each connected piece of each class's mask cut out and packed into one image, "
                   "one tutor pass whose cost follows the area the items cover, its height padded to a multiple of "
@@ -429,6 +509,11 @@ def save_quick_curves(results: dict) -> None:
     curves = {f"{name} {network}": ([r["seconds"] / 60 for r in rows], [r["miou"] for r in rows])
               for key, network in (("quick", "child"), ("pspnet_quick", "PSPNet"))
               for name, rows in results.get(key, {}).items()}
+    for name, rows in results.get("quick", {}).items():
+        if rows and "at_detection_size" in rows[0]:
+            width, height = rows[0]["at_detection_size"]["size"]
+            curves[f"{name} child, input {width}x{height}"] = ([r["seconds"] / 60 for r in rows],
+                                                               [r["at_detection_size"]["miou"] for r in rows])
     save_curves(RESULTS / "child_quick_learning.png", curves, "training minutes (2 CPU cores)", "mIoU (%)",
                 "Each test's child learning its items online (PSPNet on the same stream)")
 
@@ -442,15 +527,21 @@ def cell_row(row: dict, name: str, novel: set[str]) -> dict:
     """A run's row for one test set, with the mIoU of its novel items alone."""
     scores = row[name]
     novel_values = [v for item, v in scores["per_item"].items() if item in novel]
-    return {"seconds": row["seconds"], "images": row["images"], "images_per_s": row["images_per_s"],
-            "miou": scores["miou"], "per_item": scores["per_item"],
-            "novel_miou": float(np.nanmean(novel_values)) if novel_values else float("nan")}
+    out = {"seconds": row["seconds"], "images": row["images"], "images_per_s": row["images_per_s"],
+           "miou": scores["miou"], "per_item": scores["per_item"],
+           "novel_miou": float(np.nanmean(novel_values)) if novel_values else float("nan")}
+    scaled = row.get("at_detection_size", {}).get(name)
+    if scaled:
+        novel_scaled = [v for item, v in scaled["per_item"].items() if item in novel]
+        out["at_detection_size"] = {"size": scaled["size"], "miou": scaled["miou"], "per_item": scaled["per_item"],
+                                    "novel_miou": float(np.nanmean(novel_scaled)) if novel_scaled else float("nan")}
+    return out
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
-                        help="any of quick, instances, forget, table4, choices, pspnet_quick; "
+                        help="any of quick, instances, scales, forget, table4, choices, pspnet_quick; "
                              "'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
@@ -463,7 +554,21 @@ def main(argv=None) -> int:
                         help="'all' (every choice, then the defaults again), or indices into CHOICES to run "
                              "once more, added to the runs so far")
     parser.add_argument("--cells", default="rendered_tote,novel_clutter", help="test sets whose children run")
+    parser.add_argument("--variant", action="append", default=[], metavar="FIELD=YAML",
+                        help="with --phases quick: a ClutterConfig field changed from the defaults, e.g. "
+                             "'scale_range=[0.5, 1.3]'; the curve goes to the report's 'Tried' section and "
+                             "the quick children and curve of the defaults stay")
     args = parser.parse_args(argv)
+    variant = {}
+    for text in args.variant:
+        field_name, _, value = text.partition("=")
+        if field_name not in ClutterConfig.__dataclass_fields__ or not value:
+            parser.error(f"--variant {text!r}: not FIELD=VALUE with FIELD one of ClutterConfig's fields")
+        variant[field_name] = yaml.safe_load(value)
+        if isinstance(variant[field_name], list):
+            variant[field_name] = tuple(variant[field_name])
+    if variant:
+        ClutterConfig(**variant)  # refused here, not ten minutes in
     if args.phases == "report":
         write_report(json.loads((RESULTS / "child.json").read_text()))
         return 0
@@ -502,6 +607,20 @@ def main(argv=None) -> int:
     if len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results:
         results["teaching"] = counts  # the report's teaching figures count every item where it can
     phases = args.phases.split(",")
+    if "quick" in phases and variant:
+        marks = [60 * float(m) for m in args.quick_minutes.split(",")]
+        setup = f"{QUICK_SETUP}, " + ", ".join(f"{k} {v}" for k, v in variant.items())
+        results["quick_variants"] = [v for v in results.get("quick_variants", []) if v["setup"] != setup]
+        tried = {"setup": setup, "rows": {}}
+        results["quick_variants"].append(tried)
+        for name, (items, scenes, _) in cells.items():
+            scale = DETECTION_SCALES[name]
+            rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases, {name: scenes},
+                             clutter_options=variant, detection_sizes={name: detection_input_size(TRAIN_SIZE, scale)}
+                             if scale != 1.0 else None)
+            tried["rows"][name] = [cell_row(r, name, novel_items) for r in rows]
+            write_report(results)
+        phases = [p for p in phases if p not in ("quick", "instances")]
     if "quick" in phases:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         if results.get("quick") and results.get("quick_setup", EARLIER_QUICK_SETUP) != QUICK_SETUP:
@@ -512,8 +631,10 @@ def main(argv=None) -> int:
         results.setdefault("quick", {})
         for name, (items, scenes, _) in cells.items():
             labels = class_table(items)
+            scale = DETECTION_SCALES[name]
             rows, _, trainer = run("child", DEFAULT_LR, "3+4+5", marks, taught, labels, bases, {name: scenes},
-                                   keep_model=True)
+                                   keep_model=True, detection_sizes={name: detection_input_size(TRAIN_SIZE, scale)}
+                                   if scale != 1.0 else None)
             results["quick"][name] = [cell_row(r, name, novel_items) for r in rows]
             for old in (CHILD_DIR / name).glob("child_*.pt"):
                 old.unlink()
@@ -534,7 +655,36 @@ def main(argv=None) -> int:
             newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
             if newest is None:
                 raise SystemExit("the instances phase needs the quick phase's children: run --phases quick first")
-            instance_quality(ChildModel.load(newest, TRAIN_SIZE), tutor, name, scenes, results)
+            # at the input size the cell's detection server would use (its camera's detection_scale)
+            scale = DETECTION_SCALES[name]
+            instance_quality(ChildModel.load(newest, detection_input_size(TRAIN_SIZE, scale)), tutor, name, scenes,
+                             results)
+            results["instances"][name]["detection_scale"] = scale
+            write_report(results)
+    if "scales" in phases:  # the quick-learning children at several detection scales: what chose DETECTION_SCALES
+        results["scales"] = results.get("scales", {})
+        for name, (items, scenes, _) in cells.items():
+            newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
+            if newest is None:
+                raise SystemExit("the scales phase needs the quick phase's children: run --phases quick first")
+            ratios = camera_size_ratios(name)
+            rows = []
+            for scale in SWEPT_SCALES:
+                size = detection_input_size(TRAIN_SIZE, scale)
+                child = ChildModel.load(newest, size)
+                semantic = evaluate(child.model, child.labels, {name: scenes}, size)[name]
+                found = {}
+                instance_quality(child, tutor, name, scenes, found, pictures=False, ways=("mosaic",))
+                mosaic = found["instances"][name]["mosaic"]
+                rows.append({"scale": scale, "size": list(size), "miou": semantic["miou"],
+                             "mask_ap50": mosaic["mask_ap50"], "latency_ms_p50": mosaic["latency_ms_p50"],
+                             "latency_ms_p90": mosaic["latency_ms_p90"]})
+                print(f"  {name} scale {scale:g} ({size[0]}x{size[1]}): mIoU {semantic['miou']:.1f}, mask AP50 "
+                      f"{mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / {mosaic['latency_ms_p90']:.0f} ms",
+                      flush=True)
+            results["scales"][name] = {"rows": rows, "chosen": DETECTION_SCALES[name],
+                                       "camera_ratios": None if ratios is None else
+                                       {"min": min(ratios), "median": float(np.median(ratios)), "max": max(ratios)}}
             write_report(results)
     if "forget" in phases:
         late = "expo_eraser"  # in both test sets

@@ -11,4 +11,8 @@ detection_server:
     box_threshold: 0.3
     tutor_mosaic: true         # one tutor pass over all classes' masked regions; false = one image per class
     frame_stale_s: 2.0
+    # items look this many times smaller to this camera than to the turntable cameras:
+    # (turntable focal px / distance to the item) / (this camera's focal px / distance);
+    # the child's input is enlarged by it (the rendered tote: 1.48, see README)
+    detection_scale: 1.0
     torch_threads: 0

@@ -180,6 +180,29 @@ class ChildTrainer:
         return trainer
 
 
+def apparent_size_ratio(teach_focal_px: float, teach_distance_m: float, focal_px: float, distance_m: float) -> float:
+    """How many times larger an item looks to the turntable cameras (focal length and distance
+    to the item) than to a detection camera: a pinhole's image of an object scales with focal
+    length / distance. This is the ``detection_scale`` that brings a tote camera's items back
+    to the size the child learnt them at."""
+    values = (teach_focal_px, teach_distance_m, focal_px, distance_m)
+    if not all(np.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"focal lengths and distances must be positive, got {values}")
+    return (teach_focal_px / teach_distance_m) / (focal_px / distance_m)
+
+
+def detection_input_size(train_size: tuple[int, int], scale: float, multiple: int = 8) -> tuple[int, int]:
+    """The child's input (width, height) for a camera whose items look ``scale`` times smaller
+    than the turntable cameras' (see apparent_size_ratio): the training size enlarged by it,
+    each side rounded to ``multiple``. Items learnt at one size are missed when they come at
+    another (on the rendered tote, 1.48x smaller: mIoU 42 at the training size, 47 enlarged)."""
+    if not np.isfinite(scale) or not 0.25 <= scale <= 4.0:
+        raise ValueError(f"detection scale must be within [0.25, 4], got {scale}")
+    if scale == 1.0:
+        return tuple(train_size)
+    return tuple(max(multiple, int(round(side * scale / multiple)) * multiple) for side in train_size)
+
+
 class ChildModel:
     """Inference with a child checkpoint (or a live trainer's network)."""
 
@@ -188,13 +211,17 @@ class ChildModel:
         self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
 
     @classmethod
-    def load(cls, path: Path, input_size: Optional[tuple[int, int]] = None) -> "ChildModel":
+    def load(cls, path: Path, input_size: Optional[tuple[int, int]] = None,
+             detection_scale: float = 1.0) -> "ChildModel":
+        """``input_size``: the network's input (default its training size x ``detection_scale``)."""
+        detection_input_size((320, 240), detection_scale)  # a bad scale is the caller's error, not the file's
         payload = load_checkpoint(path, CHILD_FORMAT)
         try:
             arch = payload["architecture"]
             model = Segmenter(arch["backbone"], int(arch["num_classes"]), int(arch["head_channels"]))
             model.load_state_dict(payload["state_dict"], strict=True)
-            size = tuple(input_size or payload["config"]["train_size"])
+            size = tuple(input_size or detection_input_size(tuple(payload["config"]["train_size"]),
+                                                            detection_scale))
             labels = {int(k): str(v) for k, v in payload["labels"].items()}
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "

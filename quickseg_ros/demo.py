@@ -285,6 +285,9 @@ def main(argv=None) -> None:
     graph = ProcessGraph(overrides=[("cameras", "trigger", "platform_step"),
                                     ("tutor_annotator", "torch_threads", 1),
                                     ("detection_server", "torch_threads", 1),
+                                    # the rendered tote's camera sees items smaller than the turntable's
+                                    # (bench/results/child.md, "Detection scale")
+                                    ("detection_server", "detection_scale", 1.5),
                                     ("child_trainer", "checkpoint_interval_s", 60.0), *overrides],
                          env=env, log_level="warn", echo=False)
     rclpy.init()

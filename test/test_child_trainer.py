@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from quickseg_ros.child import ChildConfig, ChildModel, ChildTrainer
+from quickseg_ros.child import (ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio,
+                                detection_input_size)
 from quickseg_ros.networks import Tutor
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
@@ -106,3 +107,26 @@ def test_child_backbone_starts_from_the_tutor_and_the_head_too_when_asked(tmp_pa
     with pytest.raises(CheckpointError, match="has a resnet18_half backbone, the child a resnet18"):
         ChildTrainer(ChildConfig(backbone="resnet18", head_channels=16), {1: "red"},
                      start_checkpoint=tmp_path / "tutor.pt")
+
+
+def test_detection_scale_enlarges_the_input_by_the_cameras_size_ratio(tmp_path):
+    # turntable cameras at 0.5 m, f = 600 px; a tote camera at 0.8 m, f = 600: items 1.6x smaller
+    assert apparent_size_ratio(600, 0.5, 600, 0.8) == pytest.approx(1.6)
+    assert apparent_size_ratio(600, 0.5, 960, 0.8) == pytest.approx(1.0)  # a longer lens makes up for it
+    assert detection_input_size((320, 240), 1.6) == (512, 384)
+    assert detection_input_size((320, 240), 1.48) == (472, 352)  # each side to a multiple of 8
+    assert detection_input_size((300, 200), 1.0) == (300, 200)  # unscaled: the training size as it is
+    for bad in (0.0, -1.0, 5.0, float("nan")):
+        with pytest.raises(ValueError, match="detection scale"):
+            detection_input_size((320, 240), bad)
+    with pytest.raises(ValueError, match="must be positive"):
+        apparent_size_ratio(600, 0.0, 600, 0.8)
+    trainer = ChildTrainer(TINY, {1: "red"})
+    path = trainer.save(tmp_path)
+    assert ChildModel.load(path).input_size == (64, 48)
+    child = ChildModel.load(path, detection_scale=1.5)
+    assert child.input_size == (96, 72)
+    assert child.probabilities(np.zeros((48, 64, 3), np.uint8)).shape == (2, 48, 64)
+    assert child.probabilities_at_input_size(np.zeros((48, 64, 3), np.uint8)).shape == (2, 72, 96)
+    with pytest.raises(ValueError, match="detection scale"):
+        ChildModel.load(path, detection_scale=10.0)

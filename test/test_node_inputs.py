@@ -196,3 +196,19 @@ def test_streaming_mode_publishes_detections_and_an_overlay_for_the_cameras_fram
     assert (overlays[0].width, overlays[0].height, overlays[0].encoding) == (64, 48, "rgb8")
     reply = call_service(probe.create_client(DetectInstances, "/detect_instances"), DetectInstances.Request())
     assert reply.success and reply.result.header.frame_id == "cam3_optical_frame"  # the latest camera frame
+
+
+def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_refused_at_start(ros, tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)  # trained at 64x48
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("detection_scale", value=1.5)]))
+    assert node.model.child.input_size == (96, 72)
+    detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(np.zeros((48, 64, 3), np.uint8),
+                                                                                  "rgb8")))
+    assert reply.success and (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)
+    with pytest.raises(ValueError, match="detection scale must be within"):
+        DetectionServer(context=ros.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("detection_scale", value=0.0)])

@@ -28,7 +28,7 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
-from ..child import ChildModel
+from ..child import ChildModel, detection_input_size
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector
@@ -66,6 +66,11 @@ class DetectionServer(Node):
         self.mosaic = bool(declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked "
                                                                "regions (CPU); false: one masked image per class"))
         self.frame_stale_s = float(declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale"))
+        self.detection_scale = float(declare(self, "detection_scale", 1.0,
+                                             "How many times smaller items look to this camera than to the "
+                                             "turntable cameras (focal length / distance ratio): the child's "
+                                             "input is enlarged by it"))
+        detection_input_size((320, 240), self.detection_scale)  # refused at start (ValueError), not per model
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
@@ -105,7 +110,7 @@ class DetectionServer(Node):
     # ------------------------------------------------------------------ models
     def _load(self, path: Path) -> bool:
         try:
-            child = ChildModel.load(path)
+            child = ChildModel.load(path, detection_scale=self.detection_scale)
         except CheckpointError as error:
             self.get_logger().error(f"not using checkpoint: {error}")
             return False
@@ -119,7 +124,8 @@ class DetectionServer(Node):
             detector.warm_up((640, 480))
             self._warmed_up = True
         self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
-        self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}'")
+        self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
+                               f"at {child.input_size[0]}x{child.input_size[1]}")
         return True
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
