@@ -191,14 +191,20 @@ def apparent_size_ratio(teach_focal_px: float, teach_distance_m: float, focal_px
     return (teach_focal_px / teach_distance_m) / (focal_px / distance_m)
 
 
+def check_detection_scale(scale: float) -> float:
+    """``scale`` if it is a usable detection scale; else ValueError with the reason."""
+    if not np.isfinite(scale) or not 0.25 <= scale <= 4.0:
+        raise ValueError(f"detection scale must be within [0.25, 4], got {scale}")
+    return float(scale)
+
+
 def detection_input_size(train_size: tuple[int, int], scale: float, multiple: int = 8) -> tuple[int, int]:
     """The child's input (width, height) for a camera whose items look ``scale`` times smaller
     than the turntable cameras' (see apparent_size_ratio): the training size enlarged by it,
     each side rounded to ``multiple``. Items learnt at one size are missed when they come at
-    another (on the rendered tote, 1.48x smaller: mIoU 42 at the training size, 47 enlarged)."""
-    if not np.isfinite(scale) or not 0.25 <= scale <= 4.0:
-        raise ValueError(f"detection scale must be within [0.25, 4], got {scale}")
-    if scale == 1.0:
+    another: on the rendered tote (items 1.4-2.4x smaller) the 10-minute child's mIoU was 47.2
+    at the training size and 54.9 at 1.5x (bench/results/child.md, "Detection scale")."""
+    if check_detection_scale(scale) == 1.0:
         return tuple(train_size)
     return tuple(max(multiple, int(round(side * scale / multiple)) * multiple) for side in train_size)
 
@@ -214,7 +220,7 @@ class ChildModel:
     def load(cls, path: Path, input_size: Optional[tuple[int, int]] = None,
              detection_scale: float = 1.0) -> "ChildModel":
         """``input_size``: the network's input (default its training size x ``detection_scale``)."""
-        detection_input_size((320, 240), detection_scale)  # a bad scale is the caller's error, not the file's
+        check_detection_scale(detection_scale)  # a bad scale is the caller's error, not the file's
         payload = load_checkpoint(path, CHILD_FORMAT)
         try:
             arch = payload["architecture"]

@@ -28,7 +28,7 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
-from ..child import ChildModel, detection_input_size
+from ..child import ChildModel, check_detection_scale
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector
@@ -70,7 +70,7 @@ class DetectionServer(Node):
                                              "How many times smaller items look to this camera than to the "
                                              "turntable cameras (focal length / distance ratio): the child's "
                                              "input is enlarged by it"))
-        detection_input_size((320, 240), self.detection_scale)  # refused at start (ValueError), not per model
+        check_detection_scale(self.detection_scale)  # refused at start (ValueError), not at each model
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
