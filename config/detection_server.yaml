@@ -13,6 +13,6 @@ detection_server:
     frame_stale_s: 2.0
     # items look this many times smaller to this camera than to the turntable cameras:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);
-    # the child's input is enlarged by it (the rendered tote: 1.48, see README)
+    # the child's input is enlarged by it (the rendered tote: 1.5, bench/results/child.md)
     detection_scale: 1.0
     torch_threads: 0
