@@ -186,6 +186,13 @@ DETECTION_SCALES = {"rendered_tote": 1.5, "novel_clutter": 1.0}
 SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75)
 
 
+def detection_sizes_of(cell: str) -> dict[str, tuple[int, int]] | None:
+    """run()'s ``detection_sizes`` for a cell: its child's input at its detection scale, or
+    None where that is the training size."""
+    scale = DETECTION_SCALES[cell]
+    return {cell: detection_input_size(TRAIN_SIZE, scale)} if scale != 1.0 else None
+
+
 def camera_size_ratios(cell: str) -> list[float] | None:
     """How many times larger each item view looked to the turntable cameras than items look to
     the cell's camera, from calibration alone (focal length / distance, in the scenes' and
@@ -306,6 +313,19 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
     out.setdefault("instances", {})[name] = results
 
 
+def side_by_side(quick: dict, others: dict, mine, theirs) -> list[str]:
+    """Table rows: each quick row (test set, minutes, ``mine(row)``) beside the row of ``others``
+    (test set -> rows) at the same second, as ``theirs(row)``, or "-" where it has none."""
+    lines = []
+    for name, rows in quick.items():
+        by_second = {r["seconds"]: r for r in others.get(name, [])}
+        for row in rows:
+            other = by_second.get(row["seconds"])
+            lines.append(f"| {name} | {row['seconds'] / 60:g} | {mine(row)} | "
+                         + (f"{theirs(other)} |" if other else "- |"))
+    return lines
+
+
 def write_report(results: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "child.json").write_text(json.dumps(results, indent=1))
@@ -346,12 +366,8 @@ def write_report(results: dict) -> None:
         if before:
             lines += [f"Before, with the earlier defaults ({before['setup']}), same stream and seed:", "",
                       "| test set | minutes | mIoU now (novel only) | mIoU before (novel only) |", "|---|---|---|---|"]
-            for name, rows in quick.items():
-                earlier = {r["seconds"]: r for r in before["rows"].get(name, [])}
-                for row in rows:
-                    old = earlier.get(row["seconds"])
-                    lines.append(f"| {name} | {row['seconds'] / 60:g} | {row['miou']:.1f} ({row['novel_miou']:.1f}) | "
-                                 + (f"{old['miou']:.1f} ({old['novel_miou']:.1f}) |" if old else "- |"))
+            plain = lambda r: f"{r['miou']:.1f} ({r['novel_miou']:.1f})"  # noqa: E731
+            lines += side_by_side(quick, before["rows"], plain, plain)
             lines.append("")
         for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
             lines += [f"Tried and not kept: {variant['setup']}, same stream and seed (its images seen beside; "
@@ -364,12 +380,7 @@ def write_report(results: dict) -> None:
                 scaled = row.get("at_detection_size")
                 return f"{row['miou']:.1f} ({row['novel_miou']:.1f})" + (
                     f" / {scaled['miou']:.1f} ({scaled['novel_miou']:.1f})" if scaled else "")
-            for name, rows in quick.items():
-                tried = {r["seconds"]: r for r in variant["rows"].get(name, [])}
-                for row in rows:
-                    other = tried.get(row["seconds"])
-                    lines.append(f"| {name} | {row['seconds'] / 60:g} | {both(row)} | "
-                                 + (f"{both(other)}, {other['images']} |" if other else "- |"))
+            lines += side_by_side(quick, variant["rows"], both, lambda r: f"{both(r)}, {r['images']}")
             lines.append("")
         for name, rows in quick.items():
             last = rows[-1]
@@ -518,6 +529,14 @@ def save_quick_curves(results: dict) -> None:
                 "Each test's child learning its items online (PSPNet on the same stream)")
 
 
+def quick_child(name: str, phase: str) -> Path:
+    """The newest quick-phase child of a test set, which the instances and scales phases reuse."""
+    newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
+    if newest is None:
+        raise SystemExit(f"the {phase} phase needs the quick phase's children: run --phases quick first")
+    return newest
+
+
 def class_table(items: list[str]) -> dict[int, str]:
     """Class ids 1.. in the order given (0 is background), as the item store hands them out."""
     return {k + 1: label for k, label in enumerate(items)}
@@ -525,16 +544,16 @@ def class_table(items: list[str]) -> dict[int, str]:
 
 def cell_row(row: dict, name: str, novel: set[str]) -> dict:
     """A run's row for one test set, with the mIoU of its novel items alone."""
+    def novel_mean(per_item: dict) -> float:
+        values = [v for item, v in per_item.items() if item in novel]
+        return float(np.nanmean(values)) if values else float("nan")
     scores = row[name]
-    novel_values = [v for item, v in scores["per_item"].items() if item in novel]
     out = {"seconds": row["seconds"], "images": row["images"], "images_per_s": row["images_per_s"],
-           "miou": scores["miou"], "per_item": scores["per_item"],
-           "novel_miou": float(np.nanmean(novel_values)) if novel_values else float("nan")}
+           "miou": scores["miou"], "per_item": scores["per_item"], "novel_miou": novel_mean(scores["per_item"])}
     scaled = row.get("at_detection_size", {}).get(name)
     if scaled:
-        novel_scaled = [v for item, v in scaled["per_item"].items() if item in novel]
         out["at_detection_size"] = {"size": scaled["size"], "miou": scaled["miou"], "per_item": scaled["per_item"],
-                                    "novel_miou": float(np.nanmean(novel_scaled)) if novel_scaled else float("nan")}
+                                    "novel_miou": novel_mean(scaled["per_item"])}
     return out
 
 
@@ -614,10 +633,8 @@ def main(argv=None) -> int:
         tried = {"setup": setup, "rows": {}}
         results["quick_variants"].append(tried)
         for name, (items, scenes, _) in cells.items():
-            scale = DETECTION_SCALES[name]
             rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases, {name: scenes},
-                             clutter_options=variant, detection_sizes={name: detection_input_size(TRAIN_SIZE, scale)}
-                             if scale != 1.0 else None)
+                             clutter_options=variant, detection_sizes=detection_sizes_of(name))
             tried["rows"][name] = [cell_row(r, name, novel_items) for r in rows]
             write_report(results)
         phases = [p for p in phases if p not in ("quick", "instances")]
@@ -631,10 +648,8 @@ def main(argv=None) -> int:
         results.setdefault("quick", {})
         for name, (items, scenes, _) in cells.items():
             labels = class_table(items)
-            scale = DETECTION_SCALES[name]
             rows, _, trainer = run("child", DEFAULT_LR, "3+4+5", marks, taught, labels, bases, {name: scenes},
-                                   keep_model=True, detection_sizes={name: detection_input_size(TRAIN_SIZE, scale)}
-                                   if scale != 1.0 else None)
+                                   keep_model=True, detection_sizes=detection_sizes_of(name))
             results["quick"][name] = [cell_row(r, name, novel_items) for r in rows]
             for old in (CHILD_DIR / name).glob("child_*.pt"):
                 old.unlink()
@@ -652,9 +667,7 @@ def main(argv=None) -> int:
         save_quick_curves(results)
     if "quick" in phases or "instances" in phases:
         for name, (_, scenes, _) in cells.items():
-            newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
-            if newest is None:
-                raise SystemExit("the instances phase needs the quick phase's children: run --phases quick first")
+            newest = quick_child(name, "instances")
             # at the input size the cell's detection server would use (its camera's detection_scale)
             scale = DETECTION_SCALES[name]
             instance_quality(ChildModel.load(newest, detection_input_size(TRAIN_SIZE, scale)), tutor, name, scenes,
@@ -664,9 +677,7 @@ def main(argv=None) -> int:
     if "scales" in phases:  # the quick-learning children at several detection scales: what chose DETECTION_SCALES
         results["scales"] = results.get("scales", {})
         for name, (items, scenes, _) in cells.items():
-            newest = max((CHILD_DIR / name).glob("child_*.pt"), default=None)
-            if newest is None:
-                raise SystemExit("the scales phase needs the quick phase's children: run --phases quick first")
+            newest = quick_child(name, "scales")
             ratios = camera_size_ratios(name)
             rows = []
             for scale in SWEPT_SCALES:
