@@ -55,6 +55,7 @@ from quickseg_ros.instance_detection import InstanceDetector  # noqa: E402
 from quickseg_ros.networks import PSPNet, normalise  # noqa: E402
 from quickseg_ros.plots import save_curves  # noqa: E402
 from quickseg_ros.progress import Progress  # noqa: E402
+from quickseg_ros.refinement import RefineConfig  # noqa: E402
 from quickseg_ros.training_stream import BatchMixer  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
 from quickseg_ros.tutor_data import (empty_platforms, load_photo_cutouts, load_split, load_views,  # noqa: E402
@@ -67,7 +68,8 @@ TRAIN_SIZE = (320, 240)
 BATCH = 4
 DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
 QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
-               f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5")
+               f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
+               f"(band {RefineConfig().band} px)")
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
@@ -326,6 +328,19 @@ def side_by_side(quick: dict, others: dict, mine, theirs) -> list[str]:
     return lines
 
 
+def both_sizes(row: dict) -> str:
+    """A quick row's mIoU (novel items in brackets), then at the cell's detection scale where measured."""
+    scaled = row.get("at_detection_size")
+    return f"{row['miou']:.1f} ({row['novel_miou']:.1f})" + (
+        f" / {scaled['miou']:.1f} ({scaled['novel_miou']:.1f})" if scaled else "")
+
+
+def earlier_quick_runs(results: dict) -> list[dict]:
+    """The quick curves of earlier defaults, newest first (child.json once kept only one)."""
+    before = results.get("quick_before") or []
+    return [before] if isinstance(before, dict) else before
+
+
 def write_report(results: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "child.json").write_text(json.dumps(results, indent=1))
@@ -362,25 +377,21 @@ def write_report(results: dict) -> None:
                   "chosen in \"Detection scale\" below): the rendered tote's camera sees items smaller than the "
                   "turntable cameras did."]
         lines += ["", "![quick learning](child_quick_learning.png)", ""]
-        before = results.get("quick_before")
-        if before:
-            lines += [f"Before, with the earlier defaults ({before['setup']}), same stream and seed:", "",
-                      "| test set | minutes | mIoU now (novel only) | mIoU before (novel only) |", "|---|---|---|---|"]
-            plain = lambda r: f"{r['miou']:.1f} ({r['novel_miou']:.1f})"  # noqa: E731
-            lines += side_by_side(quick, before["rows"], plain, plain)
+        for before in earlier_quick_runs(results):  # newest first
+            lines += [f"Before, with earlier defaults ({before['setup']}), same stream and seed (in brackets the "
+                      "novel items only; after the slash at the cell's detection scale, where it was measured):", "",
+                      "| test set | minutes | mIoU now, images | mIoU then, images |", "|---|---|---|---|"]
+            with_images = lambda r: f"{both_sizes(r)}, {r['images']}"  # noqa: E731 (the machine's speed varies)
+            lines += side_by_side(quick, before["rows"], with_images, with_images)
             lines.append("")
         for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
             lines += [f"Tried and not kept: {variant['setup']}, same stream and seed (its images seen beside; "
                       "in brackets the novel items only; after the slash at the cell's detection scale, where it "
                       "was measured):", "",
-                      "| test set | minutes | mIoU of the defaults | mIoU tried, images |",
+                      "| test set | minutes | mIoU of the defaults (their newest run) | mIoU tried, images |",
                       "|---|---|---|---|"]
 
-            def both(row):
-                scaled = row.get("at_detection_size")
-                return f"{row['miou']:.1f} ({row['novel_miou']:.1f})" + (
-                    f" / {scaled['miou']:.1f} ({scaled['novel_miou']:.1f})" if scaled else "")
-            lines += side_by_side(quick, variant["rows"], both, lambda r: f"{both(r)}, {r['images']}")
+            lines += side_by_side(quick, variant["rows"], both_sizes, lambda r: f"{both_sizes(r)}, {r['images']}")
             lines.append("")
         for name, rows in quick.items():
             last = rows[-1]
@@ -404,6 +415,10 @@ def write_report(results: dict) -> None:
                              f"{row['miou']:.1f} | {row['mask_ap50']:.1f} | {row['latency_ms_p50']:.0f} / "
                              f"{row['latency_ms_p90']:.0f} |")
         lines.append("")
+        children = [f"{name}: {sweep['child']}" for name, sweep in results["scales"].items() if "child" in sweep]
+        if children:
+            lines += ["Measured on " + "; ".join(children) + " (the quick rows above may come from a later run).",
+                      ""]
         for name, sweep in results["scales"].items():
             ratios = sweep["camera_ratios"]
             if ratios:
@@ -537,6 +552,14 @@ def quick_child(name: str, phase: str) -> Path:
     return newest
 
 
+def start_description(path: Path) -> str:
+    """What a start checkpoint says of its training: its minutes, items and images seen."""
+    meta = torch.load(path, map_location="cpu", weights_only=True).get("metadata", {})
+    data = meta.get("training_data", {})
+    return f"{data.get('minutes', '?')} min on {len(data.get('known_items', []))} known items, " \
+           f"{meta.get('images_seen', '?')} images"
+
+
 def class_table(items: list[str]) -> dict[int, str]:
     """Class ids 1.. in the order given (0 is background), as the item store hands them out."""
     return {k + 1: label for k, label in enumerate(items)}
@@ -577,6 +600,9 @@ def main(argv=None) -> int:
                         help="with --phases quick: a ClutterConfig field changed from the defaults, e.g. "
                              "'scale_range=[0.5, 1.3]'; the curve goes to the report's 'Tried' section and "
                              "the quick children and curve of the defaults stay")
+    parser.add_argument("--start", type=Path, metavar="CHECKPOINT",
+                        help="with --phases quick: another start for the child (a child start or a tutor), run "
+                             "as a variant like --variant; its file name and metadata name it in the report")
     args = parser.parse_args(argv)
     variant = {}
     for text in args.variant:
@@ -588,6 +614,10 @@ def main(argv=None) -> int:
             variant[field_name] = tuple(variant[field_name])
     if variant:
         ClutterConfig(**variant)  # refused here, not ten minutes in
+    if args.start is not None:
+        if not args.start.is_file():
+            parser.error(f"--start {args.start}: no such checkpoint")
+        ChildTrainer(ChildConfig(), {1: "probe"}, start_checkpoint=args.start)  # a start that does not fit stops here
     if args.phases == "report":
         write_report(json.loads((RESULTS / "child.json").read_text()))
         return 0
@@ -626,15 +656,19 @@ def main(argv=None) -> int:
     if len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results:
         results["teaching"] = counts  # the report's teaching figures count every item where it can
     phases = args.phases.split(",")
-    if "quick" in phases and variant:
+    if "quick" in phases and (variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
-        setup = f"{QUICK_SETUP}, " + ", ".join(f"{k} {v}" for k, v in variant.items())
+        changes = [f"{k} {v}" for k, v in variant.items()]
+        if args.start:
+            changes.insert(0, f"start {args.start.name} ({start_description(args.start)})")
+        setup = f"{QUICK_SETUP}, " + ", ".join(changes)
         results["quick_variants"] = [v for v in results.get("quick_variants", []) if v["setup"] != setup]
         tried = {"setup": setup, "rows": {}}
         results["quick_variants"].append(tried)
         for name, (items, scenes, _) in cells.items():
             rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases, {name: scenes},
-                             clutter_options=variant, detection_sizes=detection_sizes_of(name))
+                             clutter_options=variant, detection_sizes=detection_sizes_of(name),
+                             start=args.start or SHIPPED_START)
             tried["rows"][name] = [cell_row(r, name, novel_items) for r in rows]
             write_report(results)
         phases = [p for p in phases if p not in ("quick", "instances")]
@@ -642,8 +676,8 @@ def main(argv=None) -> int:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         if results.get("quick") and results.get("quick_setup", EARLIER_QUICK_SETUP) != QUICK_SETUP:
             # the product's defaults changed: keep the earlier curve beside the new one
-            results["quick_before"] = {"setup": results.get("quick_setup", EARLIER_QUICK_SETUP),
-                                       "rows": results.pop("quick")}
+            results["quick_before"] = [{"setup": results.get("quick_setup", EARLIER_QUICK_SETUP),
+                                        "rows": results.pop("quick")}, *earlier_quick_runs(results)]
         results["quick_setup"] = QUICK_SETUP
         results.setdefault("quick", {})
         for name, (items, scenes, _) in cells.items():
@@ -693,7 +727,10 @@ def main(argv=None) -> int:
                 print(f"  {name} scale {scale:g} ({size[0]}x{size[1]}): mIoU {semantic['miou']:.1f}, mask AP50 "
                       f"{mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / {mosaic['latency_ms_p90']:.0f} ms",
                       flush=True)
+            quick_rows = results.get("quick", {}).get(name) or [{}]
             results["scales"][name] = {"rows": rows, "chosen": DETECTION_SCALES[name],
+                                       "child": f"the quick child of {results['date']}, "
+                                                f"{quick_rows[-1].get('images', '?')} images",
                                        "camera_ratios": None if ratios is None else
                                        {"min": min(ratios), "median": float(np.median(ratios)), "max": max(ratios)}}
             write_report(results)

@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from quickseg_ros.annotator import Annotator  # noqa: E402
 from quickseg_ros.fusion import mask_box  # noqa: E402
+from quickseg_ros.refinement import RefineConfig  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
 from quickseg_ros.tutor_data import Augmentations, load_split  # noqa: E402
 from quickseg_ros.tutor_eval import (annotation_segmenter, background_subtraction, composite_test_set,  # noqa: E402
@@ -31,9 +32,9 @@ from quickseg_ros.tutor_eval import (annotation_segmenter, background_subtractio
 from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
 
 
-def annotation_speed(model: TutorModel, images, repeats: int = 6) -> float:
-    """ms per 640x480 image for mask + box + fusion + gate, five cameras' frames per batch."""
-    annotator = Annotator(model)
+def annotation_speed(model: TutorModel, images, repeats: int = 6, refine: RefineConfig | None = None) -> float:
+    """ms per 640x480 image for mask + box (+ refinement) + fusion + gate, five cameras' frames per batch."""
+    annotator = Annotator(model, refine=refine)
     batch = list(images[:5])
     annotator.annotate(batch)  # warm-up
     start = time.perf_counter()
@@ -68,6 +69,9 @@ def main() -> None:
     evaluate("background subtraction", lambda s: (m := background_subtraction(s.image, s.empty), mask_box(m)),
              "-")
     evaluate("Otsu threshold", lambda s: (m := otsu_threshold(s.image), mask_box(m)), "-")
+    earlier = options.out.with_suffix(".json")
+    if options.rows == "none" and earlier.exists():  # the augmentation rows of the last full run stay
+        rows += [tuple(r) for r in json.loads(earlier.read_text())["rows"] if r[0].startswith("tutor, ")]
     if options.rows == "all":
         split = load_split(options.data)
         for name, augmentations in Augmentations.ablation_rows():
@@ -76,20 +80,33 @@ def main() -> None:
                                    log=lambda *_: None)
             model = TutorModel(network, (320, 240), {})
             accepted = []
-            evaluate(f"tutor, {name}", annotation_segmenter(model, accepted),
+            # the network's own masks: what the augmentations change, before any refinement
+            evaluate(f"tutor, {name}", annotation_segmenter(model, accepted, refine=None),
                      f"{options.backbone}, {options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
-    speed_ms = float("nan")
+    speed_ms = unrefined_speed_ms = float("nan")
     if SHIPPED_TUTOR.exists():
         shipped = TutorModel.load(SHIPPED_TUTOR)
         meta = shipped.metadata
-        accepted = []
-        evaluate("shipped tutor (all augmentations)", annotation_segmenter(shipped, accepted),
+        accepted, unrefined = [], []
+        evaluate(f"shipped tutor (all augmentations), mask refined by GrabCut (band {RefineConfig().band} px: "
+                 "the annotator's default)", annotation_segmenter(shipped, accepted),
                  f"{shipped.network.backbone.name}, {meta.get('training_data', {}).get('minutes', '?')} min, "
                  f"{meta.get('images_seen', '?')} images",
                  accepted)
+        evaluate("shipped tutor, its mask as it is (no refinement)", annotation_segmenter(shipped, unrefined,
+                                                                                         refine=None), "same",
+                 unrefined)
+        for band in (10, 20):
+            evaluate(f"shipped tutor, refinement band {band} px", annotation_segmenter(shipped, [], refine=RefineConfig(
+                band=band)), "same")
+        for agreement in (0.3, 0.6):
+            evaluate(f"shipped tutor, refinement not taken where its IoU with the tutor's mask is under {agreement:g}",
+                     annotation_segmenter(shipped, [], refine=RefineConfig(min_agreement=agreement)), "same")
         for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
             evaluate(f"shipped tutor, fusion rule {rule}", annotation_segmenter(shipped, [], p_m, p_b), "same")
-        speed_ms = annotation_speed(shipped, [s.image for s in rendered[::37]])
+        speed_images = [s.image for s in rendered[::37]]
+        speed_ms = annotation_speed(shipped, speed_images)
+        unrefined_speed_ms = annotation_speed(shipped, speed_images, refine=None)
 
     options.out.parent.mkdir(parents=True, exist_ok=True)
     lines = [
@@ -111,11 +128,14 @@ def main() -> None:
               "for the rendered views it is made by inpainting a generous region around the item, which tells the "
               "baseline where the item is (it favours the baseline).", ""]
     if speed_ms == speed_ms:
-        lines += [f"Annotation speed (mask + box + fusion + gate, batches of 5 camera frames, 640x480): "
+        lines += [f"Annotation speed (mask + box + refinement + fusion + gate, batches of 5 camera frames, 640x480): "
                   f"**{speed_ms:.0f} ms per image = {1000 / speed_ms:.1f} images/s** against the 6 images/s the cell "
-                  "needs (5 cameras x 12 views per 10 s revolution).", ""]
+                  "needs (5 cameras x 12 views per 10 s revolution); without the refinement "
+                  f"{unrefined_speed_ms:.0f} ms ({1000 / unrefined_speed_ms:.1f} images/s). The refinement runs "
+                  "GrabCut on a crop around each frame's item, one frame per core.", ""]
     options.out.write_text("\n".join(lines))
-    (options.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "annotation_ms": speed_ms}, indent=1))
+    (options.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "annotation_ms": speed_ms,
+                                                               "unrefined_annotation_ms": unrefined_speed_ms}, indent=1))
     print(f"wrote {options.out}")
 
 

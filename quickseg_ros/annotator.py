@@ -5,12 +5,14 @@ pixels, fused by the configured priorities and gated before it may enter the tra
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
 
 from .fusion import Box, Fused, GateConfig, best_tutor_box, fuse, quality_gate
+from .refinement import RefineConfig, refine_mask
 from .tutor import TutorModel
 
 
@@ -33,17 +35,33 @@ class Annotation:
 class Annotator:
     # p_m > p_b (final box = the mask's box) by default: on novel items the box around the
     # tutor's mask matches the true box far better than its box head (bench/results/tutor.md).
+    # The tutor's mask is refined by GrabCut on the image's colours before fusion unless
+    # ``refine`` is None: it raised both mask and box mIoU on novel items (same table).
     def __init__(self, tutor: TutorModel, mask_priority: float = 1.0, box_priority: float = 0.5,
-                 gate: GateConfig = GateConfig(), mask_threshold: float = 0.5):
+                 gate: GateConfig = GateConfig(), mask_threshold: float = 0.5,
+                 refine: Optional[RefineConfig] = RefineConfig(), refine_workers: int = 2):
         self.tutor = tutor
         self.mask_priority, self.box_priority = mask_priority, box_priority
         self.gate, self.mask_threshold = gate, mask_threshold
+        self.refine = refine
+        if refine_workers < 1:
+            raise ValueError(f"refine_workers must be >= 1, got {refine_workers}")
+        # GrabCut runs on one core and releases the GIL: the five cameras' frames in parallel
+        self._pool = ThreadPoolExecutor(refine_workers, thread_name_prefix="refine") \
+            if refine is not None and refine_workers > 1 else None
+
+    def _refined(self, images: Sequence[np.ndarray], masks: list[np.ndarray]) -> list[np.ndarray]:
+        if self.refine is None:
+            return masks
+        refine = lambda image, mask: refine_mask(image, mask, self.refine)  # noqa: E731
+        return list(self._pool.map(refine, images, masks)) if self._pool else list(map(refine, images, masks))
 
     def annotate(self, images: Sequence[np.ndarray]) -> list[Annotation]:
         """RGB single-item images (for example one frame per camera) -> one annotation each."""
+        predictions = self.tutor.annotate(images)
+        masks = self._refined(images, [p.mask_probability > self.mask_threshold for p in predictions])
         annotations = []
-        for prediction in self.tutor.annotate(images):
-            mask = prediction.mask_probability > self.mask_threshold
+        for prediction, mask in zip(predictions, masks):
             boxes = [tuple(int(v) for v in b) for b in np.round(prediction.boxes)]
             box, box_score = best_tutor_box(boxes, prediction.scores, mask)
             fused = fuse(mask, box, self.mask_priority, self.box_priority)

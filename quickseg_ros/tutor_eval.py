@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from .fusion import box_iou, mask_box
+from .refinement import RefineConfig
 from .tutor_data import empty_platforms, largest_filled_component, load_photo_cutouts, load_split, load_views, paste
 
 
@@ -94,12 +95,14 @@ def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
 
 
 def annotation_segmenter(model, accepted: Optional[list] = None, mask_priority: float = 1.0,
-                         box_priority: float = 0.5) -> Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]:
+                         box_priority: float = 0.5, refine: Optional[RefineConfig] = RefineConfig()
+                         ) -> Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]:
     """What enters the training set, for score_masks: the fused mask and final box of the
-    Annotator (by default p_m > p_b); each gate decision is appended to ``accepted``."""
+    Annotator (by default p_m > p_b, the tutor's mask refined; ``refine`` None: as the tutor
+    gives it); each gate decision is appended to ``accepted``."""
     from .annotator import Annotator
 
-    annotator = Annotator(model, mask_priority, box_priority)
+    annotator = Annotator(model, mask_priority, box_priority, refine=refine)
 
     def segment(sample: LabelledImage):
         (annotation,) = annotator.annotate([sample.image])

@@ -212,3 +212,18 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
     with pytest.raises(ValueError, match="detection scale must be within"):
         DetectionServer(context=ros.context, parameter_overrides=[
             Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("detection_scale", value=0.0)])
+
+
+def test_mask_refinement_is_configured_at_start_and_a_bad_band_is_refused(ros, tmp_path):
+    store = Parameter("store_dir", value=str(tmp_path / "store"))
+    node = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), store, Parameter("refine_band", value=12)]))
+    assert (node.annotator.refine.band, node.annotator.refine.min_agreement) == (12, 0.0)
+    off = ros.add(TutorAnnotator(context=ros.context, namespace="off", parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "other")),
+        Parameter("refine_band", value=0)]))
+    assert off.annotator.refine is None
+    for name, value in (("refine_band", -5), ("refine_iterations", 0), ("refine_min_agreement", 2.0)):
+        with pytest.raises(ValueError, match="RefineConfig"):
+            TutorAnnotator(context=ros.context, namespace="bad", parameter_overrides=[
+                Parameter("store_dir", value=str(tmp_path / "bad")), Parameter(name, value=value)])

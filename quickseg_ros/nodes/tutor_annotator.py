@@ -29,6 +29,7 @@ from quickseg_msgs.srv import ListItems, TeachItem
 
 from ..annotator import Annotator
 from ..fusion import GateConfig
+from ..refinement import RefineConfig
 from ..image_conversion import ImageConversionError
 from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, normalise_label
 from ..paths import data_home
@@ -56,6 +57,13 @@ class TutorAnnotator(Node):
                                             "Least IoU of the mask's box and the tutor's box")),
             min_mask_score=float(declare(self, "gate_min_mask_score", GateConfig.min_mask_score,
                                          "Least mean tutor probability inside the mask")))
+        band = int(declare(self, "refine_band", RefineConfig.band,
+                           "Pixels either side of the tutor's mask edge that GrabCut may move it; 0 = no refinement"))
+        refine = RefineConfig(band=band, iterations=int(declare(self, "refine_iterations", RefineConfig.iterations,
+                                                                "GrabCut iterations")),
+                              min_agreement=float(declare(self, "refine_min_agreement", RefineConfig.min_agreement,
+                                                          "A refined mask with less IoU with the tutor's is not "
+                                                          "taken"))) if band != 0 else None
         self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096,
                                       "Frames with more pixels are refused before any allocation"))
         self.batch_size = int(declare(self, "batch_size", 5, "Frames per tutor call (one per camera)"))
@@ -73,7 +81,7 @@ class TutorAnnotator(Node):
             torch.set_num_threads(threads)
         self.store = ItemStore(self.store_dir)
         self.annotator = Annotator(TutorModel.load(Path(tutor_path) if tutor_path else SHIPPED_TUTOR),
-                                   self.mask_priority, self.box_priority, gate)
+                                   self.mask_priority, self.box_priority, gate, refine=refine)
 
         self._lock = threading.Lock()
         self._queue: collections.deque = collections.deque()
