@@ -8,6 +8,7 @@ throughput and detection latency. Writes bench/results/child.md, child.json and 
                                    [--quick-minutes 2,5,10]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
+                                   [--cells rendered_tote,novel_clutter] [--variant FIELD=YAML] [--start CHECKPOINT]
 
 Teaching is the product's: the shipped tutor labels single-item images, its gate decides, and
 only accepted (image, fused mask) pairs reach a child. The 8 rendered items are taught from
@@ -57,7 +58,7 @@ from quickseg_ros.plots import save_curves  # noqa: E402
 from quickseg_ros.progress import Progress  # noqa: E402
 from quickseg_ros.refinement import RefineConfig  # noqa: E402
 from quickseg_ros.training_stream import BatchMixer  # noqa: E402
-from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
+from quickseg_ros.tutor import SHIPPED_TUTOR, CheckpointError, TutorModel  # noqa: E402
 from quickseg_ros.tutor_data import (empty_platforms, load_photo_cutouts, load_split, load_views,  # noqa: E402
                                      platform_composite)
 
@@ -617,7 +618,10 @@ def main(argv=None) -> int:
     if args.start is not None:
         if not args.start.is_file():
             parser.error(f"--start {args.start}: no such checkpoint")
-        ChildTrainer(ChildConfig(), {1: "probe"}, start_checkpoint=args.start)  # a start that does not fit stops here
+        try:  # a start that cannot load or does not fit stops here, not after the teaching
+            ChildTrainer(ChildConfig(), {1: "probe"}, start_checkpoint=args.start)
+        except (CheckpointError, ValueError) as error:
+            parser.error(f"--start {args.start}: {error}")
     if args.phases == "report":
         write_report(json.loads((RESULTS / "child.json").read_text()))
         return 0

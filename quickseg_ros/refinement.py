@@ -59,6 +59,9 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, config: RefineConfig = Refi
     if not (seeds == cv2.GC_BGD).any():
         return mask  # the band reaches every edge of the crop: no platform to learn from
     background, foreground = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    # GrabCut's colour models start from k-means on OpenCV's RNG, which is per thread and moves
+    # with every use: seeded per frame, a frame's refinement is the same live and in bag replay
+    cv2.setRNGSeed(0)
     try:
         cv2.grabCut(np.ascontiguousarray(image[y0:y1, x0:x1]), seeds, None, background, foreground,
                     config.iterations, cv2.GC_INIT_WITH_MASK)

@@ -66,3 +66,14 @@ def test_bad_input_is_refused_with_the_reason():
     for bad in ({"band": 0}, {"iterations": 0}, {"min_agreement": 1.5}):
         with pytest.raises(ValueError, match="RefineConfig"):
             RefineConfig(**bad)
+
+
+def test_the_refinement_of_a_frame_does_not_depend_on_what_ran_before():
+    # live and bag replay must label a frame alike, whatever OpenCV's RNG did in between
+    image, _ = platform_with_disc(item=(150, 110, 100))  # close colours: k-means' start matters
+    tutor = disc_mask(58)
+    first = refine_mask(image, tutor)
+    cv2.setRNGSeed(1234)
+    cv2.kmeans(np.random.default_rng(0).random((50, 2), np.float32), 3, None,
+               (cv2.TERM_CRITERIA_MAX_ITER, 5, 0), 1, cv2.KMEANS_RANDOM_CENTERS)
+    np.testing.assert_array_equal(refine_mask(image, tutor), first)

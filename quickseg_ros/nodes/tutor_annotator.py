@@ -29,10 +29,10 @@ from quickseg_msgs.srv import ListItems, TeachItem
 
 from ..annotator import Annotator
 from ..fusion import GateConfig
-from ..refinement import RefineConfig
 from ..image_conversion import ImageConversionError
 from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, normalise_label
 from ..paths import data_home
+from ..refinement import RefineConfig
 from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, TutorModel
 from .messages import annotated_image_msg, rgb_from_msg, stamp_seconds
