@@ -336,6 +336,11 @@ def both_sizes(row: dict) -> str:
         f" / {scaled['miou']:.1f} ({scaled['novel_miou']:.1f})" if scaled else "")
 
 
+def with_images(row: dict) -> str:
+    """both_sizes and the images the run had seen by then (the machine's speed varies)."""
+    return f"{both_sizes(row)}, {row['images']}"
+
+
 def earlier_quick_runs(results: dict) -> list[dict]:
     """The quick curves of earlier defaults, newest first (child.json once kept only one)."""
     before = results.get("quick_before") or []
@@ -382,7 +387,6 @@ def write_report(results: dict) -> None:
             lines += [f"Before, with earlier defaults ({before['setup']}), same stream and seed (in brackets the "
                       "novel items only; after the slash at the cell's detection scale, where it was measured):", "",
                       "| test set | minutes | mIoU now, images | mIoU then, images |", "|---|---|---|---|"]
-            with_images = lambda r: f"{both_sizes(r)}, {r['images']}"  # noqa: E731 (the machine's speed varies)
             lines += side_by_side(quick, before["rows"], with_images, with_images)
             lines.append("")
         for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
@@ -392,7 +396,7 @@ def write_report(results: dict) -> None:
                       "| test set | minutes | mIoU of the defaults (their newest run) | mIoU tried, images |",
                       "|---|---|---|---|"]
 
-            lines += side_by_side(quick, variant["rows"], both_sizes, lambda r: f"{both_sizes(r)}, {r['images']}")
+            lines += side_by_side(quick, variant["rows"], both_sizes, with_images)
             lines.append("")
         for name, rows in quick.items():
             last = rows[-1]

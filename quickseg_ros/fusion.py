@@ -50,6 +50,13 @@ def box_iou(a: Optional[Box], b: Optional[Box]) -> float:
     return inter / union if union else 0.0
 
 
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two masks (non-zero = inside); 1 when both are empty."""
+    a, b = np.asarray(a) > 0, np.asarray(b) > 0
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
 def clip_box(box: Box, width: int, height: int) -> Optional[Box]:
     return intersect(box, (0, 0, width, height))
 

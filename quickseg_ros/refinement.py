@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .fusion import mask_box
+from .fusion import mask_box, mask_iou
 
 
 @dataclass(frozen=True)
@@ -29,11 +29,6 @@ class RefineConfig:
         if self.band < 1 or self.iterations < 1 or not 0.0 <= self.min_agreement <= 1.0:
             raise ValueError(f"RefineConfig: band and iterations must be >= 1 and min_agreement in [0, 1], "
                              f"got {self}")
-
-
-def mask_agreement(a: np.ndarray, b: np.ndarray) -> float:
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
 def refine_mask(image: np.ndarray, mask: np.ndarray, config: RefineConfig = RefineConfig()) -> np.ndarray:
@@ -69,4 +64,4 @@ def refine_mask(image: np.ndarray, mask: np.ndarray, config: RefineConfig = Refi
         return mask
     refined = np.zeros_like(mask)
     refined[y0:y1, x0:x1] = (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
-    return refined if mask_agreement(refined, mask) >= config.min_agreement else mask
+    return refined if mask_iou(refined, mask) >= config.min_agreement else mask

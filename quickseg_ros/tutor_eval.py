@@ -17,7 +17,7 @@ from typing import Callable, Optional
 import cv2
 import numpy as np
 
-from .fusion import box_iou, mask_box
+from .fusion import box_iou, mask_box, mask_iou
 from .refinement import RefineConfig
 from .tutor_data import empty_platforms, largest_filled_component, load_photo_cutouts, load_split, load_views, paste
 
@@ -89,9 +89,7 @@ def otsu_threshold(image: np.ndarray) -> np.ndarray:
     return best
 
 
-def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
-    union = np.logical_or(predicted, truth).sum()
-    return float(np.logical_and(predicted, truth).sum() / union) if union else 1.0
+iou = mask_iou  # the name the demo and the benchmarks use
 
 
 def annotation_segmenter(model, accepted: Optional[list] = None, mask_priority: float = 1.0,

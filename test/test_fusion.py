@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from quickseg_ros.fusion import (GateConfig, best_tutor_box, box_iou, fuse, intersect, mask_box,
+from quickseg_ros.fusion import (GateConfig, best_tutor_box, box_iou, fuse, intersect, mask_box, mask_iou,
                                  quality_gate)
 
 
@@ -25,6 +25,9 @@ def test_box_helpers():
     assert intersect((0, 0, 2, 2), (2, 0, 2, 2)) is None  # touching edges share no pixel
     assert box_iou((0, 0, 2, 2), (0, 0, 2, 2)) == 1.0
     assert box_iou((0, 0, 2, 2), (1, 0, 2, 2)) == pytest.approx(2 / 6)
+    assert mask_iou(MASK, mask_with((4, 2, 5, 8))) == pytest.approx(40 / 80)
+    assert mask_iou(MASK * 255, MASK > 0) == 1.0  # any non-zero pixel is inside
+    assert mask_iou(np.zeros((5, 5)), np.zeros((5, 5))) == 1.0
 
 
 def test_box_priority_higher_gives_the_tutor_box_and_clips_the_mask_to_it():

@@ -3,7 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
-from quickseg_ros.refinement import RefineConfig, mask_agreement, refine_mask
+from quickseg_ros.fusion import mask_iou
+from quickseg_ros.refinement import RefineConfig, refine_mask
 
 
 def platform_with_disc(radius=50, centre=(160, 120), item=(200, 40, 30), seed=0):
@@ -27,7 +28,7 @@ def test_a_blurry_tutor_edge_moves_onto_the_item_edge():
     for tutor in (disc_mask(60), disc_mask(42)):  # 10 px too large, 8 px too small
         refined = refine_mask(image, tutor)
         assert refined.dtype == bool and refined.shape == truth.shape
-        assert mask_agreement(refined, truth) > 0.97 > mask_agreement(tutor, truth)
+        assert mask_iou(refined, truth) > 0.97 > mask_iou(tutor, truth)
 
 
 def test_the_edge_moves_only_within_the_band():
