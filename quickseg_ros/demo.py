@@ -47,7 +47,7 @@ from .bringup import ProcessGraph, parse_override
 from .child_eval import Confusion, PredictedInstance, average_precision_50, load_rendered_clutter, overlay
 from .image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
 from .plots import save_panels
-from .progress import Progress, format_duration
+from .progress import Progress
 from .recording import SAMPLE_RECORDING, load_recording
 from .ros_helpers import latched_qos, prepare_dds, reliable_qos
 from .tutor_eval import iou
@@ -140,7 +140,8 @@ def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: 
             status = cell.latest_status()
             rate = f", trainer {status.images_per_second:.1f} images/s" if status else ""
             progress.update(turn * steps + step + 1, f"item {turn + 1}/{len(recording.items)} '{item.label}': "
-                                                     f"{cell.annotated_count(item.label)} labelled{rate}")
+                                                     f"{cell.annotated_count(item.label)} labelled{rate}",
+                            force=step == 0)
         # the tutor may still be working on the last step's frames
         last, settle = -1, time.monotonic()
         while time.monotonic() - settle < 3.0:
@@ -157,20 +158,31 @@ def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: 
 
 
 def train_until(cell: Cell, deadline: float, graph) -> None:
+    """Training has run since the first item's first labels; this waits out what is left of the
+    budget. It always prints the trainer's state, first and last, even when teaching (slow on a
+    loaded machine: the tutor's backlog drains before each item ends) used up the whole budget."""
     total = max(1.0, deadline - time.monotonic())
     progress = Progress("train", total, "s", show_rate=False, interval_s=10.0)
-    while time.monotonic() < deadline:
+    if time.monotonic() >= deadline:
+        print("[train] teaching took the whole learning budget; the child trained during it", flush=True)
+    first = True
+    while True:
         if graph.exited():
             raise RuntimeError(f"{graph.exited()} exited while training")
-        status = cell.latest_status()
-        extra = ""
-        if status is not None:
-            miou = "" if math.isnan(status.validation_miou) else f", validation mIoU {status.validation_miou:.1f}"
-            extra = (f"{status.images_per_second:.1f} images/s, {status.images_seen} images, loss {status.loss:.3f}"
-                     f"{miou}, {len(status.class_ids)} items, checkpoint v{status.model_version}")
-        left = deadline - time.monotonic()
-        progress.update(total - left, f"{extra}  ETA {format_duration(left)}")
-        time.sleep(1.0)
+        left = max(0.0, deadline - time.monotonic())
+        progress.update(total - left, trainer_state(cell.latest_status()), force=first or left == 0.0)
+        first = False
+        if left == 0.0:
+            return
+        time.sleep(min(1.0, left))
+
+
+def trainer_state(status) -> str:
+    if status is None:
+        return "no trainer status yet"
+    miou = "" if math.isnan(status.validation_miou) else f", validation mIoU {status.validation_miou:.1f}"
+    return (f"{status.images_per_second:.1f} images/s, {status.images_seen} images, loss {status.loss:.3f}"
+            f"{miou}, {len(status.class_ids)} items, checkpoint v{status.model_version}")
 
 
 def detect_scenes(cell: Cell, scenes, labels: dict[int, str], report: Path, overlays: int = 6) -> dict:

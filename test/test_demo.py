@@ -17,7 +17,7 @@ def test_main_job_teaches_learns_detects_and_writes_the_report(tmp_path):
     report = tmp_path / "report"
     small = [f"{node}:{name}:={value}" for node in ("child_trainer", "clutter_generator")
              for name, value in (("width", 160), ("height", 120))]
-    command = [str(demo), "--minutes", "2.5", "--speed", "10", "--scenes", "4", "--report", str(report)]
+    command = [str(demo), "--minutes", "3", "--speed", "10", "--scenes", "4", "--report", str(report)]
     for override in small:
         command += ["-p", override]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
