@@ -10,6 +10,7 @@ objects only uncovers the others, so one removal pass is enough: nobody's visibi
 """
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
@@ -64,14 +65,20 @@ class ItemBank:
         with self._lock:
             return sum(len(v) for v in self._views.values())
 
-    def pick(self, rng: np.random.Generator) -> ItemView:
-        """A random view of a random class: every class equally likely, however many views it has."""
+    def pick_many(self, rng: np.random.Generator, count: int) -> list[ItemView]:
+        """``count`` random views, each of a random class: every class equally likely, however
+        many views it has."""
         with self._lock:
             classes = sorted(self._views)
             if not classes:
                 raise LookupError("the item bank is empty: teach an item first")
-            views = self._views[classes[rng.integers(len(classes))]]
-            return views[rng.integers(len(views))]
+            chosen = rng.integers(len(classes), size=count)
+            where = rng.random(count)
+            picks = []
+            for c, u in zip(chosen.tolist(), where.tolist()):
+                views = self._views[classes[c]]
+                picks.append(views[min(int(u * len(views)), len(views) - 1)])
+            return picks
 
 
 @dataclass(frozen=True)
@@ -138,7 +145,7 @@ class PastedObject:
 class Scene:
     image: np.ndarray  # RGB
     class_labels: np.ndarray  # uint16, 0 = background
-    instance_labels: np.ndarray  # uint16, 0 = none, k = objects[k - 1]
+    instance_labels: np.ndarray  # uint8 below 256 objects, else uint16; 0 = none, k = objects[k - 1]
     grid_size: int
     objects: list[PastedObject] = field(default_factory=list)  # the kept ones, bottom to top
     removed: int = 0  # objects dropped by the visibility rule
@@ -149,19 +156,19 @@ class Scene:
 
 
 def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_side: float,
-          angle: float) -> Optional[PastedObject]:
+          angle: float, colour_matrix: Optional[np.ndarray] = None) -> Optional[PastedObject]:
     """The view scaled so its longer side is ``longer_side`` pixels, rotated, centred at (cx, cy),
-    warped straight into its patch of a width x height frame."""
+    warped straight into its patch of a width x height frame; its RGB mapped by ``colour_matrix`` (3x3)."""
     ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
     h, w = view.mask.shape
     scale = longer_side / max(h, w)
-    radians = np.deg2rad(angle)
-    cos, sin = abs(np.cos(radians)), abs(np.sin(radians))
+    radians = math.radians(angle)  # math, not numpy: its scalar calls cost more than they compute
+    cos, sin = abs(math.cos(radians)), abs(math.sin(radians))
     # the rotated padded view's own bounding box: all the warp has to fill
     half_w = 0.5 * scale * (pw * cos + ph * sin) + 1
     half_h = 0.5 * scale * (pw * sin + ph * cos) + 1
     x0, y0 = max(0, int(cx - half_w)), max(0, int(cy - half_h))
-    x1, y1 = min(width, int(np.ceil(cx + half_w))), min(height, int(np.ceil(cy + half_h)))
+    x1, y1 = min(width, math.ceil(cx + half_w)), min(height, math.ceil(cy + half_h))
     if x1 <= x0 or y1 <= y0:
         return None
     matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, scale)
@@ -172,7 +179,10 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     pixels = cv2.countNonZero(mask)
     if pixels == 0:
         return None
-    return PastedObject(view.class_id, x0, y0, mask, cv2.cvtColor(warped, cv2.COLOR_RGBA2RGB), pixels)
+    rgb = cv2.cvtColor(warped, cv2.COLOR_RGBA2RGB)
+    if colour_matrix is not None:  # on RGB: cv2.transform of the RGBA with a 3x4 took 7x longer
+        rgb = cv2.transform(rgb, colour_matrix)
+    return PastedObject(view.class_id, x0, y0, mask, rgb, pixels)
 
 
 def paint_instances(shape: tuple[int, int], objects: Sequence[PastedObject]) -> np.ndarray:
@@ -186,9 +196,12 @@ def paint_instances(shape: tuple[int, int], objects: Sequence[PastedObject]) -> 
     return instance_labels
 
 
-def compose(base: np.ndarray, objects: Sequence[PastedObject]):
-    """Paint objects bottom to top; returns image, class labels, instance labels (k = objects[k-1])."""
-    image = base.copy()
+def compose(base: np.ndarray, objects: Sequence[PastedObject], instance_labels: Optional[np.ndarray] = None,
+            in_place: bool = False):
+    """Paint objects bottom to top; returns image, class labels (uint16), instance labels (k =
+    objects[k-1]; uint8 below 256 objects, else uint16). ``instance_labels``: these objects'
+    own, already painted; ``in_place``: paint on ``base`` itself (a base made for this scene)."""
+    image = base if in_place else base.copy()
     for obj in objects:
         rows, cols = obj.region()
         if obj.alpha is None:
@@ -196,18 +209,20 @@ def compose(base: np.ndarray, objects: Sequence[PastedObject]):
         else:
             beneath = image[rows, cols]
             beneath[:] = cv2.blendLinear(obj.image, beneath, obj.alpha, 1.0 - obj.alpha)
-    instance_labels = paint_instances(base.shape[:2], objects)
+    if instance_labels is None:
+        instance_labels = paint_instances(base.shape[:2], objects)
     small = instance_labels.dtype == np.uint8
     class_of_instance = np.zeros(256 if small else len(objects) + 1, np.uint16)
     class_of_instance[1:len(objects) + 1] = [obj.class_id for obj in objects]
     class_labels = cv2.LUT(instance_labels, class_of_instance) if small else class_of_instance[instance_labels]
-    return image, class_labels, instance_labels.astype(np.uint16)
+    return image, class_labels, instance_labels
 
 
 def visible_pixels(objects: Sequence[PastedObject], instance_labels: np.ndarray) -> list[int]:
     """Each object's pixels left visible in ``instance_labels``: counted in its own patch, and
     only where a later object's patch overlaps it (else all it pasted is visible). A count over
-    the whole frame took a tenth of a scene's time."""
+    the whole frame took a tenth of a scene's time (and one cv2.calcHist of the frame, back to
+    back with this, 0.35 ms more per scene)."""
     if not objects:
         return []
     boxes = np.array([(o.x, o.y, o.x + o.mask.shape[1], o.y + o.mask.shape[0]) for o in objects])
@@ -238,29 +253,36 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     grid = int(config.grid_sizes[rng.integers(len(config.grid_sizes))])
     cell_w, cell_h = width / grid, height / grid
     empty_fraction = rng.uniform(0.0, config.max_empty_cell_fraction) if config.max_empty_cell_fraction else 0.0
+    # Every cell's draws at once: drawn one by one, the generator's calls cost a tenth of a scene.
+    rows, cols = np.divmod(np.arange(grid * grid), grid)
+    filled = rng.random(grid * grid) >= empty_fraction
+    rows, cols = rows[filled], cols[filled]
+    count = len(rows)
+    views = bank.pick_many(rng, count)
+    jitter_xy = rng.uniform(-config.position_jitter, config.position_jitter, (2, count))
+    centres_x = ((cols + 0.5 + jitter_xy[0]) * cell_w).tolist()
+    centres_y = ((rows + 0.5 + jitter_xy[1]) * cell_h).tolist()
+    scales = rng.uniform(*config.scale_range, count).tolist()
+    angles = rng.uniform(-config.rotation_deg, config.rotation_deg, count).tolist()
+    blended = (rng.random(count) < config.edge_blend_fraction).tolist()
+    gains = [None] * count
+    if config.item_colour_jitter:  # a brightness x a per-channel gain, as diagonal matrices
+        jitter = config.item_colour_jitter
+        gains = np.zeros((count, 3, 3), np.float32)  # float32: cv2.transform takes it a little faster
+        gains[:, [0, 1, 2], [0, 1, 2]] = (rng.uniform(1 - jitter, 1 + jitter, (count, 1))
+                                          * rng.uniform(1 - jitter / 2, 1 + jitter / 2, (count, 3)))
+    cell_longer = config.cell_fill * max(cell_w, cell_h)
     objects = []
-    for row in range(grid):
-        for col in range(grid):
-            if empty_fraction and rng.random() < empty_fraction:
-                continue
-            view = bank.pick(rng)
-            cx = (col + 0.5 + rng.uniform(-config.position_jitter, config.position_jitter)) * cell_w
-            cy = (row + 0.5 + rng.uniform(-config.position_jitter, config.position_jitter)) * cell_h
-            if config.size_from == "view":
-                longer = max(view.mask.shape) * rng.uniform(*config.scale_range)
-            else:
-                longer = config.cell_fill * max(cell_w, cell_h) * rng.uniform(*config.scale_range)
-            obj = place(view, width, height, cx, cy, longer, rng.uniform(-config.rotation_deg, config.rotation_deg))
-            if obj is None:
-                continue
-            if config.edge_blend_fraction and rng.random() < config.edge_blend_fraction:
-                obj.alpha = cv2.GaussianBlur(obj.mask.astype(np.float32), (0, 0), rng.uniform(0.5, 1.5))
-            if config.item_colour_jitter:
-                jitter = config.item_colour_jitter
-                gains = rng.uniform(1 - jitter, 1 + jitter) * rng.uniform(1 - jitter / 2, 1 + jitter / 2, 3)
-                obj.image = scale_channels(obj.image, gains)
-            objects.append(obj)
-    return drop_occluded(base, objects, config.min_visible_fraction, grid)
+    for k, view in enumerate(views):
+        longer = (max(view.mask.shape) if config.size_from == "view" else cell_longer) * scales[k]
+        obj = place(view, width, height, centres_x[k], centres_y[k], longer, angles[k], gains[k])
+        if obj is None:
+            continue
+        if blended[k]:
+            obj.alpha = cv2.GaussianBlur(obj.mask.astype(np.float32), (0, 0), rng.uniform(0.5, 1.5))
+        objects.append(obj)
+    # a varied base was made for this scene alone: painted on, not copied
+    return drop_occluded(base, objects, config.min_visible_fraction, grid, base_is_own=config.vary_bases)
 
 
 def varied_base(bases: Sequence[np.ndarray], width: int, height: int, rng: np.random.Generator,
@@ -269,11 +291,13 @@ def varied_base(bases: Sequence[np.ndarray], width: int, height: int, rng: np.ra
     or flipped at random, its colours shifted; or, with ``made_up_fraction``, a smooth field of
     random colours (what no photo shows)."""
     if not bases or rng.random() < made_up_fraction:
-        corners = rng.integers(0, 256, (2, 2, 3)).astype(np.uint8)
-        field = cv2.resize(corners, (width, height), interpolation=cv2.INTER_LINEAR)
-        noise = cv2.resize(rng.integers(-20, 21, (height // 16 + 1, width // 16 + 1, 3)).astype(np.int16),
-                           (width, height), interpolation=cv2.INTER_LINEAR)
-        return np.clip(field.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        # a gradient between random corner colours plus smooth noise, made at 1/16 of the size
+        # and enlarged once: one full-size pass instead of three
+        small = (width // 16 + 1, height // 16 + 1)
+        corners = rng.integers(0, 256, (2, 2, 3)).astype(np.float32)
+        field = cv2.resize(corners, small, interpolation=cv2.INTER_LINEAR)
+        field += rng.integers(-20, 21, field.shape).astype(np.float32)
+        return cv2.resize(np.clip(field, 0, 255).astype(np.uint8), (width, height), interpolation=cv2.INTER_LINEAR)
     base = bases[rng.integers(len(bases))]
     h, w = base.shape[:2]
     scale = rng.uniform(0.5, 1.0)
@@ -299,12 +323,15 @@ def scale_channels(image: np.ndarray, gains, offsets=0.0) -> np.ndarray:
 
 
 def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible_fraction: float,
-                  grid_size: int = 0) -> Scene:
+                  grid_size: int = 0, base_is_own: bool = False) -> Scene:
     """Remove every object whose visible fraction is below the threshold (all judged in the full
     scene, together, from the labels alone), then paint the image once, without them."""
-    visible = visible_pixels(objects, paint_instances(base.shape[:2], objects))
+    instance_labels = paint_instances(base.shape[:2], objects)
+    visible = visible_pixels(objects, instance_labels)
     kept = [obj for obj, seen in zip(objects, visible) if seen >= min_visible_fraction * obj.pasted_pixels]
-    image, class_labels, instance_labels = compose(base, kept)
+    # none dropped (most scenes): the labels just painted are the scene's
+    image, class_labels, instance_labels = compose(base, kept, instance_labels if len(kept) == len(objects) else None,
+                                                   in_place=base_is_own)
     return Scene(image, class_labels, instance_labels, grid_size, kept, len(objects) - len(kept))
 
 

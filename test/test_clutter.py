@@ -226,3 +226,18 @@ def test_a_blended_edge_mixes_item_and_base_colours_while_the_labels_stay_the_ha
         config = ClutterConfig(size=(320, 240), vary_bases=False, edge_blend_fraction=fraction)
         objects = synthesise(solid_bank(), BASES, rng, config).objects
         assert objects and all((obj.alpha is not None) == bool(fraction) for obj in objects)
+
+
+def test_more_than_255_objects_are_labelled_in_uint16_and_counted_right():
+    # 300 objects of 2x2 on a 20 x 30 grid, each shifted by one pixel from the one before: every
+    # object but the last loses pixels to the next
+    objects = [PastedObject(1 + k % 3, k % 30, k // 30 * 2, np.ones((2, 2), np.uint8),
+                            np.full((2, 2, 3), 200, np.uint8), 4) for k in range(300)]
+    labels = paint_instances((24, 32), objects)
+    assert labels.dtype == np.uint16 and labels.max() == 300
+    visible = visible_pixels(objects, labels)
+    assert visible == list(np.bincount(labels.ravel(), minlength=301)[1:])
+    assert visible[-1] == 4 and visible[0] == 2  # the next object covers its right column
+    image, class_labels, instance_labels = compose(np.zeros((24, 32, 3), np.uint8), objects)
+    assert class_labels.dtype == np.uint16 and np.array_equal(instance_labels, labels)
+    assert class_labels[0, 0] == objects[0].class_id
