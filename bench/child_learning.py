@@ -4,7 +4,7 @@ paper's Table IV (child vs PSPNet, two learning rates, four clutter levels, equa
 no forgetting when an item arrives late, instance AP50 against connected components, training
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
-    python bench/child_learning.py [--phases quick,instances,scales,forget,table4,choices,pspnet_quick]
+    python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick]
                                    [--quick-minutes 2,5,10]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
@@ -49,7 +49,8 @@ from quickseg_ros.annotator import Annotator  # noqa: E402
 from quickseg_ros.child import (SHIPPED_START, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio,  # noqa: E402
                                 detection_input_size)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
-from quickseg_ros.child_eval import (PredictedInstance, average_precision_50, connected_component_instances,  # noqa: E402
+from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_precision_50,  # noqa: E402
+                                     connected_component_instances,
                                      load_rendered_clutter, overlay, semantic_scores, tutor_box_finder)
 from quickseg_ros.clutter import ClutterConfig, ClutterWorkers, ItemView  # noqa: E402
 from quickseg_ros.instance_detection import InstanceDetector  # noqa: E402
@@ -316,6 +317,37 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
     out.setdefault("instances", {})[name] = results
 
 
+def error_analysis(child: ChildModel, scenes) -> dict:
+    """Where the child's labels go wrong, pixel by pixel: an item taken for background (missed),
+    background taken for an item (false), one item taken for another (confused); and what a
+    second, mirrored pass averaged in would give (test-time flip), with the cost of that pass."""
+    class_of = {label: class_id for class_id, label in child.labels.items()}
+    plain, flipped = Confusion(max(child.labels) + 1), Confusion(max(child.labels) + 1)
+    counts = {"missed": 0, "false": 0, "confused": 0, "pixels": 0}
+    present, pass_ms = set(), []
+    for scene in scenes:
+        truth = scene.class_map(class_of)
+        present.update(int(c) for c in np.unique(truth) if c)
+        probabilities = child.probabilities(scene.image)
+        mirror = np.ascontiguousarray(scene.image[:, ::-1])
+        mirrored = child.probabilities(mirror)[:, :, ::-1]
+        start = time.perf_counter()  # what a detector would add: the pass at the child's input size
+        child.probabilities_at_input_size(mirror)
+        pass_ms.append(1000 * (time.perf_counter() - start))
+        predicted = probabilities.argmax(axis=0)
+        plain.add(truth, predicted)
+        flipped.add(truth, (probabilities + mirrored).argmax(axis=0))
+        item, said_item = truth > 0, predicted > 0
+        counts["missed"] += int((item & ~said_item).sum())
+        counts["false"] += int((~item & said_item).sum())
+        counts["confused"] += int((item & said_item & (predicted != truth)).sum())
+        counts["pixels"] += truth.size
+    wrong = counts["missed"] + counts["false"] + counts["confused"]
+    return {"miou": plain.mean_iou(sorted(present)), "miou_flip": flipped.mean_iou(sorted(present)),
+            "second_pass_ms_p50": float(np.median(pass_ms)), "wrong_fraction": wrong / counts["pixels"],
+            **{f"{k}_share": counts[k] / max(1, wrong) for k in ("missed", "false", "confused")}}
+
+
 def side_by_side(quick: dict, others: dict, mine, theirs) -> list[str]:
     """Table rows: each quick row (test set, minutes, ``mine(row)``) beside the row of ``others``
     (test set -> rows) at the same second, as ``theirs(row)``, or "-" where it has none."""
@@ -459,6 +491,27 @@ def write_report(results: dict) -> None:
                   "run.", "",
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
+    if "errors" in results:
+        lines += ["## Where the child errs, and a test-time flip (tried, not kept)", "",
+                  "Each test's quick child at its detection scale, all 30 scenes. Of the pixels it labels wrong: "
+                  "an item taken for background (missed), background taken for an item (false), one item taken "
+                  "for another (confused). Beside it the mIoU with a second pass on the mirrored image averaged "
+                  "in, and what that pass costs.", "",
+                  "| test set | child input | pixels wrong | missed | false | confused | mIoU | mIoU with a "
+                  "flipped second pass | second pass ms p50 |", "|---|---|---|---|---|---|---|---|---|"]
+        for name, e in results["errors"].items():
+            lines.append(f"| {name} | {e['size'][0]}x{e['size'][1]} | {100 * e['wrong_fraction']:.1f}% | "
+                         f"{100 * e['missed_share']:.0f}% | {100 * e['false_share']:.0f}% | "
+                         f"{100 * e['confused_share']:.0f}% | {e['miou']:.1f} | {e['miou_flip']:.1f} | "
+                         f"{e['second_pass_ms_p50']:.0f} |")
+        gains = [e["miou_flip"] - e["miou"] for e in results["errors"].values()]
+        with_flip = [f"{name} {results['instances'][name]['mosaic']['latency_ms_p50'] + e['second_pass_ms_p50']:.0f}"
+                     for name, e in results["errors"].items() if name in results.get("instances", {})]
+        lines += ["", f"The flip adds {min(gains):+.1f} to {max(gains):+.1f} mIoU for a second child pass "
+                  + (f"(detection p50 with it, from \"Instances\" above: {', '.join(with_flip)} ms, against "
+                     "150 ms)" if with_flip else "") + ": not kept, a small gain for the child's cost doubled. "
+                  "Measured on " + "; ".join(f"{name}: {e['child']}" for name, e in results["errors"].items())
+                  + ".", ""]
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
@@ -588,7 +641,7 @@ def cell_row(row: dict, name: str, novel: set[str]) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
-                        help="any of quick, instances, scales, forget, table4, choices, pspnet_quick; "
+                        help="any of quick, instances, scales, errors, forget, table4, choices, pspnet_quick; "
                              "'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
@@ -661,9 +714,11 @@ def main(argv=None) -> int:
     print("teaching: the tutor labels every single-item image ...", flush=True)
     taught, counts = teaching_set(tutor, needed={item for items, _, _ in cells.values() for item in items})
     print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
-    if len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results:
-        results["teaching"] = counts  # the report's teaching figures count every item where it can
     phases = args.phases.split(",")
+    trains = bool(set(phases) & {"quick", "forget", "table4", "choices", "pspnet_quick"})
+    if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
+        # the report's teaching figures: those of the newest children, counting every item where they can
+        results["teaching"] = counts
     if "quick" in phases and (variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         changes = [f"{k} {v}" for k, v in variant.items()]
@@ -741,6 +796,17 @@ def main(argv=None) -> int:
                                                 f"{quick_rows[-1].get('images', '?')} images",
                                        "camera_ratios": None if ratios is None else
                                        {"min": min(ratios), "median": float(np.median(ratios)), "max": max(ratios)}}
+            write_report(results)
+    if "errors" in phases:
+        results["errors"] = results.get("errors", {})
+        for name, (_, scenes, _) in cells.items():
+            size = detection_input_size(TRAIN_SIZE, DETECTION_SCALES[name])
+            child = ChildModel.load(quick_child(name, "errors"), size)
+            quick_rows = results.get("quick", {}).get(name) or [{}]
+            results["errors"][name] = {**error_analysis(child, scenes), "size": list(size),
+                                       "child": f"the quick child of {results['date']}, "
+                                                f"{quick_rows[-1].get('images', '?')} images"}
+            print(f"  {name}: {results['errors'][name]}", flush=True)
             write_report(results)
     if "forget" in phases:
         late = "expo_eraser"  # in both test sets
