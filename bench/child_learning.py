@@ -71,7 +71,7 @@ BATCH = 4
 DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
 QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
                f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
-               f"(band {RefineConfig().band} px)")
+               f"(band {RefineConfig().band} px), training's bilinear upsampling as matrix products")
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline

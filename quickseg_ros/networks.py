@@ -8,6 +8,8 @@ CenterNet-style box head (centre heatmap, size, offset) that finds every instanc
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -101,6 +103,40 @@ class ResNet(nn.Module):
         return features
 
 
+@lru_cache(maxsize=64)
+def _bilinear_weights(n_in: int, n_out: int) -> torch.Tensor:
+    """(n_out, n_in) float32: row i holds the two taps F.interpolate(mode="bilinear",
+    align_corners=False) gives output i (half-pixel centres, clamped at the edges)."""
+    source = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
+    low = source.floor().long().clamp(max=n_in - 1)
+    high = torch.where(low < n_in - 1, low + 1, low)
+    weight_high = source - low
+    weights = torch.zeros(n_out, n_in, dtype=torch.float64)
+    rows = torch.arange(n_out)
+    weights[rows, low] += 1 - weight_high
+    weights[rows, high] += weight_high
+    return weights.float()
+
+
+def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
+    """F.interpolate(x, size, mode="bilinear", align_corners=False); where it will be back-
+    propagated, as two matrix products, rows then columns: the same numbers, and on this CPU
+    forward + backward took a third of the time or less (F.interpolate's backward scatters). With
+    no backward to come F.interpolate itself, which is the faster forward (no layout copies)."""
+    height, width = int(size[0]), int(size[1])
+    if not (torch.is_grad_enabled() and x.requires_grad):
+        return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
+    rows = _bilinear_weights(x.shape[-2], height).to(x.dtype)
+    columns = _bilinear_weights(x.shape[-1], width).to(x.dtype)
+    if x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        # channels_last, as the child runs: worked on as (N, H, W, C), which is its memory, so
+        # that no layout copy is made (those cost more than the upsampling)
+        n, c, h, _ = x.shape
+        along_width = (columns @ x.permute(0, 2, 3, 1)).reshape(n, h, width * c)
+        return (rows @ along_width).view(n, height, width, c).permute(0, 3, 1, 2)
+    return rows @ (x @ columns.T)
+
+
 def smoothing_block(cin: int, cout: int) -> nn.Sequential:
     """Feature Smoothing Block: 1x1 convolution, batch norm, ReLU."""
     return nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
@@ -117,8 +153,7 @@ class PaperHead(nn.Module):
 
     def forward(self, features):
         size = features[0].shape[-2:]
-        interpolated = [block(f) if i == 0 else F.interpolate(block(f), size=size, mode="bilinear",
-                                                               align_corners=False)
+        interpolated = [block(f) if i == 0 else upsample_bilinear(block(f), size)
                         for i, (block, f) in enumerate(zip(self.smooth, features))]
         return self.merge(torch.cat(interpolated, dim=1))
 
@@ -198,7 +233,7 @@ class Segmenter(nn.Module):
 
     def forward(self, x):
         logits = self.classifier(self.head(self.backbone(x)))
-        return F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return upsample_bilinear(logits, x.shape[-2:])
 
     def freeze_backbone_batchnorm(self, frozen_stages: int = 0) -> None:
         """As the paper: the backbone's BN statistics and affine parameters stay as pretrained

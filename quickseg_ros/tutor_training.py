@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .networks import BACKBONES, Tutor, normalise
+from .networks import BACKBONES, Tutor, normalise, upsample_bilinear
 from .plots import save_curves
 from .progress import Progress, format_duration
 from .tutor import CHECKPOINT_FORMAT, TutorModel, half_precision, save_checkpoint_atomically, training_metadata
@@ -46,7 +46,7 @@ def focal_loss(logits, target):
 
 
 def tutor_loss(out, masks, heat, size, offset, weight):
-    mask_logits = F.interpolate(out["mask"].float(), size=masks.shape[-2:], mode="bilinear", align_corners=False)
+    mask_logits = upsample_bilinear(out["mask"].float(), masks.shape[-2:])
     bce = F.binary_cross_entropy_with_logits(mask_logits[:, 0], masks)
     prob = torch.sigmoid(mask_logits[:, 0])
     dice = 1 - (2 * (prob * masks).sum((1, 2)) + 1) / (prob.sum((1, 2)) + masks.sum((1, 2)) + 1)

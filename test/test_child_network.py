@@ -1,7 +1,9 @@
 """The child network: the paper's head on a ResNet, frozen backbone BN, classes grown in place."""
+import pytest
 import torch
+import torch.nn.functional as F
 
-from quickseg_ros.networks import BACKBONES, PaperHead, ResNet, Segmenter
+from quickseg_ros.networks import BACKBONES, PaperHead, ResNet, Segmenter, upsample_bilinear
 
 
 def test_backbones_give_the_four_stages_at_strides_4_to_32():
@@ -78,3 +80,28 @@ def test_pspnet_baseline_keeps_stride_8_and_pools_a_pyramid():
     assert model.backbone.stages[3][0].conv1.dilation == (4, 4)
     assert model(torch.randn(2, 3, 64, 96)).shape == (2, 3, 64, 96)  # the 1x1 pool's BN needs 2 in training
     assert [level[0].output_size for level in model.pyramid] == [1, 2, 3, 6]
+
+
+@pytest.mark.parametrize("shape,size", [((2, 5, 7, 9), (20, 31)), ((2, 4, 15, 20), (60, 80)), ((1, 3, 8, 10), (5, 4))])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_upsampling_by_matrix_products_equals_interpolate_in_values_and_gradients(shape, size, channels_last):
+    x = torch.randn(*shape, dtype=torch.float64)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    ours = upsample_bilinear(x, size)
+    theirs = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    assert ours.shape == theirs.shape and ours.is_contiguous(memory_format=torch.channels_last) == channels_last
+    upstream = torch.randn_like(theirs)
+    (our_grad,) = torch.autograd.grad(ours, x, upstream)
+    (their_grad,) = torch.autograd.grad(theirs, x, upstream)
+    # the tap weights are float32: equal to float32 precision
+    torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-6)
+    torch.testing.assert_close(our_grad, their_grad, rtol=0, atol=1e-5)
+
+
+def test_upsampling_with_no_backward_to_come_is_interpolate_itself():
+    x = torch.randn(1, 3, 6, 8)
+    with torch.no_grad():
+        assert torch.equal(upsample_bilinear(x.requires_grad_(True), (12, 16)),
+                           F.interpolate(x, size=(12, 16), mode="bilinear", align_corners=False))
