@@ -671,7 +671,10 @@ def main(argv=None) -> int:
         if isinstance(variant[field_name], list):
             variant[field_name] = tuple(variant[field_name])
     if variant:
-        ClutterConfig(**variant)  # refused here, not ten minutes in
+        try:  # refused here, not ten minutes in
+            ClutterConfig(**variant)
+        except (TypeError, ValueError) as error:
+            parser.error(f"--variant: {error}")
     if args.start is not None:
         if not args.start.is_file():
             parser.error(f"--start {args.start}: no such checkpoint")
