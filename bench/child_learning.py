@@ -71,7 +71,9 @@ BATCH = 4
 DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
 QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
                f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
-               f"(band {RefineConfig().band} px), training's bilinear upsampling as matrix products")
+               f"(band {RefineConfig().band} px), training's bilinear upsampling as matrix products"
+               + (f", the loss on the hardest {ChildConfig().hard_pixel_fraction:.0%} of the pixels"
+                  if ChildConfig().hard_pixel_fraction < 1 else ""))
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
@@ -655,26 +657,32 @@ def main(argv=None) -> int:
                              "once more, added to the runs so far")
     parser.add_argument("--cells", default="rendered_tote,novel_clutter", help="test sets whose children run")
     parser.add_argument("--variant", action="append", default=[], metavar="FIELD=YAML",
-                        help="with --phases quick: a ClutterConfig field changed from the defaults, e.g. "
-                             "'scale_range=[0.5, 1.3]'; the curve goes to the report's 'Tried' section and "
-                             "the quick children and curve of the defaults stay")
+                        help="with --phases quick: a ClutterConfig or ChildConfig field changed from the "
+                             "defaults, e.g. 'scale_range=[0.5, 1.3]' or 'hard_pixel_fraction=0.25'; the curve "
+                             "goes to the report's 'Tried' section and the quick children and curve of the "
+                             "defaults stay")
     parser.add_argument("--start", type=Path, metavar="CHECKPOINT",
                         help="with --phases quick: another start for the child (a child start or a tutor), run "
                              "as a variant like --variant; its file name and metadata name it in the report")
     args = parser.parse_args(argv)
-    variant = {}
+    variant, child_variant = {}, {}  # ClutterConfig fields, ChildConfig fields
     for text in args.variant:
         field_name, _, value = text.partition("=")
-        if field_name not in ClutterConfig.__dataclass_fields__ or not value:
-            parser.error(f"--variant {text!r}: not FIELD=VALUE with FIELD one of ClutterConfig's fields")
-        variant[field_name] = yaml.safe_load(value)
-        if isinstance(variant[field_name], list):
-            variant[field_name] = tuple(variant[field_name])
-    if variant:
-        try:  # refused here, not ten minutes in
+        target = (variant if field_name in ClutterConfig.__dataclass_fields__ else
+                  child_variant if field_name in ChildConfig.__dataclass_fields__ else None)
+        if target is None or not value:
+            parser.error(f"--variant {text!r}: not FIELD=VALUE with FIELD one of ClutterConfig's or ChildConfig's "
+                         "fields")
+        target[field_name] = yaml.safe_load(value)
+        if isinstance(target[field_name], list):
+            target[field_name] = tuple(target[field_name])
+    try:  # refused here, not ten minutes in
+        if variant:
             ClutterConfig(**variant)
-        except (TypeError, ValueError) as error:
-            parser.error(f"--variant: {error}")
+        if child_variant:
+            ChildConfig(**child_variant)
+    except (TypeError, ValueError) as error:
+        parser.error(f"--variant: {error}")
     if args.start is not None:
         if not args.start.is_file():
             parser.error(f"--start {args.start}: no such checkpoint")
@@ -722,9 +730,9 @@ def main(argv=None) -> int:
     if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
         # the report's teaching figures: those of the newest children, counting every item where they can
         results["teaching"] = counts
-    if "quick" in phases and (variant or args.start):
+    if "quick" in phases and (variant or child_variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
-        changes = [f"{k} {v}" for k, v in variant.items()]
+        changes = [f"{k} {v}" for k, v in {**variant, **child_variant}.items()]
         if args.start:
             changes.insert(0, f"start {args.start.name} ({start_description(args.start)})")
         setup = f"{QUICK_SETUP}, " + ", ".join(changes)
@@ -733,7 +741,8 @@ def main(argv=None) -> int:
         results["quick_variants"].append(tried)
         for name, (items, scenes, _) in cells.items():
             rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases, {name: scenes},
-                             clutter_options=variant, detection_sizes=detection_sizes_of(name),
+                             clutter_options=variant, child_options=child_variant,
+                             detection_sizes=detection_sizes_of(name),
                              start=args.start or SHIPPED_START)
             tried["rows"][name] = [cell_row(r, name, novel_items) for r in rows]
             write_report(results)

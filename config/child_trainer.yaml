@@ -14,6 +14,7 @@ child_trainer:
     lr_gamma: 0.5
     frozen_stages: 0          # stem + this many stages frozen (faster steps, lower mIoU here)
     bf16: true
+    hard_pixel_fraction: 1.0   # loss over the hardest share of pixels (hard example mining); 1 = all
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5
     scene_queue_size: 16

@@ -44,6 +44,15 @@ class ChildConfig:
     # fresh one (35.0 against 41.1 mIoU on the rendered tote, bench/results/child.md)
     start_head: bool = False
     bf16: bool = True
+    # the loss averaged over this share of each batch's pixels, the hardest (highest loss) ones:
+    # 1 = plain cross entropy over all of them (online hard example mining below 1). Measured
+    # and not kept (bench/results/child.md): 0.25 and 0.5 gained 1-3 mIoU on the novel piles
+    # at 10 minutes but none on the rendered tote, and their curves dipped on the way
+    hard_pixel_fraction: float = 1.0
+
+    def __post_init__(self):
+        if not 0.0 < self.hard_pixel_fraction <= 1.0:
+            raise ValueError(f"hard_pixel_fraction must be in (0, 1], got {self.hard_pixel_fraction}")
 
 
 @dataclass
@@ -52,6 +61,15 @@ class TrainerState:
     images_seen: int = 0
     version: int = 0  # of the newest checkpoint written
     labels: dict[int, str] = field(default_factory=dict)  # class id -> label
+
+
+def pixel_loss(logits: torch.Tensor, labels: torch.Tensor, hard_fraction: float = 1.0) -> torch.Tensor:
+    """Cross entropy per pixel, averaged over all pixels or over the ``hard_fraction`` of them
+    with the highest loss (the rest are learnt already: their gradient is spent elsewhere)."""
+    if hard_fraction >= 1.0:
+        return F.cross_entropy(logits, labels)
+    per_pixel = F.cross_entropy(logits, labels, reduction="none").flatten()
+    return per_pixel.topk(max(1, int(hard_fraction * per_pixel.numel())), sorted=False).values.mean()
 
 
 class ChildTrainer:
@@ -136,7 +154,7 @@ class ChildTrainer:
                              "call set_labels first")
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.bf16):
             logits = self._forward(x)
-        loss = F.cross_entropy(logits.float(), y)
+        loss = pixel_loss(logits.float(), y, self.config.hard_pixel_fraction)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -26,9 +26,10 @@ def test_a_corrupt_start_checkpoint_is_refused_with_the_reason(tmp_path, capsys)
     assert f"--start {corrupt}:" in message and "checkpoint" in message.split(":", 2)[-1]
 
 
-@pytest.mark.parametrize("variant,reason", [("no_such_field=1", "FIELD one of ClutterConfig's fields"),
-                                            ("scale_range", "FIELD one of ClutterConfig's fields"),
-                                            ("scale_range=[2.0, 1.0]", "scale_range must be")])
-def test_a_bad_clutter_variant_is_refused_with_the_reason(variant, reason, capsys):
+@pytest.mark.parametrize("variant,reason", [("no_such_field=1", "FIELD one of ClutterConfig's or ChildConfig's"),
+                                            ("scale_range", "FIELD one of ClutterConfig's or ChildConfig's"),
+                                            ("scale_range=[2.0, 1.0]", "scale_range must be"),
+                                            ("hard_pixel_fraction=0", "hard_pixel_fraction must be in (0, 1]")])
+def test_a_bad_variant_is_refused_with_the_reason(variant, reason, capsys):
     message = refused(["--variant", variant], capsys)
     assert "--variant" in message and reason in message

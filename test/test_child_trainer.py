@@ -130,3 +130,22 @@ def test_detection_scale_enlarges_the_input_by_the_cameras_size_ratio(tmp_path):
     assert child.probabilities_at_input_size(np.zeros((48, 64, 3), np.uint8)).shape == (2, 72, 96)
     with pytest.raises(ValueError, match="detection scale"):
         ChildModel.load(path, detection_scale=10.0)
+
+
+def test_hard_pixel_loss_averages_the_hardest_share_of_the_pixels():
+    from quickseg_ros.child import pixel_loss
+    torch.manual_seed(6)
+    logits = torch.randn(2, 3, 4, 5)
+    labels = torch.randint(0, 3, (2, 4, 5))
+    per_pixel = torch.nn.functional.cross_entropy(logits, labels, reduction="none").flatten()
+    assert torch.allclose(pixel_loss(logits, labels), per_pixel.mean())
+    hardest = per_pixel.sort(descending=True).values[:10]  # a quarter of the 40 pixels
+    assert torch.allclose(pixel_loss(logits, labels, 0.25), hardest.mean())
+    assert pixel_loss(logits, labels, 0.25) > pixel_loss(logits, labels)
+    assert torch.allclose(pixel_loss(logits, labels, 1e-6), per_pixel.max())  # never no pixel at all
+    with pytest.raises(ValueError, match="hard_pixel_fraction"):
+        ChildConfig(hard_pixel_fraction=1.5)
+    trainer = ChildTrainer(replace(TINY, hard_pixel_fraction=0.25), {1: "red", 2: "blue"})
+    rng = np.random.default_rng(6)
+    losses = [trainer.train_step(*toy_batch(rng, [1, 2])) for _ in range(40)]
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])  # it learns on its hardest pixels

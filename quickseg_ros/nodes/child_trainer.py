@@ -69,7 +69,9 @@ class ChildTrainerNode(Node):
             lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
             frozen_stages=int(declare(self, "frozen_stages", 0, "Backbone stages frozen entirely")),
-            bf16=bool(declare(self, "bf16", True, "bfloat16 autocast (fast on CPUs with AMX/AVX512-bf16)")))
+            bf16=bool(declare(self, "bf16", True, "bfloat16 autocast (fast on CPUs with AMX/AVX512-bf16)")),
+            hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "
+                                                                                "hardest pixels; 1 = all")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
