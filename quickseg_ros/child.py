@@ -46,8 +46,9 @@ class ChildConfig:
     bf16: bool = True
     # the loss averaged over this share of each batch's pixels, the hardest (highest loss) ones:
     # 1 = plain cross entropy over all of them (online hard example mining below 1). Measured
-    # and not kept (bench/results/child.md): 0.25 and 0.5 gained 1-3 mIoU on the novel piles
-    # at 10 minutes but none on the rendered tote, and their curves dipped on the way
+    # and not kept (bench/results/child.md): 0.25 and 0.5 gained 2-3 mIoU on the novel piles
+    # at 10 minutes but none on the rendered tote, their curves dipped on the way, and with the
+    # learning rate halved (the mined loss is larger) the gain was gone
     hard_pixel_fraction: float = 1.0
 
     def __post_init__(self):
