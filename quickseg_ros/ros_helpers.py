@@ -215,6 +215,21 @@ class RateMeter:
             self._times.popleft()
 
 
+SHUTDOWN_WATCHDOG_S = 12.0  # under quickseg_bringup's 15 s between SIGINT and SIGTERM
+
+
+def arm_shutdown_watchdog(name: str, seconds: float = SHUTDOWN_WATCHDOG_S) -> None:
+    """A node that does not get out within ``seconds`` of its shutdown prints every thread's
+    stack and exits with code 1, instead of hanging until whoever stopped it SIGKILLs it with
+    nothing in its log. faulthandler's watchdog is a C thread: it fires even if a stuck
+    thread holds the GIL."""
+    import faulthandler
+    import sys
+
+    print(f"{name}: shutting down", file=sys.stderr, flush=True)
+    faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
+
+
 def run_node(factory, name: str, args=None) -> None:
     """Init, build the node (exit 2 with the reason on bad configuration), spin until
     SIGINT/SIGTERM, clean up."""
@@ -235,5 +250,7 @@ def run_node(factory, name: str, args=None) -> None:
     executor = MultiThreadedExecutor()
     executor.add_node(node)
     spin_until_shutdown(executor)
+    arm_shutdown_watchdog(name)
     node.destroy_node()
     rclpy.try_shutdown()
+    executor.shutdown(timeout_sec=SHUTDOWN_WATCHDOG_S / 2)

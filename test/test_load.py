@@ -32,7 +32,8 @@ from test_faults import fill_store, sample_frames
 BIN = Path(sys.executable).parent
 REQUESTS = int(os.environ.get("QUICKSEG_LOAD_REQUESTS", "240"))
 CLIENTS = 8
-RSS_GROWTH_BOUND_MB = 150  # after warm-up; torch's allocator caches, a leak grows without end
+RSS_GROWTH_BOUND_MB = 150  # of the floor between checkpoint swaps; a leak grows without end
+SETTLE_S = 4.0  # after the last request: a few swaps, each one's old model freed and trimmed
 
 
 def rss_mb(pid: int) -> float:
@@ -112,7 +113,7 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
                 last_version = max(last_version, reply.result.model_version)
 
         def sample_memory(stop):
-            while not stop.wait(1.0):
+            while not stop.wait(0.5):
                 with lock:
                     done = len(latencies)
                 memory.append((done, rss_mb(server.pid)))
@@ -125,19 +126,24 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
             w.start()
         for w in workers:
             w.join()
+        wall = time.monotonic() - started
+        time.sleep(SETTLE_S)  # requests over; the trainer still checkpoints, the server still swaps
         stop.set()
         sampler.join()
-        wall = time.monotonic() - started
         assert trainer.poll() is None and server.poll() is None, "a node died under load"
-        warm = [mb for done, mb in memory if done >= 0.2 * REQUESTS]
-        growth = max(warm) - warm[0] if len(warm) > 1 else 0.0
+        # A checkpoint swap holds two models for a moment (the peak); what a leak raises is the
+        # floor between swaps: the lowest RSS early in the load against the lowest once it is over.
+        early = [mb for done, mb in memory if 0.2 * REQUESTS <= done <= 0.5 * REQUESTS] or [memory[0][1]]
+        settled = [mb for done, mb in memory if done == REQUESTS][-int(SETTLE_S / 0.5):]
+        growth = min(settled) - min(early)
         p50, p99 = np.percentile(latencies, 50), np.percentile(latencies, 99)
         print(f"\nload: {len(latencies)} requests of 640x480 from {CLIENTS} clients in {wall:.0f} s "
               f"({len(latencies) / wall:.1f}/s), latency p50 {p50:.0f} ms p99 {p99:.0f} ms, "
               f"{len(problems)} failed or wrong, model versions {min(served_versions)}..{max(served_versions)} "
               f"({len(set(served_versions))} served, trainer announced {len(set(versions_announced))}), "
-              f"server RSS {warm[0] if warm else float('nan'):.0f} -> {memory[-1][1]:.0f} MB "
-              f"(growth after warm-up {growth:.0f} MB)")
+              f"server RSS floor {min(early):.0f} MB early in the load -> {min(settled):.0f} MB after it, "
+              f"peak {max(mb for _, mb in memory):.0f} MB "
+              f"(growth {growth:.0f} MB)")
         assert len(latencies) == REQUESTS and not problems, problems[:5]
         assert len(set(served_versions)) >= 2, "no checkpoint was hot-swapped during the load"
         assert growth < RSS_GROWTH_BOUND_MB, memory

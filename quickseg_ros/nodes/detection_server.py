@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Optional
 
@@ -32,6 +33,7 @@ from ..child import ChildModel, check_detection_scale
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector
+from ..memory import return_freed_memory
 from ..paths import data_home
 from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
@@ -84,6 +86,7 @@ class DetectionServer(Node):
         self._pending: Optional[Path] = None
         self._warmed_up = False
         self._load_wanted = threading.Event()
+        self._old_model_freed = threading.Event()
         self._stop = threading.Event()
 
         newest = sorted(self.checkpoint_dir.glob("child_*.pt"), reverse=True) if self.checkpoint_dir.is_dir() else []
@@ -123,7 +126,11 @@ class DetectionServer(Node):
             # shapes; those preparations are the process's, so later children need none
             detector.warm_up((640, 480))
             self._warmed_up = True
+        previous = self.model
         self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
+        if previous is not None:  # freed when its last request finishes; then its memory goes back
+            weakref.finalize(previous, self._old_model_freed.set)
+            del previous
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
                                f"at {child.input_size[0]}x{child.input_size[1]}")
         return True
@@ -141,6 +148,9 @@ class DetectionServer(Node):
     def _load_loop(self) -> None:
         while not self._stop.is_set():
             if not self._load_wanted.wait(timeout=0.5):
+                if self._old_model_freed.is_set():
+                    self._old_model_freed.clear()
+                    return_freed_memory()
                 continue
             self._load_wanted.clear()
             with self._lock:
