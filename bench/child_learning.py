@@ -46,8 +46,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import Annotator  # noqa: E402
-from quickseg_ros.child import (SHIPPED_START, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio,  # noqa: E402
-                                detection_input_size)
+from quickseg_ros.child import (SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel, ChildTrainer,  # noqa: E402
+                                apparent_size_ratio, class_probabilities, detection_input_size)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_precision_50,  # noqa: E402
                                      connected_component_instances,
@@ -73,7 +73,8 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
                f"(band {RefineConfig().band} px), training's bilinear upsampling as matrix products"
                + (f", the loss on the hardest {ChildConfig().hard_pixel_fraction:.0%} of the pixels"
-                  if ChildConfig().hard_pixel_fraction < 1 else ""))
+                  if ChildConfig().hard_pixel_fraction < 1 else "")
+               + (f", labels from probabilities smoothed by a {SMOOTHING_SIGMA:g} px Gaussian" if SMOOTHING_SIGMA else ""))
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
@@ -170,19 +171,28 @@ class PSPNetTrainer:
 
 
 @torch.inference_mode()
-def probabilities_of(model: torch.nn.Module, image: np.ndarray, size=TRAIN_SIZE) -> np.ndarray:
+def logits_of(model: torch.nn.Module, image: np.ndarray, size=TRAIN_SIZE) -> torch.Tensor:
     model.eval()
     small = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
     x = normalise(torch.from_numpy(small[None])).contiguous(memory_format=torch.channels_last)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        logits = model(x).float()
-    logits = F.interpolate(logits, size=image.shape[:2], mode="bilinear", align_corners=False)
-    return torch.softmax(logits, dim=1)[0].numpy()
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        return model(x).float()
 
 
 def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
-    predict = lambda image: probabilities_of(model, image, size).argmax(axis=0).astype(np.uint16)  # noqa: E731
-    return {name: semantic_scores(scenes, predict, labels) for name, scenes in test_sets.items()}
+    """Each test set's scores with the product's smoothing, and under "unsmoothed" its mIoU
+    without (the same network pass: a paired comparison)."""
+    scores = {}
+    for name, scenes in test_sets.items():
+        logits = {}
+
+        def predict(image, sigma):
+            if id(image) not in logits:
+                logits[id(image)] = logits_of(model, image, size)
+            return class_probabilities(logits[id(image)], image.shape[:2], sigma).argmax(axis=0).astype(np.uint16)
+        scores[name] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA), labels)
+        scores[name]["unsmoothed"] = semantic_scores(scenes, lambda image: predict(image, 0.0), labels)["miou"]
+    return scores
 
 
 # Each cell's detection_scale (the detection server's parameter: its child's input enlarged by it),
@@ -401,8 +411,9 @@ def write_report(results: dict) -> None:
                   "mIoU of all the test's items; in brackets its `novel` items only (the rendered tote holds 4 "
                   "`known` items, on which the tutor was trained class-agnostic).", "",
                   "| test set | minutes | images seen | images/s | mIoU (novel only) | mIoU at the cell's detection "
-                  "scale (novel only) | PSPNet mIoU, same stream and minutes (images seen) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "scale (novel only) | unsmoothed, same child: training size / detection scale | PSPNet mIoU, "
+                  "same stream and minutes (images seen) |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name, rows in quick.items():
             baseline = {r["seconds"]: r for r in results.get("pspnet_quick", {}).get(name, [])}
             for row in rows:
@@ -411,6 +422,9 @@ def write_report(results: dict) -> None:
                              f"{row['miou']:.1f} ({row['novel_miou']:.1f}) | "
                              + (f"{scaled['miou']:.1f} ({scaled['novel_miou']:.1f}) at {scaled['size'][0]}x"
                                 f"{scaled['size'][1]} | " if scaled else "same (scale 1) | ")
+                             + (f"{row['unsmoothed']:.1f} / " if "unsmoothed" in row else "not measured / ")
+                             + (f"{scaled['unsmoothed']:.1f} | " if scaled and "unsmoothed" in scaled else
+                                "same | " if not scaled and "unsmoothed" in row else "not measured | ")
                              + (f"{other['miou']:.1f} ({other['images']}) |" if other else "not run |"))
         lines += ["", "The first mIoU column runs the child at its training size, 320x240 (as every row before "
                   "did); the second at the input size the cell's detection server uses (its `detection_scale`, "
@@ -467,6 +481,14 @@ def write_report(results: dict) -> None:
                              "cameras nearer small items) than the tote's camera does. The scale chosen is the best "
                              "mIoU within the 150 ms detection budget, read off this table: a choice made on the "
                              "test scenes, which the geometry's range brackets.")
+                chosen = next((r for r in sweep["rows"] if r["scale"] == sweep["chosen"]), None)
+                served = results.get("instances", {}).get(name, {}).get("mosaic")
+                if chosen and chosen["latency_ms_p90"] > 150 and served:
+                    lines.append(f"  In this sweep the chosen scale's detection took {chosen['latency_ms_p50']:.0f}"
+                                 f" / {chosen['latency_ms_p90']:.0f} ms (p50 / p90); the same child at the same "
+                                 f"scale took {served['latency_ms_p50']:.0f} / {served['latency_ms_p90']:.0f} ms in "
+                                 "\"Instances\" below: latencies on this shared machine move by tens of ms between "
+                                 "phases of one run, so the choice keeps its margin under 150 ms by p50.")
             else:
                 lines.append(f"- {name}: its generator has no camera to compare with the turntable's; the scale "
                              "stays 1 (the table shows what other scales would do).")
@@ -633,10 +655,14 @@ def cell_row(row: dict, name: str, novel: set[str]) -> dict:
     scores = row[name]
     out = {"seconds": row["seconds"], "images": row["images"], "images_per_s": row["images_per_s"],
            "miou": scores["miou"], "per_item": scores["per_item"], "novel_miou": novel_mean(scores["per_item"])}
+    if "unsmoothed" in scores:  # the same network pass without the smoothing
+        out["unsmoothed"] = scores["unsmoothed"]
     scaled = row.get("at_detection_size", {}).get(name)
     if scaled:
         out["at_detection_size"] = {"size": scaled["size"], "miou": scaled["miou"], "per_item": scaled["per_item"],
                                     "novel_miou": novel_mean(scaled["per_item"])}
+        if "unsmoothed" in scaled:
+            out["at_detection_size"]["unsmoothed"] = scaled["unsmoothed"]
     return out
 
 

@@ -15,4 +15,5 @@ detection_server:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);
     # the child's input is enlarged by it (the rendered tote: 1.5, bench/results/child.md)
     detection_scale: 1.0
+    smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
     torch_threads: 0

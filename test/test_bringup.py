@@ -136,3 +136,17 @@ def test_one_command_starts_the_whole_graph_and_stops_it_cleanly(tmp_path, mode)
         assert "stopped cleanly" in output, output
         assert "[child_trainer]" in output and "[tutor_annotator]" in output  # each line says whose it is
     assert "Traceback" not in output, output
+
+
+def test_a_node_stuck_on_its_way_out_prints_its_stacks_and_exits_1():
+    # what run_node arms once spinning ends: here a shutdown that never finishes
+    code = ("import threading, time\n"
+            "from quickseg_ros.ros_helpers import arm_shutdown_watchdog\n"
+            "arm_shutdown_watchdog('stuck_node', seconds=1.0)\n"
+            "threading.Event().wait()  # a join that never returns\n")
+    started = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done.stderr
+    assert "stuck_node: shutting down" in done.stderr
+    assert "most recent call first" in done.stderr and "<string>\", line 4" in done.stderr, done.stderr
+    assert time.monotonic() - started < 30

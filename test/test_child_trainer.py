@@ -132,6 +132,47 @@ def test_detection_scale_enlarges_the_input_by_the_cameras_size_ratio(tmp_path):
         ChildModel.load(path, detection_scale=10.0)
 
 
+class FixedLogits(torch.nn.Module):
+    """A network that answers every image with the same logits: what smoothing is tested on."""
+
+    def __init__(self, logits: torch.Tensor):
+        super().__init__()
+        self.register_buffer("logits", logits)
+
+    def forward(self, x):
+        return self.logits.expand(x.shape[0], -1, -1, -1)
+
+
+def test_smoothing_takes_a_lone_pixels_label_from_its_neighbours_and_keeps_probabilities_summing_to_1(tmp_path):
+    logits = torch.zeros(1, 3, 48, 64)
+    logits[0, 1, :, :32], logits[0, 2, :, 32:] = 4.0, 4.0  # class 1 on the left half, 2 on the right
+    logits[0, :, 20, 10] = torch.tensor([0.0, 0.0, 6.0])  # one pixel of class 2 inside class 1
+    logits[0, :, 30:33, 50:53] = torch.tensor([8.0, 0.0, 0.0])  # a 3x3 speck of background in class 2
+    image = np.zeros((96, 128, 3), np.uint8)
+    plain = ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=0)
+    smoothed = ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=3)
+    for at_input_size, (h, w) in ((True, (48, 64)), (False, (96, 128))):
+        raw = plain.probabilities(image, at_input_size).argmax(axis=0)
+        probabilities = smoothed.probabilities(image, at_input_size)
+        assert probabilities.shape == (3, h, w) and probabilities.dtype == np.float32
+        np.testing.assert_allclose(probabilities.sum(axis=0), 1.0, atol=1e-5)
+        labels = probabilities.argmax(axis=0)
+        k = h // 48  # the image's pixels per input pixel
+        assert raw[20 * k, 10 * k] == 2 and labels[20 * k, 10 * k] == 1
+        assert raw[31 * k, 51 * k] == 0 and labels[31 * k, 51 * k] == 2
+        # the boundary between the halves stays where it was
+        assert (labels[:, :30 * k] == 1).all() and (labels[:, 34 * k:] == 2).all()
+    single = ChildModel(FixedLogits(torch.zeros(1, 1, 48, 64)), {}, (64, 48), smoothing_sigma=3)
+    assert single.probabilities(image).shape == (1, 96, 128)  # background only: one channel, all ones
+    for bad in (-1.0, 100.0, float("nan")):
+        with pytest.raises(ValueError, match="smoothing sigma"):
+            ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=bad)
+    path = ChildTrainer(TINY, {1: "red"}).save(tmp_path)
+    assert ChildModel.load(path).smoothing_sigma == 3.0 and ChildModel.load(path, smoothing_sigma=0).smoothing_sigma == 0
+    with pytest.raises(ValueError, match="smoothing sigma"):
+        ChildModel.load(path, smoothing_sigma=-2)
+
+
 def test_hard_pixel_loss_averages_the_hardest_share_of_the_pixels():
     from quickseg_ros.child import pixel_loss
     torch.manual_seed(6)

@@ -204,7 +204,7 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
     node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
         Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
         Parameter("detection_scale", value=1.5)]))
-    assert node.model.child.input_size == (96, 72)
+    assert node.model.child.input_size == (96, 72) and node.model.child.smoothing_sigma == 3.0
     detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
     reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(np.zeros((48, 64, 3), np.uint8),
                                                                                   "rgb8")))
@@ -212,6 +212,9 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
     with pytest.raises(ValueError, match="detection scale must be within"):
         DetectionServer(context=ros.context, parameter_overrides=[
             Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("detection_scale", value=0.0)])
+    with pytest.raises(ValueError, match="smoothing sigma must be within"):
+        DetectionServer(context=ros.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("smoothing_sigma", value=-1.0)])
 
 
 def test_mask_refinement_is_configured_at_start_and_a_bad_band_is_refused(ros, tmp_path):

@@ -29,7 +29,7 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
-from ..child import ChildModel, check_detection_scale
+from ..child import SMOOTHING_SIGMA, ChildModel, check_detection_scale, check_smoothing_sigma
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector
@@ -73,6 +73,9 @@ class DetectionServer(Node):
                                              "turntable cameras (focal length / distance ratio): the child's "
                                              "input is enlarged by it"))
         check_detection_scale(self.detection_scale)  # refused at start (ValueError), not at each model
+        smoothing = declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input "
+                            "pixels, smoothing its class probabilities before the labels are taken; 0 = none")
+        self.smoothing_sigma = check_smoothing_sigma(float(smoothing))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
@@ -113,7 +116,7 @@ class DetectionServer(Node):
     # ------------------------------------------------------------------ models
     def _load(self, path: Path) -> bool:
         try:
-            child = ChildModel.load(path, detection_scale=self.detection_scale)
+            child = ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma)
         except CheckpointError as error:
             self.get_logger().error(f"not using checkpoint: {error}")
             return False
