@@ -147,7 +147,7 @@ def run_threads(config_dir: Optional[Path], overrides, without) -> int:
     from .nodes.clutter_generator import ClutterGenerator
     from .nodes.detection_server import DetectionServer
     from .nodes.tutor_annotator import TutorAnnotator
-    from .ros_helpers import prepare_dds, spin_until_shutdown
+    from .ros_helpers import arm_shutdown_watchdog, prepare_dds, spin_until_shutdown
 
     parts = [p for p in GRAPH if p.group not in without]
     args = ["quickseg_bringup", "--ros-args"]
@@ -177,6 +177,7 @@ def run_threads(config_dir: Optional[Path], overrides, without) -> int:
         executor.add_node(node)
     print(f"quickseg_bringup: {len(nodes)} nodes in one process; Ctrl-C stops them", flush=True)
     spin_until_shutdown(executor)
+    arm_shutdown_watchdog("quickseg_bringup", seconds=30.0)  # nine nodes, the trainer's final checkpoint
     for node in reversed(nodes):
         node.destroy_node()
     rclpy.try_shutdown()

@@ -215,7 +215,9 @@ class RateMeter:
             self._times.popleft()
 
 
-SHUTDOWN_WATCHDOG_S = 12.0  # under quickseg_bringup's 15 s between SIGINT and SIGTERM
+# Room for a final checkpoint, and under the 20 s after which quickseg_bringup SIGKILLs a node
+# (SIGTERM at 15 s does nothing to a node already shutting down)
+SHUTDOWN_WATCHDOG_S = 18.0
 
 
 def arm_shutdown_watchdog(name: str, seconds: float = SHUTDOWN_WATCHDOG_S) -> None:
