@@ -5,7 +5,7 @@ no forgetting when an item arrives late, instance AP50 against connected compone
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
     python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick]
-                                   [--quick-minutes 2,5,10]
+                                   [--quick-minutes 2,5,10,20]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
                                    [--cells rendered_tote,novel_clutter] [--variant FIELD=YAML] [--start CHECKPOINT]
@@ -432,7 +432,8 @@ def write_report(results: dict) -> None:
                   "turntable cameras did."]
         lines += ["", "![quick learning](child_quick_learning.png)", ""]
         for before in earlier_quick_runs(results):  # newest first
-            lines += [f"Before, with earlier defaults ({before['setup']}), same stream and seed (in brackets the "
+            kind = "the same defaults" if "their previous run" in before["setup"] else "with earlier defaults"
+            lines += [f"Before, {kind} ({before['setup']}), same stream and seed (in brackets the "
                       "novel items only; after the slash at the cell's detection scale, where it was measured):", "",
                       "| test set | minutes | mIoU now, images | mIoU then, images |", "|---|---|---|---|"]
             lines += side_by_side(quick, before["rows"], with_images, with_images)
@@ -671,7 +672,7 @@ def main(argv=None) -> int:
     parser.add_argument("--phases", default="quick,forget,table4",
                         help="any of quick, instances, scales, errors, forget, table4, choices, pspnet_quick; "
                              "'report' rewrites child.md from child.json")
-    parser.add_argument("--quick-minutes", default="2,5,10")
+    parser.add_argument("--quick-minutes", default="2,5,10,20")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
     parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
     parser.add_argument("--table-minutes", type=float, default=1.5)
@@ -775,10 +776,13 @@ def main(argv=None) -> int:
         phases = [p for p in phases if p not in ("quick", "instances")]
     if "quick" in phases:
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
-        if results.get("quick") and results.get("quick_setup", EARLIER_QUICK_SETUP) != QUICK_SETUP:
-            # the product's defaults changed: keep the earlier curve beside the new one
-            results["quick_before"] = [{"setup": results.get("quick_setup", EARLIER_QUICK_SETUP),
-                                        "rows": results.pop("quick")}, *earlier_quick_runs(results)]
+        if results.get("quick"):  # keep the earlier curve beside the new one (the run-to-run spread)
+            setup = results.get("quick_setup", EARLIER_QUICK_SETUP)
+            if setup == QUICK_SETUP:
+                setup += f" (the same defaults, their previous run, {results.get('quick_date', 'an earlier day')})"
+            results["quick_before"] = [{"setup": setup, "rows": results.pop("quick")},
+                                       *earlier_quick_runs(results)][:6]
+        results["quick_date"] = time.strftime("%Y-%m-%d %H:%M")
         results["quick_setup"] = QUICK_SETUP
         results.setdefault("quick", {})
         for name, (items, scenes, _) in cells.items():
