@@ -175,7 +175,7 @@ def logits_of(model: torch.nn.Module, image: np.ndarray, size=TRAIN_SIZE) -> tor
     model.eval()
     small = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
     x = normalise(torch.from_numpy(small[None])).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16):
         return model(x).float()
 
 

@@ -33,6 +33,7 @@ BIN = Path(sys.executable).parent
 REQUESTS = int(os.environ.get("QUICKSEG_LOAD_REQUESTS", "240"))
 CLIENTS = 8
 RSS_GROWTH_BOUND_MB = 150  # of the floor between checkpoint swaps; a leak grows without end
+SAMPLE_S = 0.5  # between RSS samples
 SETTLE_S = 4.0  # after the last request: a few swaps, each one's old model freed and trimmed
 
 
@@ -113,7 +114,7 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
                 last_version = max(last_version, reply.result.model_version)
 
         def sample_memory(stop):
-            while not stop.wait(0.5):
+            while not stop.wait(SAMPLE_S):
                 with lock:
                     done = len(latencies)
                 memory.append((done, rss_mb(server.pid)))
@@ -134,7 +135,7 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
         # A checkpoint swap holds two models for a moment (the peak); what a leak raises is the
         # floor between swaps: the lowest RSS early in the load against the lowest once it is over.
         early = [mb for done, mb in memory if 0.2 * REQUESTS <= done <= 0.5 * REQUESTS] or [memory[0][1]]
-        settled = [mb for done, mb in memory if done == REQUESTS][-int(SETTLE_S / 0.5):]
+        settled = [mb for done, mb in memory if done == REQUESTS][-int(SETTLE_S / SAMPLE_S):]
         growth = min(settled) - min(early)
         p50, p99 = np.percentile(latencies, 50), np.percentile(latencies, 99)
         print(f"\nload: {len(latencies)} requests of 640x480 from {CLIENTS} clients in {wall:.0f} s "
