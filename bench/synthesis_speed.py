@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Clutter synthesis speed per core, beside the paper's 135 / 220 / 290 ms for M = 3 / 4 / 5.
 
-    python bench/synthesis_speed.py [--scenes 200]
+    python bench/synthesis_speed.py [--scenes 600] [--rounds 15]
 
 The item bank is prefetched in RAM (as in the paper): the 8 rendered items' turntable views
 cut out along their masks; bases are the tote, bin and box photos. One process, OpenCV on
@@ -10,8 +10,11 @@ one thread: the figure is per core. Writes bench/results/synthesis_speed.md.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +28,28 @@ from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, synthesise  
 from quickseg_ros.tutor_data import load_views, read_rgb  # noqa: E402
 
 PAPER_MS = {3: 135, 4: 220, 5: 290}
+# The synthesis code before the item patch was cut to the item's turned outline and the base
+# enlarged in one warp (2026-12-17): measured in the same rounds, for a ratio the machine's
+# drifts (up to a third between runs of this benchmark) do not move.
+BASELINE_COMMIT = "b9407d5"
+
+
+def load_baseline(commit: str):
+    """quickseg_ros/clutter.py as of ``commit`` (from git), as a module; None, with a note, if
+    git or the commit is not at hand."""
+    try:
+        source = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:quickseg_ros/clutter.py"],
+                                check=True, capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as error:
+        print(f"no baseline: cannot read commit {commit} of quickseg_ros/clutter.py ({error})")
+        return None
+    path = Path(tempfile.mkdtemp()) / "clutter_baseline.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("quickseg_ros.clutter_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
 
 
 def make_bank(views, items: list[str], scale: float) -> ItemBank:
@@ -45,8 +70,10 @@ def make_bank(views, items: list[str], scale: float) -> ItemBank:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
-    parser.add_argument("--scenes", type=int, default=200)
-    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--scenes", type=int, default=600)
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--baseline", default=BASELINE_COMMIT,
+                        help="commit whose synthesis is measured beside today's ('' for none)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "synthesis_speed.md")
     options = parser.parse_args()
     cv2.setNumThreads(1)
@@ -73,24 +100,31 @@ def main() -> None:
     # 640x480 as the paper; 320x240 is what the clutter generator makes for the trainer by default
     cases = [((640, 480), name, g) for name in settings for g in (3, 4, 5)]
     cases += [((320, 240), name, g) for name in list(settings)[-2:] for g in (3, 4, 5)]
+    baseline = load_baseline(options.baseline) if options.baseline else None
+    baseline_name = f"default, the code of {options.baseline} (baseline)"
+    if baseline is not None:
+        settings[baseline_name] = {}
+        cases += [((640, 480), baseline_name, g) for g in (3, 4, 5)]
     # Rounds: every case runs a share of its scenes in each round, so that a slow spell of this
     # shared machine slows every case alike; each case's figure is its median round.
     prepared = []
     for size, name, grid in cases:
-        config = ClutterConfig(grid_sizes=(grid,), size=size, **settings[name])
+        module_synthesise, module_config = ((baseline.synthesise, baseline.ClutterConfig) if name == baseline_name
+                                            else (synthesise, ClutterConfig))
+        config = module_config(grid_sizes=(grid,), size=size, **settings[name])
         sized_bases = [cv2.resize(b, size, interpolation=cv2.INTER_AREA) for b in bases]
         sized_bank = banks[size[0] / 640]
         for _ in range(5):
-            synthesise(sized_bank, sized_bases, rng, config)  # warm-up
-        prepared.append((config, sized_bases, sized_bank))
+            module_synthesise(sized_bank, sized_bases, rng, config)  # warm-up
+        prepared.append((module_synthesise, config, sized_bases, sized_bank))
     per_round = max(1, options.scenes // options.rounds)
     round_ms = [[] for _ in cases]
     pasted, removed = [0] * len(cases), [0] * len(cases)
     for _ in range(options.rounds):
-        for k, (config, sized_bases, sized_bank) in enumerate(prepared):
+        for k, (module_synthesise, config, sized_bases, sized_bank) in enumerate(prepared):
             start = time.perf_counter()
             for _ in range(per_round):
-                scene = synthesise(sized_bank, sized_bases, rng, config)
+                scene = module_synthesise(sized_bank, sized_bases, rng, config)
                 removed[k] += scene.removed
                 pasted[k] += len(scene.objects) + scene.removed
             round_ms[k].append(1000 * (time.perf_counter() - start) / per_round)
@@ -115,22 +149,41 @@ def main() -> None:
               f"{s:.0f}x{'' if z == (640, 480) else ' (not comparable: smaller scenes)'} | {c:.1f} | {d:.1f} |"
               for z, n, g, ms, p, s, c, d, lo, hi in rows]
     at_default = [s for z, n, g, ms, p, s, c, d, lo, hi in rows if z == (640, 480) and n == default]
-    lines += ["", "Each item is warped once (RGB + alpha, rotation + scale) into its rotated bounding box, channels "
-              "are split and the mask thresholded by OpenCV, labels are painted in uint8 and looked up with "
+    fastest = [p / lo for z, n, g, ms, p, s, c, d, lo, hi in rows if z == (640, 480) and n == default]
+    against_baseline = ""
+    if baseline is not None:
+        # per round, today's default against the baseline's: the two ran seconds apart
+        ratios = []
+        for grid in (3, 4, 5):
+            today, before = cases.index(((640, 480), default, grid)), cases.index(((640, 480), baseline_name, grid))
+            ratios.append(float(np.median(np.array(round_ms[before]) / np.array(round_ms[today]))))
+        against_baseline = (f" Against the code of {options.baseline}, in the same rounds (the median of the "
+                            "per-round ratios, 640x480, default settings): "
+                            + " / ".join(f"{r:.2f}x" for r in ratios) + " at M = 3 / 4 / 5.")
+        print(against_baseline.strip())
+    lines += ["", "Each item is warped once (RGB + alpha, rotation + scale) into the box that its turned outline "
+              "needs: the convex hull of its mask, kept as a support function per degree, gives the box in four "
+              "look-ups (the box around the turned crop, used before, is half as large again and its corners "
+              "hold no item; the warp's cost is in the pixels that sample the crop). Channels "
+              "are split and the mask thresholded by OpenCV, labels are painted in uint8 by a pixel-wise max "
+              "(the upper object has the larger index) and looked up with "
               "cv2.LUT; colours are jittered by cv2.transform (a 3-channel cv2.LUT took a third of a scene's "
-              "time before: 13.1 ms at M = 5 then). A scene's random draws are made in a few vectorised calls, "
+              "time before: 13.1 ms at M = 5 then). A varied base is cropped, flipped and enlarged in one "
+              "cv2.warpAffine (half the time of cv2.resize here, and no separate flip). A scene's random draws "
+              "are made in a few vectorised calls, "
               "the labels painted to judge visibility are reused when no object is dropped, a varied base is "
-              "painted on rather than copied and a made-up one is made at 1/16 of the size: the code before "
-              "these took 3.51 / 5.16 / 7.41 ms at M = 3 / 4 / 5 and the code after 2.83 / 4.14 / 6.07 ms, "
-              "run back to back on 2026-12-16 (a 1.2x speed-up). The warp is half of what is left; "
-              "a nearest-neighbour warp would halve it, but was not taken: it aliases the items' print. "
-              "Blending an item's edge "
+              "painted on rather than copied and a made-up one is made at 1/16 of the size. The warp is still "
+              "half of a scene; a nearest-neighbour warp would halve it, but was not taken: it aliases the "
+              "items' print. Blending an item's edge "
               "(cv2.blendLinear over its patch, with a blurred mask; an option, off by default) costs about as "
               "much as its warp: the rows with half the edges blended, measured in the same rounds, show it. "
               "Items keep the size the cameras saw them at by default "
-              "(in a tote a small item stays small), so the cost per item no longer grows with the cell. "
+              "(in a tote a small item stays small), so the cost per item no longer grows with the cell."
+              + against_baseline + " This shared machine's speed drifts by up to a third from one run to the "
+              "next; the fastest round is the nearest to an unshared core. "
               f"At 640x480 and the default settings: {min(at_default):.0f}-{max(at_default):.0f}x the paper's "
-              f"speed per core (target 50x: {'reached' if min(at_default) >= 50 else 'not reached'}).", ""]
+              f"speed per core by the median round ({min(fastest):.0f}-{max(fastest):.0f}x by the fastest; "
+              f"target 50x: {'reached' if min(at_default) >= 50 else 'not reached'} by the median).", ""]
     options.out.parent.mkdir(parents=True, exist_ok=True)
     options.out.write_text("\n".join(lines))
     print(f"wrote {options.out}")

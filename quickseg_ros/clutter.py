@@ -30,11 +30,17 @@ class ItemView:
     # RGB + alpha (mask x 255), padded by 2 pixels (colours replicated, alpha 0), warped in one
     # pass: the pad keeps the crop's outside from bleeding into the item's edge pixels.
     rgba: np.ndarray = field(init=False, repr=False)
+    # How far the item's mask reaches from the padded view's centre in each whole-degree
+    # direction (its support function, widened to hold for any direction within half a degree):
+    # a placed item is warped only into the box that its turned outline needs, not the box
+    # around the turned crop, whose corners hold no item (on the rendered items: 0.65 of the area).
+    reach: list = field(init=False, repr=False)
 
     def __post_init__(self):
         padded = cv2.copyMakeBorder(self.image, 2, 2, 2, 2, cv2.BORDER_REPLICATE)
         alpha = cv2.copyMakeBorder(self.mask * np.uint8(255), 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=0)
         self.rgba = np.ascontiguousarray(np.dstack([padded, alpha]))
+        self.reach = support_function(alpha)
 
     @classmethod
     def from_annotation(cls, class_id: int, image: np.ndarray, mask: np.ndarray) -> Optional["ItemView"]:
@@ -44,6 +50,21 @@ class ItemView:
         x, y, w, h = box
         return cls(class_id, np.ascontiguousarray(image[y:y + h, x:x + w]),
                    (mask[y:y + h, x:x + w] > 0).astype(np.uint8))
+
+
+def support_function(alpha: np.ndarray) -> list:
+    """For each whole degree k, the largest (x, y) . (cos k, sin k) over the nonzero pixels of
+    ``alpha``, taken from its centre (w / 2, h / 2), plus the most it can grow for a direction
+    within half a degree of k; all 0 for an empty ``alpha``. A list: placing reads four entries."""
+    points = cv2.findNonZero(alpha)
+    if points is None:
+        return [0.0] * 360
+    h, w = alpha.shape
+    hull = cv2.convexHull(points).reshape(-1, 2) - (w / 2, h / 2)
+    radians = np.radians(np.arange(360))
+    reach = (hull @ np.stack([np.cos(radians), np.sin(radians)])).max(axis=0)
+    slack = np.hypot(hull[:, 0], hull[:, 1]).max() * 2 * math.sin(math.radians(0.25))
+    return (reach + slack).tolist()
 
 
 class ItemBank:
@@ -162,17 +183,23 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
     h, w = view.mask.shape
     scale = longer_side / max(h, w)
-    radians = math.radians(angle)  # math, not numpy: its scalar calls cost more than they compute
-    cos, sin = abs(math.cos(radians)), abs(math.sin(radians))
-    # the rotated padded view's own bounding box: all the warp has to fill
-    half_w = 0.5 * scale * (pw * cos + ph * sin) + 1
-    half_h = 0.5 * scale * (pw * sin + ph * cos) + 1
-    x0, y0 = max(0, int(cx - half_w)), max(0, int(cy - half_h))
-    x1, y1 = min(width, math.ceil(cx + half_w)), min(height, math.ceil(cy + half_h))
+    # The patch: the box that the item's turned outline needs (getRotationMatrix2D's convention:
+    # a point q from the centre lands at scale x (q . (cos a, sin a), q . (-sin a, cos a))),
+    # widened by how far bilinear sampling spreads an edge (a source pixel each way, turned and
+    # scaled: at most 1.42 x scale) and a pixel for rounding. Outside it no warped alpha passes.
+    k, reach = round(angle), view.reach
+    margin = 1.5 * scale + 1
+    x0 = max(0, int(cx - scale * reach[(k + 180) % 360] - margin))
+    x1 = min(width, math.ceil(cx + scale * reach[k % 360] + margin))
+    y0 = max(0, int(cy - scale * reach[(k + 270) % 360] - margin))
+    y1 = min(height, math.ceil(cy + scale * reach[(k + 90) % 360] + margin))
     if x1 <= x0 or y1 <= y0:
         return None
-    matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, scale)
-    matrix[:, 2] += (cx - pw / 2 - x0, cy - ph / 2 - y0)
+    radians = math.radians(angle)  # math, not numpy: its scalar calls cost more than they compute
+    a, b = scale * math.cos(radians), scale * math.sin(radians)
+    # the padded view's centre (pw / 2, ph / 2) to (cx, cy), in the patch's own coordinates
+    matrix = np.array([[a, b, cx - x0 - a * pw / 2 - b * ph / 2],
+                       [-b, a, cy - y0 + b * pw / 2 - a * ph / 2]])
     warped = cv2.warpAffine(view.rgba, matrix, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
     # OpenCV's own channel split and threshold: numpy's strided copies cost more than the warp
     _, mask = cv2.threshold(cv2.extractChannel(warped, 3), 127, 1, cv2.THRESH_BINARY)
@@ -188,11 +215,19 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
 def paint_instances(shape: tuple[int, int], objects: Sequence[PastedObject]) -> np.ndarray:
     """Instance labels (k = objects[k-1]) of objects painted bottom to top: uint8 while it can (a
     5x5 grid pastes 25: cheaper to paint and look up), else uint16."""
-    dtype = np.uint8 if len(objects) < 256 else np.uint16
-    instance_labels = np.zeros(shape, dtype)
+    if len(objects) >= 256:
+        instance_labels = np.zeros(shape, np.uint16)
+        for index, obj in enumerate(objects, start=1):
+            rows, cols = obj.region()
+            cv2.copyTo(np.full(obj.mask.shape, index, np.uint16), obj.mask, instance_labels[rows, cols])
+        return instance_labels
+    instance_labels = np.zeros(shape, np.uint8)
     for index, obj in enumerate(objects, start=1):
+        # indices grow bottom to top, so the larger label is the upper object: a pixel-wise max
+        # paints it (half the time of filling a patch with the index and copying it along the mask)
         rows, cols = obj.region()
-        cv2.copyTo(np.full(obj.mask.shape, index, dtype), obj.mask, instance_labels[rows, cols])
+        patch = instance_labels[rows, cols]
+        cv2.max(patch, cv2.threshold(obj.mask, 0, index, cv2.THRESH_BINARY)[1], dst=patch)
     return instance_labels
 
 
@@ -297,19 +332,30 @@ def varied_base(bases: Sequence[np.ndarray], width: int, height: int, rng: np.ra
         corners = rng.integers(0, 256, (2, 2, 3)).astype(np.float32)
         field = cv2.resize(corners, small, interpolation=cv2.INTER_LINEAR)
         field += rng.integers(-20, 21, field.shape).astype(np.float32)
-        return cv2.resize(np.clip(field, 0, 255).astype(np.uint8), (width, height), interpolation=cv2.INTER_LINEAR)
+        return enlarge(np.clip(field, 0, 255).astype(np.uint8), width, height)
     base = bases[rng.integers(len(bases))]
     h, w = base.shape[:2]
     scale = rng.uniform(0.5, 1.0)
     cw, ch = max(8, int(w * scale)), max(8, int(h * scale))
     x, y = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
-    crop = base[y:y + ch, x:x + cw]
     flip = int(rng.integers(-1, 3))  # -1 both, 0 vertical, 1 horizontal, 2 none
-    if flip != 2:
-        crop = cv2.flip(crop, flip)
-    # colours shifted before the resize: on the crop's fewer pixels (the two commute but for clipping)
-    crop = scale_channels(crop, rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3))
-    return cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
+    # colours shifted on the crop, before it is enlarged: on fewer pixels (the two commute but for clipping)
+    crop = scale_channels(base[y:y + ch, x:x + cw], rng.uniform(0.7, 1.3, 3), rng.uniform(-30, 30, 3))
+    return enlarge(crop, width, height, mirror=flip in (-1, 1), upside_down=flip in (-1, 0))
+
+
+def enlarge(image: np.ndarray, width: int, height: int, mirror: bool = False, upside_down: bool = False) -> np.ndarray:
+    """``image`` brought to width x height by bilinear interpolation, mirrored and/or turned
+    upside down in the same pass. The sampling grid is cv2.resize's (pixel centres aligned), but
+    cv2.warpAffine does it: on one core it enlarged a crop to 640x480 in half of cv2.resize's
+    time, and the flip costs no pass of its own."""
+    h, w = image.shape[:2]
+    sx, sy = w / width, h / height
+    # destination -> source: x_src = (x_dst + 0.5) * sx - 0.5, or from the far edge when flipped
+    matrix = np.array([[-sx if mirror else sx, 0.0, (w - 0.5 - 0.5 * sx) if mirror else (0.5 * sx - 0.5)],
+                       [0.0, -sy if upside_down else sy, (h - 0.5 - 0.5 * sy) if upside_down else (0.5 * sy - 0.5)]])
+    return cv2.warpAffine(image, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def scale_channels(image: np.ndarray, gains, offsets=0.0) -> np.ndarray:

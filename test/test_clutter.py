@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from quickseg_ros.clutter import (ClutterConfig, ItemBank, ItemView, PastedObject, compose, drop_occluded,
-                                  paint_instances, synthesise, visible_pixels)
+from quickseg_ros.clutter import (ClutterConfig, ItemBank, ItemView, PastedObject, compose, drop_occluded, enlarge,
+                                  paint_instances, place, synthesise, visible_pixels)
 
 COLOURS = {1: (255, 0, 0), 2: (0, 255, 0), 3: (0, 0, 255), 4: (255, 255, 0)}
 BASE_COLOUR = (10, 20, 30)
@@ -241,3 +241,64 @@ def test_more_than_255_objects_are_labelled_in_uint16_and_counted_right():
     image, class_labels, instance_labels = compose(np.zeros((24, 32, 3), np.uint8), objects)
     assert class_labels.dtype == np.uint16 and np.array_equal(instance_labels, labels)
     assert class_labels[0, 0] == objects[0].class_id
+
+
+def whole_frame_placement(view, width, height, cx, cy, longer_side, angle):
+    """The reference ``place`` must agree with: the view warped into the whole frame."""
+    ph, pw = view.rgba.shape[:2]
+    matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, longer_side / max(view.mask.shape))
+    matrix[:, 2] += (cx - pw / 2, cy - ph / 2)
+    warped = cv2.warpAffine(view.rgba, matrix, (width, height), flags=cv2.INTER_LINEAR)
+    return (warped[:, :, 3] > 127).astype(np.uint8), warped[:, :, :3]
+
+
+def test_a_placed_item_is_warped_into_a_patch_that_holds_all_of_it():
+    # Items of awkward outlines (thin diagonal bars, a ring's arc, a blob at a crop corner), at
+    # every kind of angle (whole degrees and between), shrunk and enlarged, cut by the frame edge.
+    rng = np.random.default_rng(7)
+    shapes = []
+    for thickness in (1, 3):
+        bar = np.zeros((80, 120), np.uint8)
+        cv2.line(bar, (2, 77), (117, 2), 1, thickness)
+        shapes.append(bar)
+    arc = np.zeros((90, 90), np.uint8)
+    cv2.ellipse(arc, (45, 45), (40, 40), 0, 200, 340, 1, 4)
+    corner = np.zeros((50, 70), np.uint8)
+    cv2.circle(corner, (60, 8), 7, 1, -1)
+    corner[45:, :3] = 1
+    shapes += [arc, corner, np.ones((1, 1), np.uint8)]
+    checked = 0
+    for mask in shapes:
+        view = ItemView(1, rng.integers(0, 255, (*mask.shape, 3), dtype=np.uint8), mask)
+        for _ in range(60):
+            angle = float(rng.choice([0.0, 45.0, -90.0, 179.5, rng.uniform(-180, 180)]))
+            cx, cy = rng.uniform(-40, 200), rng.uniform(-40, 160)
+            longer = max(mask.shape) * rng.uniform(0.3, 2.5)
+            expected_mask, expected_rgb = whole_frame_placement(view, 160, 120, cx, cy, longer, angle)
+            obj = place(view, 160, 120, cx, cy, longer, angle)
+            got = np.zeros_like(expected_mask)
+            if obj is None:
+                assert not expected_mask.any()
+                continue
+            rows, cols = obj.region()
+            got[rows, cols] = obj.mask
+            np.testing.assert_array_equal(got, expected_mask)
+            assert obj.pasted_pixels == int(expected_mask.sum())
+            inside = obj.mask > 0
+            # the same colours, but for the warp's fixed-point rounding of another offset
+            assert np.abs(obj.image[inside].astype(int) - expected_rgb[rows, cols][inside]).max() <= 1
+            checked += 1
+    assert checked > 100
+
+
+@pytest.mark.parametrize("mirror, upside_down, flip_code", [(False, False, None), (True, False, 1),
+                                                            (False, True, 0), (True, True, -1)])
+def test_enlarge_is_a_bilinear_resize_with_its_flip(mirror, upside_down, flip_code):
+    rng = np.random.default_rng(3)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (77, 103, 3), dtype=np.uint8), (0, 0), 1.5)
+    expected = cv2.resize(image, (320, 240), interpolation=cv2.INTER_LINEAR)
+    if flip_code is not None:
+        expected = cv2.flip(expected, flip_code)
+    got = enlarge(image, 320, 240, mirror, upside_down)
+    assert got.shape == (240, 320, 3)
+    assert np.abs(got.astype(int) - expected).max() <= 1
