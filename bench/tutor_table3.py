@@ -22,7 +22,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from quickseg_ros.annotator import Annotator  # noqa: E402
+from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
 from quickseg_ros.fusion import mask_box  # noqa: E402
 from quickseg_ros.refinement import RefineConfig  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
@@ -30,6 +30,9 @@ from quickseg_ros.tutor_data import Augmentations, load_split  # noqa: E402
 from quickseg_ros.tutor_eval import (annotation_segmenter, background_subtraction, composite_test_set,  # noqa: E402
                                      otsu_threshold, rendered_test_set, score_masks)
 from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
+
+
+THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)  # the mask thresholds swept
 
 
 def annotation_speed(model: TutorModel, images, repeats: int = 6, refine: RefineConfig | None = None) -> float:
@@ -81,9 +84,11 @@ def main() -> None:
             model = TutorModel(network, (320, 240), {})
             accepted = []
             # the network's own masks: what the augmentations change, before any refinement
-            evaluate(f"tutor, {name}", annotation_segmenter(model, accepted, refine=None),
+            evaluate(f"tutor, {name}", annotation_segmenter(model, accepted, refine=None, mask_threshold=0.5),
                      f"{options.backbone}, {options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
     speed_ms = unrefined_speed_ms = float("nan")
+    known_rows = []
+    known_views = rendered_test_set(options.data, split="known")
     if SHIPPED_TUTOR.exists():
         shipped = TutorModel.load(SHIPPED_TUTOR)
         meta = shipped.metadata
@@ -93,9 +98,22 @@ def main() -> None:
                  f"{shipped.network.backbone.name}, {meta.get('training_data', {}).get('minutes', '?')} min, "
                  f"{meta.get('images_seen', '?')} images",
                  accepted)
-        evaluate("shipped tutor, its mask as it is (no refinement)", annotation_segmenter(shipped, unrefined,
-                                                                                         refine=None), "same",
-                 unrefined)
+        evaluate(f"shipped tutor, its mask as it is (no refinement; threshold {MASK_THRESHOLD:g})",
+                 annotation_segmenter(shipped, unrefined, refine=None), "same", unrefined)
+        evaluate("shipped tutor, its mask as it is, threshold 0.5",
+                 annotation_segmenter(shipped, [], refine=None, mask_threshold=0.5), "same")
+        for threshold in THRESHOLDS:
+            if threshold != MASK_THRESHOLD:
+                gated = []
+                evaluate(f"shipped tutor, refined, mask threshold {threshold:g}"
+                         + (" (the default before 2026-12-17)" if threshold == 0.5 else ""),
+                         annotation_segmenter(shipped, gated, mask_threshold=threshold), "same", gated)
+        # the same sweep on the known items' rendered views, which the tutor learnt from
+        for threshold in THRESHOLDS:
+            known_rows.append((threshold, *score_masks(known_views, annotation_segmenter(
+                shipped, [], mask_threshold=threshold))))
+            print(f"known items' views, threshold {threshold:g}: mask {known_rows[-1][1]:.1f} box "
+                  f"{known_rows[-1][2]:.1f}", flush=True)
         for band in (10, 20):
             evaluate(f"shipped tutor, refinement band {band} px", annotation_segmenter(shipped, [], refine=RefineConfig(
                 band=band)), "same")
@@ -116,7 +134,8 @@ def main() -> None:
         f"Test sets (novel items only, never used in training): **rendered** = {len(rendered)} rendered turntable "
         f"views of the 4 novel rendered items (exact masks); **composites** = {len(composites)} cut-outs of the other "
         "16 novel items' photos on empty platforms (exact masks). Mask mIoU: mean IoU of the mask thresholded at "
-        "0.5 and fused with the box (what enters the training set; fusion rule box_m, p_m > p_b, unless the row "
+        f"{MASK_THRESHOLD:g} (0.5 in the augmentation rows: the networks' own masks), refined unless the row says "
+        "otherwise, and fused with the box (what enters the training set; fusion rule box_m, p_m > p_b, unless the row "
         "says otherwise); box mIoU: mean IoU of the final box against the exact box; passed the gate: share of images the quality gate accepts (scores count "
         "every image, rejected ones too). Tutor rows are trained on `known` items only.", "",
         "| method | training budget | rendered mask mIoU | rendered box mIoU | composites mask mIoU | "
@@ -127,6 +146,14 @@ def main() -> None:
     lines += ["", "Background subtraction compares each image with the empty platform: exact for the composites; "
               "for the rendered views it is made by inpainting a generous region around the item, which tells the "
               "baseline where the item is (it favours the baseline).", ""]
+    if known_rows:
+        lines += [f"The mask threshold (the tutor's probability above which a pixel is the item, before the "
+                  f"refinement; the annotator's default {MASK_THRESHOLD:g}) on the {len(known_views)} rendered "
+                  "views of the 4 *known* rendered items, which the tutor learnt from, refined as by default: "
+                  "the tutor is surer of them, and there the sweep goes the other way.", "",
+                  "| mask threshold | known items' views, mask mIoU | box mIoU |", "|---|---|---|"]
+        lines += [f"| {t:g} | {m:.1f} | {b:.1f} |" for t, m, b in known_rows]
+        lines += [""]
     if speed_ms == speed_ms:
         lines += [f"Annotation speed (mask + box + refinement + fusion + gate, batches of 5 camera frames, 640x480): "
                   f"**{speed_ms:.0f} ms per image = {1000 / speed_ms:.1f} images/s** against the 6 images/s the cell "

@@ -6,6 +6,7 @@ tutor_annotator:
     tutor_checkpoint: ""       # empty = the shipped tutor
     mask_priority: 1.0         # p_m > p_b: final box = box around the mask (bench/results/tutor.md)
     box_priority: 0.5
+    mask_threshold: 0.1        # tutor probability above which a pixel is the item (bench/results/tutor.md: 0.05-0.5 swept)
     refine_band: 30            # GrabCut refinement of the tutor's mask, px either side of its edge; 0 = off
     refine_iterations: 3       # (bench/results/tutor.md: mask and box mIoU on novel items, with and without)
     refine_min_agreement: 0.0  # a refined mask with less IoU with the tutor's is not taken; 0: always taken

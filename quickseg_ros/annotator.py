@@ -15,6 +15,21 @@ from .fusion import Box, Fused, GateConfig, best_tutor_box, fuse, quality_gate
 from .refinement import RefineConfig, refine_mask
 from .tutor import TutorModel
 
+# The tutor's probability above which a pixel is the item, before the refinement moves the
+# edge. The tutor is less sure of items it never saw: on the novel items' views (the Table III
+# of bench/results/tutor.md, rendered / composites) the refined mask went 80.1 / 90.0 mIoU at
+# 0.5, 82.1 / 92.0 at 0.2, 82.4 / 93.8 at 0.1, 83.3 / 94.6 at 0.05, while on the known items
+# it learnt from it fell, 91.2 / 90.4 / 89.7 / 89.0, and the gate passes fewer (rendered /
+# composites: 91 / 92 % at 0.5, 86 / 88 % at 0.1, 85 / 88 % at 0.05, in an exploratory run).
+# 0.1: most of the novel items' gain, not the far end of the sweep.
+MASK_THRESHOLD = 0.1
+
+
+def check_mask_threshold(threshold: float) -> float:
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"the mask threshold must be within (0, 1), got {threshold}")
+    return float(threshold)
+
 
 @dataclass(frozen=True)
 class Annotation:
@@ -38,11 +53,11 @@ class Annotator:
     # The tutor's mask is refined by GrabCut on the image's colours before fusion unless
     # ``refine`` is None: it raised both mask and box mIoU on novel items (same table).
     def __init__(self, tutor: TutorModel, mask_priority: float = 1.0, box_priority: float = 0.5,
-                 gate: GateConfig = GateConfig(), mask_threshold: float = 0.5,
+                 gate: GateConfig = GateConfig(), mask_threshold: float = MASK_THRESHOLD,
                  refine: Optional[RefineConfig] = RefineConfig(), refine_workers: int = 2):
         self.tutor = tutor
         self.mask_priority, self.box_priority = mask_priority, box_priority
-        self.gate, self.mask_threshold = gate, mask_threshold
+        self.gate, self.mask_threshold = gate, check_mask_threshold(mask_threshold)
         self.refine = refine
         if refine_workers < 1:
             raise ValueError(f"refine_workers must be >= 1, got {refine_workers}")

@@ -30,9 +30,10 @@ class LabelledImage:
     label: str
 
 
-def rendered_test_set(data_root: Path) -> list[LabelledImage]:
-    split = load_split(data_root)
-    views = load_views(data_root, split["novel"])
+def rendered_test_set(data_root: Path, split: str = "novel") -> list[LabelledImage]:
+    """The rendered turntable views of the ``split``'s items (novel: the test set), with their
+    exact masks and the empty platform each camera sees."""
+    views = load_views(data_root, load_split(data_root)[split])
     platforms = empty_platforms(views)
     return [LabelledImage(v.image, v.mask > 0, p, v.label) for v, p in zip(views, platforms)]
 
@@ -93,14 +94,17 @@ iou = mask_iou  # the name the demo and the benchmarks use
 
 
 def annotation_segmenter(model, accepted: Optional[list] = None, mask_priority: float = 1.0,
-                         box_priority: float = 0.5, refine: Optional[RefineConfig] = RefineConfig()
+                         box_priority: float = 0.5, refine: Optional[RefineConfig] = RefineConfig(),
+                         mask_threshold: Optional[float] = None
                          ) -> Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]:
     """What enters the training set, for score_masks: the fused mask and final box of the
     Annotator (by default p_m > p_b, the tutor's mask refined; ``refine`` None: as the tutor
-    gives it); each gate decision is appended to ``accepted``."""
-    from .annotator import Annotator
+    gives it; ``mask_threshold`` None: the annotator's default); each gate decision is appended
+    to ``accepted``."""
+    from .annotator import MASK_THRESHOLD, Annotator
 
-    annotator = Annotator(model, mask_priority, box_priority, refine=refine)
+    annotator = Annotator(model, mask_priority, box_priority, refine=refine,
+                          mask_threshold=MASK_THRESHOLD if mask_threshold is None else mask_threshold)
 
     def segment(sample: LabelledImage):
         (annotation,) = annotator.annotate([sample.image])

@@ -230,3 +230,14 @@ def test_mask_refinement_is_configured_at_start_and_a_bad_band_is_refused(ros, t
         with pytest.raises(ValueError, match="RefineConfig"):
             TutorAnnotator(context=ros.context, namespace="bad", parameter_overrides=[
                 Parameter("store_dir", value=str(tmp_path / "bad")), Parameter(name, value=value)])
+
+
+def test_the_mask_threshold_is_configured_at_start_and_one_outside_0_1_is_refused(ros, tmp_path):
+    node = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store")),
+        Parameter("mask_threshold", value=0.3)]))
+    assert node.annotator.mask_threshold == 0.3
+    for value in (0.0, 1.0, -0.2, 7.0):
+        with pytest.raises(ValueError, match="mask threshold must be within"):
+            TutorAnnotator(context=ros.context, namespace="bad", parameter_overrides=[
+                Parameter("store_dir", value=str(tmp_path / "bad")), Parameter("mask_threshold", value=value)])

@@ -154,6 +154,29 @@ def test_shipped_tutor_is_small_known_only_and_labels_novel_items():
     assert np.mean(box_ious) > MIN_BOX_IOU, box_ious
 
 
+def test_the_annotators_mask_threshold_decides_which_tutor_pixels_are_the_item():
+    """Unrefined, the fused mask (p_m > p_b) is the tutor's probability above the threshold: a
+    lower threshold keeps every pixel of a higher one and more; outside (0, 1) is refused."""
+    import cv2
+
+    from quickseg_ros.annotator import Annotator
+
+    model = TutorModel.load(SHIPPED_TUTOR)
+    recording = load_recording(SAMPLE_RECORDING)
+    item = next(i for i in recording.items if i.split == "novel")
+    image = cv2.imread(str(recording.images("cam1", item)[4]))[:, :, ::-1].copy()
+    (probability,) = [p.mask_probability for p in model.annotate([image])]
+    masks = {}
+    for threshold in (0.1, 0.5):
+        (annotation,) = Annotator(model, mask_threshold=threshold, refine=None).annotate([image])
+        masks[threshold] = annotation.fused.mask > 0
+        np.testing.assert_array_equal(masks[threshold], probability > threshold)
+    assert masks[0.5].sum() > 0 and np.all(masks[0.1][masks[0.5]]) and masks[0.1].sum() > masks[0.5].sum()
+    for threshold in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="mask threshold must be within"):
+            Annotator(model, mask_threshold=threshold)
+
+
 def camera_of(path: Path) -> str:
     return path.parent.parent.name
 
