@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from novel_clutter import make_scenes  # noqa: E402
-from quickseg_ros.annotator import Annotator  # noqa: E402
+from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
 from quickseg_ros.child import (SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel, ChildTrainer,  # noqa: E402
                                 apparent_size_ratio, class_probabilities, detection_input_size)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
@@ -71,7 +71,9 @@ BATCH = 4
 DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
 QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
                f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
-               f"(band {RefineConfig().band} px), training's bilinear upsampling as matrix products"
+               f"(band {RefineConfig().band} px"
+               + (f", tutor probability above {MASK_THRESHOLD:g}" if MASK_THRESHOLD != 0.5 else "")
+               + "), training's bilinear upsampling as matrix products"
                + (f", the loss on the hardest {ChildConfig().hard_pixel_fraction:.0%} of the pixels"
                   if ChildConfig().hard_pixel_fraction < 1 else "")
                + (f", labels from probabilities smoothed by a {SMOOTHING_SIGMA:g} px Gaussian" if SMOOTHING_SIGMA else ""))
