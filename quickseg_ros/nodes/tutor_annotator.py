@@ -80,9 +80,9 @@ class TutorAnnotator(Node):
 
             torch.set_num_threads(threads)
         self.store = ItemStore(self.store_dir)
-        mask_threshold = check_mask_threshold(float(declare(
-            self, "mask_threshold", MASK_THRESHOLD, "Tutor probability above which a pixel is the item, "
-                                                    "before the refinement")))
+        mask_threshold = check_mask_threshold(float(declare(self, "mask_threshold", MASK_THRESHOLD,
+                                                            "Tutor probability above which a pixel is the item, "
+                                                            "before the refinement")))
         self.annotator = Annotator(TutorModel.load(Path(tutor_path) if tutor_path else SHIPPED_TUTOR),
                                    self.mask_priority, self.box_priority, gate, mask_threshold, refine=refine)
 
