@@ -19,9 +19,8 @@ from .tutor import TutorModel
 # edge. The tutor is less sure of items it never saw: on the novel items' views (the Table III
 # of bench/results/tutor.md, rendered / composites) the refined mask went 80.1 / 90.0 mIoU at
 # 0.5, 82.1 / 92.0 at 0.2, 82.4 / 93.8 at 0.1, 83.3 / 94.6 at 0.05, while on the known items
-# it learnt from it fell, 91.2 / 90.4 / 89.7 / 89.0, and the gate passes fewer (rendered /
-# composites: 91 / 92 % at 0.5, 86 / 88 % at 0.1, 85 / 88 % at 0.05, in an exploratory run).
-# 0.1: most of the novel items' gain, not the far end of the sweep.
+# it learnt from it fell, 91.2 / 90.4 / 89.7 / 89.0, and the gate passes fewer (92 / 88 / 87 /
+# 86 %). 0.1: most of the novel items' gain, not the far end of the sweep.
 MASK_THRESHOLD = 0.1
 
 
