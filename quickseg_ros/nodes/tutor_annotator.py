@@ -27,7 +27,7 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
 from quickseg_msgs.srv import ListItems, TeachItem
 
-from ..annotator import MASK_THRESHOLD, Annotator, check_mask_threshold
+from ..annotator import MASK_THRESHOLD, Annotator
 from ..fusion import GateConfig
 from ..image_conversion import ImageConversionError
 from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, normalise_label
@@ -80,9 +80,9 @@ class TutorAnnotator(Node):
 
             torch.set_num_threads(threads)
         self.store = ItemStore(self.store_dir)
-        mask_threshold = check_mask_threshold(float(declare(self, "mask_threshold", MASK_THRESHOLD,
-                                                            "Tutor probability above which a pixel is the item, "
-                                                            "before the refinement")))
+        # checked by the Annotator, built just below
+        mask_threshold = float(declare(self, "mask_threshold", MASK_THRESHOLD,
+                                       "Tutor probability above which a pixel is the item, before the refinement"))
         self.annotator = Annotator(TutorModel.load(Path(tutor_path) if tutor_path else SHIPPED_TUTOR),
                                    self.mask_priority, self.box_priority, gate, mask_threshold, refine=refine)
 
