@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
 from quickseg_ros.child import (SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel, ChildTrainer,  # noqa: E402
-                                apparent_size_ratio, class_probabilities, detection_input_size)
+                                apparent_size_ratio, class_probabilities, detection_input_size, network_logits)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_precision_50,  # noqa: E402
                                      connected_component_instances,
@@ -76,7 +76,12 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                + "), training's bilinear upsampling as matrix products"
                + (f", the loss on the hardest {ChildConfig().hard_pixel_fraction:.0%} of the pixels"
                   if ChildConfig().hard_pixel_fraction < 1 else "")
-               + (f", labels from probabilities smoothed by a {SMOOTHING_SIGMA:g} px Gaussian" if SMOOTHING_SIGMA else ""))
+               + (f", labels from probabilities smoothed by a {SMOOTHING_SIGMA:g} px Gaussian" if SMOOTHING_SIGMA else "")
+               # until 2026-12-17 the bench's evaluations left the child in eval mode, so that from the
+               # first mark on its head's batch norm trained on frozen statistics (the product's trainer
+               # node always put it back in training mode)
+               + ", the head's batch norm on batch statistics between evaluations"
+               + ", the gate taking the box around an item's parts")
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
@@ -172,26 +177,19 @@ class PSPNetTrainer:
         return float(loss.detach())
 
 
-@torch.inference_mode()
-def logits_of(model: torch.nn.Module, image: np.ndarray, size=TRAIN_SIZE) -> torch.Tensor:
-    model.eval()
-    small = cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
-    x = normalise(torch.from_numpy(small[None])).contiguous(memory_format=torch.channels_last)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        return model(x).float()
-
-
 def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
     """Each test set's scores with the product's smoothing, and under "unsmoothed" its mIoU
     without (the same network pass: a paired comparison)."""
     scores = {}
+    model.eval()  # the trainer's next step puts it back in training mode
     for name, scenes in test_sets.items():
         logits = {}
 
         def predict(image, sigma):
-            if id(image) not in logits:
-                logits[id(image)] = logits_of(model, image, size)
-            return class_probabilities(logits[id(image)], image.shape[:2], sigma).argmax(axis=0).astype(np.uint16)
+            if id(image) not in logits:  # as the product's ChildModel does it
+                logits[id(image)] = network_logits(model, image, size)
+            image_logits, stride = logits[id(image)]
+            return class_probabilities(image_logits, image.shape[:2], sigma, stride).argmax(axis=0).astype(np.uint16)
         scores[name] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA), labels)
         scores[name]["unsmoothed"] = semantic_scores(scenes, lambda image: predict(image, 0.0), labels)["miou"]
     return scores
@@ -200,7 +198,7 @@ def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
 # Each cell's detection_scale (the detection server's parameter: its child's input enlarged by it),
 # chosen by the scales phase on the quick-learning children: the best mIoU within the 150 ms
 # detection budget. The novel piles' generator has no camera to compare with the turntable's.
-DETECTION_SCALES = {"rendered_tote": 1.5, "novel_clutter": 1.0}
+DETECTION_SCALES = {"rendered_tote": 1.75, "novel_clutter": 1.0}
 SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75)
 
 
@@ -508,7 +506,9 @@ def write_report(results: dict) -> None:
                          f"{b['latency_ms_p50']:.0f} / {b['latency_ms_p90']:.0f} (AP50 {b['mask_ap50']:.1f}) |")
         scales = ", ".join(f"{name} {r.get('detection_scale', 1.0):g}" for name, r in results["instances"].items())
         lines += ["", f"Detection scales: {scales}. "
-                  "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240 x the scale, "
+                  "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240 x the scale "
+                  "(batch norm folded into its convolutions, weights in bf16, its probabilities smoothed at its "
+                  "stride 4 and only then brought to its input size; the tutor folded and in bf16 too), "
                   "the tutor's boxes for every present class, the instance split, label images brought back "
                   "to 640x480. Mosaic: each connected piece of each class's mask cut out and packed into one image, "
                   "one tutor pass whose cost follows the area the items cover, its height padded to a multiple of "

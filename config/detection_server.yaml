@@ -13,7 +13,7 @@ detection_server:
     frame_stale_s: 2.0
     # items look this many times smaller to this camera than to the turntable cameras:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);
-    # the child's input is enlarged by it (the rendered tote: 1.5, bench/results/child.md)
+    # the child's input is enlarged by it (the rendered tote: 1.75, bench/results/child.md)
     detection_scale: 1.0
     smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
     torch_threads: 0

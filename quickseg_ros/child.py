@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .networks import Segmenter, normalise
+from .networks import Segmenter, fold_batchnorm, normalise
 from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_checkpoint, save_checkpoint_atomically
 
 CHILD_FORMAT = "quickseg-child"
@@ -146,6 +146,8 @@ class ChildTrainer:
 
     def train_step(self, images: np.ndarray, labels: np.ndarray) -> float:
         """One SGD step on (N, H, W, 3) uint8 RGB images and (N, H, W) class-id labels."""
+        if not self.model.training:  # an evaluation in between (ChildModel) left it in eval mode:
+            self.model.train()         # the head's BN must go on learning from batch statistics
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         x = normalise(torch.from_numpy(np.ascontiguousarray(images))).contiguous(memory_format=torch.channels_last)
@@ -243,9 +245,12 @@ def check_smoothing_sigma(sigma: float) -> float:
 
 
 def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = None,
-                        smoothing_sigma: float = SMOOTHING_SIGMA) -> np.ndarray:
-    """A network's (1, C, h, w) logits -> (C, H, W) float32 probabilities at ``size`` (H, W;
-    None = the logits' own), smoothed by ``smoothing_sigma`` at the logits' size."""
+                        smoothing_sigma: float = SMOOTHING_SIGMA, stride: float = 1.0) -> np.ndarray:
+    """A network's (1, C, h, w) logits, one per ``stride`` input pixels -> (C, H, W) float32
+    probabilities at ``size`` (H, W; None = the logits' own), smoothed by ``smoothing_sigma``
+    input pixels. Smoothed where the logits are and only then resized: at the child's stride 4
+    that is 16x fewer pixels to blur, with the same labels on 99.5 % of the pixels or more
+    (bench/results/detection_speed.md)."""
     height, width = logits.shape[2:]
     h, w = size or (height, width)
     if not smoothing_sigma:
@@ -256,10 +261,29 @@ def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = 
     # channel axis of a single one, hence the reshape
     probabilities = np.ascontiguousarray(torch.softmax(logits, dim=1)[0].permute(1, 2, 0).numpy())
     channels = probabilities.shape[2]
-    smoothed = cv2.GaussianBlur(probabilities, (0, 0), smoothing_sigma)
+    smoothed = cv2.GaussianBlur(probabilities, (0, 0), smoothing_sigma / stride)
     if (h, w) != (height, width):
         smoothed = cv2.resize(smoothed, (w, h), interpolation=cv2.INTER_LINEAR)
     return np.ascontiguousarray(smoothed.reshape(h, w, channels).transpose(2, 0, 1))
+
+
+@torch.inference_mode()
+def network_logits(model: torch.nn.Module, image: np.ndarray, input_size: tuple[int, int]) -> tuple[torch.Tensor, float]:
+    """RGB uint8 (H, W, 3) -> (the network's (1, C, h, w) float32 logits for the image resized to
+    ``input_size`` (width, height), input pixels per logit): a Segmenter's at its head's stride,
+    any other network's as its forward gives them. bf16: a network held in bf16 as it is, any
+    other under autocast."""
+    width, height = input_size
+    resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    x = normalise(torch.from_numpy(resized[None])).contiguous(memory_format=torch.channels_last)
+    forward = model.logits if isinstance(model, Segmenter) else model
+    parameter = next(model.parameters(), None)
+    if parameter is not None and parameter.dtype == torch.bfloat16:
+        logits = forward(x.to(torch.bfloat16)).float()
+    else:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            logits = forward(x).float()
+    return logits, height / logits.shape[2]
 
 
 class ChildModel:
@@ -267,6 +291,8 @@ class ChildModel:
 
     def __init__(self, model: Segmenter, labels: dict[int, str], input_size: tuple[int, int], version: int = 0,
                  smoothing_sigma: float = SMOOTHING_SIGMA):
+        """``model``: run as it is given (a live trainer's network is evaluated in place);
+        ``load`` gives a network of its own, folded and in bf16."""
         self.model = model.eval().to(memory_format=torch.channels_last)
         self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
         self.smoothing_sigma = check_smoothing_sigma(smoothing_sigma)
@@ -282,6 +308,9 @@ class ChildModel:
             arch = payload["architecture"]
             model = Segmenter(arch["backbone"], int(arch["num_classes"]), int(arch["head_channels"]))
             model.load_state_dict(payload["state_dict"], strict=True)
+            # for inference only: batch norm folded into the convolutions, weights in bf16 (the
+            # precision autocast ran them at): up to a tenth less time, the same labels
+            model = fold_batchnorm(model.eval()).to(torch.bfloat16)
             size = tuple(input_size or detection_input_size(tuple(payload["config"]["train_size"]),
                                                             detection_scale))
             labels = {int(k): str(v) for k, v in payload["labels"].items()}
@@ -290,18 +319,14 @@ class ChildModel:
                                   f"{str(error).splitlines()[0]}") from None
         return cls(model, labels, size, int(payload["version"]), smoothing_sigma)
 
-    @torch.inference_mode()
     def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or
         at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the
-        instance detector works on); smoothed by ``smoothing_sigma`` at the input size."""
-        h, w = image.shape[:2]
+        instance detector works on); smoothed by ``smoothing_sigma`` input pixels."""
+        logits, stride = network_logits(self.model, image, self.input_size)
         width, height = self.input_size
-        resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-        x = normalise(torch.from_numpy(resized[None])).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            logits = self.model(x).float()
-        return class_probabilities(logits, None if at_input_size else (h, w), self.smoothing_sigma)
+        return class_probabilities(logits, (height, width) if at_input_size else image.shape[:2],
+                                   self.smoothing_sigma, stride)
 
     def probabilities_at_input_size(self, image: np.ndarray) -> np.ndarray:
         return self.probabilities(image, at_input_size=True)

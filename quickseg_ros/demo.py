@@ -298,7 +298,8 @@ def main(argv=None) -> None:
                                     ("tutor_annotator", "torch_threads", 1),
                                     ("detection_server", "torch_threads", 1),
                                     # the rendered tote's camera sees items smaller than the turntable's
-                                    # (bench/results/child.md, "Detection scale")
+                                    # (bench/results/child.md, "Detection scale"); 1.5, not the 1.75 of
+                                    # a server with 2 cores to itself: here the trainer shares them
                                     ("detection_server", "detection_scale", 1.5),
                                     ("child_trainer", "checkpoint_interval_s", 60.0), *overrides],
                          env=env, log_level="warn", echo=False)

@@ -93,14 +93,33 @@ def fuse(mask: np.ndarray, tutor_box: Optional[Box], mask_priority: float, box_p
     return Fused(fused, box_m, box_b, final, rule)
 
 
+def enclosing_box(boxes: Sequence[Box]) -> Box:
+    """The smallest box that holds all of ``boxes`` (at least one)."""
+    x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+    x1, y1 = max(b[0] + b[2] for b in boxes), max(b[1] + b[3] for b in boxes)
+    return x0, y0, x1 - x0, y1 - y0
+
+
 def best_tutor_box(boxes: Sequence[Box], scores: Sequence[float], mask: np.ndarray) -> tuple[Optional[Box], float]:
-    """The tutor box of a single-item image: the one that overlaps the mask's box most, or
-    the highest-scoring one when the mask is empty or overlaps none."""
+    """The tutor box of a single-item image: the one that overlaps the mask's box most, or the
+    box around all of those that overlap it where that agrees with the mask's box better (a
+    single item that the box head sees as parts: the toilet brush's head and handle came as 2-4
+    boxes, each at IoU 0.1-0.3 with a good mask's box, their enclosing box at 0.3-0.86), or the
+    highest-scoring one when the mask is empty or overlaps none. Its score is the best of the
+    boxes it is made of."""
     if len(boxes) == 0:
         return None, 0.0
     box_m = mask_box(mask > 0)
     overlaps = [box_iou(box_m, tuple(b)) for b in boxes]
-    best = int(np.argmax(overlaps)) if max(overlaps) > 0 else int(np.argmax(scores))
+    if max(overlaps) <= 0:
+        best = int(np.argmax(scores))
+        return tuple(int(v) for v in boxes[best]), float(scores[best])
+    best = int(np.argmax(overlaps))
+    parts = [k for k, overlap in enumerate(overlaps) if overlap > 0]
+    if len(parts) > 1:
+        whole = enclosing_box([tuple(int(v) for v in boxes[k]) for k in parts])
+        if box_iou(box_m, whole) > overlaps[best]:
+            return whole, float(max(scores[k] for k in parts))
     return tuple(int(v) for v in boxes[best]), float(scores[best])
 
 

@@ -84,10 +84,22 @@ def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Seq
     padded to a multiple of ``multiple`` (the tutor's stride), and as tall as the tiles need,
     padded to a multiple of ``height_step`` (default ``multiple``): few distinct heights, few
     input shapes for the tutor (oneDNN prepares each new shape once, at a cost)."""
+    pieces = []
+    for mask in masks:
+        x, y, bw, bh = cv2.boundingRect(mask.view(np.uint8) if mask.dtype == bool else mask.astype(np.uint8))
+        pieces.append((x, y, mask[y:y + bh, x:x + bw]))
+    return pieces_mosaic(image, pieces, class_ids, margin, gap, multiple, height_step)
+
+
+def pieces_mosaic(image: np.ndarray, pieces: Sequence[tuple[int, int, np.ndarray]], class_ids: Sequence[int],
+                  margin: int = 4, gap: int = 16, multiple: int = 32,
+                  height_step: Optional[int] = None) -> tuple[np.ndarray, list[Tile]]:
+    """masked_mosaic of masks given as (x, y, the mask cut to its box at x, y): what connected
+    components give at once, with no whole-frame mask per piece to make and scan again."""
     h, w = image.shape[:2]
     regions = []
-    for mask in masks:
-        x, y, bw, bh = cv2.boundingRect(mask.astype(np.uint8))
+    for x, y, crop in pieces:
+        bh, bw = crop.shape
         x0, y0 = max(0, x - margin), max(0, y - margin)
         regions.append((x0, y0, min(w, x + bw + margin) - x0, min(h, y + bh + margin) - y0))
     width = -(-w // multiple) * multiple
@@ -95,9 +107,11 @@ def masked_mosaic(image: np.ndarray, masks: Sequence[np.ndarray], class_ids: Seq
     step = height_step or multiple
     mosaic = np.zeros((max(step, -(-height // step) * step), width, 3), np.uint8)
     tiles = []
-    for class_id, mask, (x0, y0, rw, rh), (mx, my) in zip(class_ids, masks, regions, corners):
-        window = (slice(y0, y0 + rh), slice(x0, x0 + rw))
-        cv2.copyTo(image[window], mask[window].astype(np.uint8), mosaic[my:my + rh, mx:mx + rw])
+    for class_id, (x, y, crop), (x0, y0, rw, rh), (mx, my) in zip(class_ids, pieces, regions, corners):
+        bh, bw = crop.shape
+        target = mosaic[my + y - y0:my + y - y0 + bh, mx + x - x0:mx + x - x0 + bw]
+        cv2.copyTo(image[y:y + bh, x:x + bw], crop.view(np.uint8) if crop.dtype == bool else crop.astype(np.uint8),
+                   target)
         tiles.append(Tile(int(class_id), x0, y0, rw, rh, mx, my))
     return mosaic, tiles
 
@@ -123,15 +137,18 @@ def boxes_per_tile(tiles: Sequence[Tile], boxes: np.ndarray,
 
 
 def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
-                     min_pixels: int, duplicate_iou: float = 0.5) -> list[tuple[np.ndarray, float]]:
+                     min_pixels: int, duplicate_iou: float = 0.5,
+                     components_with_stats: Optional[tuple] = None) -> list[tuple[np.ndarray, float]]:
     """One class's mask -> instance masks, one connected component at a time: a component
     that holds two or more of the tutor's boxes (touching items of one class) is split among
     them, each pixel to the box whose centre is nearest in units of its size, so pixels shared
     by overlapping boxes belong to one instance; a component with one box or none stays whole
     (the tutor's boxes are used only where they add information: on these benchmarks a
-    split on every box cut single items apart)."""
-    binary = class_mask.astype(np.uint8)
-    count, components, stats, _ = cv2.connectedComponentsWithStats(binary)
+    split on every box cut single items apart). ``components_with_stats``: what
+    cv2.connectedComponentsWithStats gave for ``class_mask``, where the caller has it already."""
+    if components_with_stats is None:
+        components_with_stats = cv2.connectedComponentsWithStats(class_mask.astype(np.uint8))
+    count, components, stats, _ = components_with_stats
     boxes = np.asarray(boxes, np.int64).reshape(-1, 4)
     scores = np.asarray(scores, np.float64).reshape(-1)
     order = np.argsort(-scores, kind="stable")
@@ -215,18 +232,20 @@ class InstanceDetector:
             wanted = set(target_labels)
             present = [c for c in present if self.labels.get(c) in wanted]
         masks = [class_map == c for c in present]
+        # each class mask's connected pieces, found once: for the mosaic and for the split
+        pieces_of = [cv2.connectedComponentsWithStats(mask.view(np.uint8)) for mask in masks]
         box_sets = []
         if masks and self.mosaic:
-            pieces, owners = [], []  # each class's connected pieces, and the class index of each
-            for k, mask in enumerate(masks):
-                count, components, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8))
+            pieces, owners = [], []  # each class's connected pieces (x, y, cut mask), the class index of each
+            for k, (count, components, stats, _) in enumerate(pieces_of):
                 for c in range(1, count):
-                    if stats[c, cv2.CC_STAT_AREA] >= min_pixels:  # smaller ones make no instance
-                        pieces.append(components == c)
+                    x, y, bw, bh, area = stats[c]
+                    if area >= min_pixels:  # smaller ones make no instance
+                        pieces.append((int(x), int(y), components[y:y + bh, x:x + bw] == c))
                         owners.append(k)
             box_sets = [(np.zeros((0, 4)), np.zeros(0)) for _ in masks]
             if pieces:
-                mosaic, tiles = masked_mosaic(image, pieces, [present[k] for k in owners],
+                mosaic, tiles = pieces_mosaic(image, pieces, [present[k] for k in owners],
                                               height_step=self.mosaic_height_step)
                 (boxes, scores), = self.find_boxes([mosaic])
                 for k, (tile_boxes, tile_scores) in zip(owners, boxes_per_tile(tiles, boxes, scores)):
@@ -236,9 +255,10 @@ class InstanceDetector:
             box_sets = self.find_boxes([np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks])
         instance_labels = np.zeros(class_map.shape, np.uint16)
         found = [(0, 0.0)]  # instance id k -> (class id, score)
-        for class_id, mask, (boxes, scores) in zip(present, masks, box_sets):
+        for class_id, mask, (boxes, scores), pieces_with_stats in zip(present, masks, box_sets, pieces_of):
             confidence = probabilities[class_id]
-            for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, min_pixels):
+            for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, min_pixels,
+                                                      components_with_stats=pieces_with_stats):
                 score = box_score * float(confidence[pixels].mean())
                 if score >= min_score:
                     instance_labels[pixels] = len(found)

@@ -13,6 +13,7 @@ from functools import lru_cache
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 
 class BasicBlock(nn.Module):
@@ -158,6 +159,26 @@ class PaperHead(nn.Module):
         return self.merge(torch.cat(interpolated, dim=1))
 
 
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """Each batch norm that follows a convolution folded into it (in place; returns ``model``):
+    the same function in eval mode, one pass over the activations fewer, for inference only (a
+    folded network has no batch statistics left to train)."""
+    for module in list(model.modules()):  # a list: the loop replaces modules as it goes
+        if isinstance(module, nn.Sequential):
+            layers = list(module)
+            for k in range(len(layers) - 1):
+                if isinstance(layers[k], nn.Conv2d) and isinstance(layers[k + 1], nn.BatchNorm2d):
+                    module[k] = fuse_conv_bn_eval(layers[k].eval(), layers[k + 1].eval())
+                    module[k + 1] = nn.Identity()
+        elif isinstance(module, (BasicBlock, Bottleneck)):
+            for k in (1, 2, 3):
+                conv, norm = getattr(module, f"conv{k}", None), getattr(module, f"bn{k}", None)
+                if isinstance(conv, nn.Conv2d) and isinstance(norm, nn.BatchNorm2d):
+                    setattr(module, f"conv{k}", fuse_conv_bn_eval(conv.eval(), norm.eval()))
+                    setattr(module, f"bn{k}", nn.Identity())
+    return model
+
+
 IMAGE_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 IMAGE_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
@@ -231,9 +252,13 @@ class Segmenter(nn.Module):
     def num_classes(self) -> int:
         return self.classifier.out_channels
 
+    def logits(self, x):
+        """The classifier's logits at the head's stride (4): what inference works on, as the
+        probabilities are smoothed and brought to any size more cheaply there."""
+        return self.classifier(self.head(self.backbone(x)))
+
     def forward(self, x):
-        logits = self.classifier(self.head(self.backbone(x)))
-        return upsample_bilinear(logits, x.shape[-2:])
+        return upsample_bilinear(self.logits(x), x.shape[-2:])
 
     def freeze_backbone_batchnorm(self, frozen_stages: int = 0) -> None:
         """As the paper: the backbone's BN statistics and affine parameters stay as pretrained

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from .fusion import mask_box
-from .networks import Tutor, decode_boxes, normalise
+from .networks import Tutor, decode_boxes, fold_batchnorm, normalise
 from .tutor_data import crop_region, zoom_region
 
 CHECKPOINT_FORMAT = "quickseg-tutor"
@@ -110,11 +110,19 @@ class TutorModel:
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the tutor network: "
                                   f"{str(error).splitlines()[0]}") from None
-        return cls(network, tuple(payload["input_size"]), payload.get("metadata", {}))
+        # for inference only: batch norm folded into the convolutions, and where the CPU has
+        # bf16, weights held in it (the precision autocast ran them at) instead of cast per call
+        network = fold_batchnorm(network.eval())
+        model = cls(network, tuple(payload["input_size"]), payload.get("metadata", {}))
+        if model.use_bf16:
+            model.network = model.network.to(torch.bfloat16)
+        return model
 
     def _forward(self, batch: np.ndarray) -> dict:
         """(N, H, W, 3) uint8, H and W multiples of 32 -> the network's raw outputs (bf16 where it can)."""
         x = normalise(torch.from_numpy(batch)).contiguous(memory_format=torch.channels_last)
+        if self.network.mask_out.weight.dtype == torch.bfloat16:
+            return self.network(x.to(torch.bfloat16))
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.use_bf16):
             return self.network(x)
 

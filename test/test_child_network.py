@@ -3,7 +3,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from quickseg_ros.networks import BACKBONES, PaperHead, ResNet, Segmenter, upsample_bilinear
+from quickseg_ros.networks import BACKBONES, PaperHead, ResNet, Segmenter, fold_batchnorm, upsample_bilinear
 
 
 def test_backbones_give_the_four_stages_at_strides_4_to_32():
@@ -105,3 +105,33 @@ def test_upsampling_with_no_backward_to_come_is_interpolate_itself():
     with torch.no_grad():
         assert torch.equal(upsample_bilinear(x.requires_grad_(True), (12, 16)),
                            F.interpolate(x, size=(12, 16), mode="bilinear", align_corners=False))
+
+
+@pytest.mark.parametrize("backbone", ["resnet18_half", "resnet50"])
+def test_folding_batchnorm_into_the_convolutions_keeps_the_networks_function(backbone):
+    torch.manual_seed(0)
+    model = Segmenter(backbone, num_classes=3, head_channels=16)
+    for module in model.modules():  # statistics and affines that are not the identity
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.2, 0.2)
+    model.eval()
+    x = torch.randn(2, 3, 64, 96)
+    with torch.no_grad():
+        expected = model(x)
+        folded = fold_batchnorm(model)
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+        got = folded(x)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
+
+
+def test_segmenter_logits_are_its_output_before_the_last_upsampling():
+    model = Segmenter("resnet18_half", num_classes=4, head_channels=16).eval()
+    x = torch.randn(1, 3, 96, 128)
+    with torch.no_grad():
+        logits = model.logits(x)
+        assert logits.shape == (1, 4, 24, 32)
+        torch.testing.assert_close(F.interpolate(logits, size=(96, 128), mode="bilinear", align_corners=False),
+                                   model(x))

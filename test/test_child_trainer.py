@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from quickseg_ros.child import (ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio,
+from quickseg_ros.child import (ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
                                 detection_input_size)
-from quickseg_ros.networks import Tutor
+from quickseg_ros.networks import Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
 TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
@@ -56,6 +56,47 @@ def test_learns_grows_a_class_in_place_and_keeps_the_old_ones():
     assert miou(trainer, rng, [3]) > 0.5
     assert miou(trainer, rng, [1, 2]) > before - 0.1
     assert trainer.state.iteration == 240 and trainer.state.images_seen == 960
+
+
+def test_a_step_after_an_evaluation_trains_the_heads_batch_norm_as_before_it():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})
+    trainer.train_step(*toy_batch(rng, [1, 2]))
+    head_norm = trainer.model.head.merge[1]
+    backbone_norm = trainer.model.backbone.stem[1]
+    frozen_mean = backbone_norm.running_mean.clone()
+    ChildModel(trainer.model, trainer.state.labels, (64, 48)).probabilities(toy_batch(rng, [1])[0][0])
+    assert not trainer.model.training  # an evaluation leaves the network in eval mode ...
+    head_mean = head_norm.running_mean.clone()
+    trainer.train_step(*toy_batch(rng, [1, 2]))
+    # ... and the next step learns from batch statistics again, the backbone's BN still frozen
+    assert trainer.model.training and head_norm.training and not backbone_norm.training
+    assert not torch.equal(head_norm.running_mean, head_mean)
+    assert torch.equal(backbone_norm.running_mean, frozen_mean)
+
+
+def test_a_loaded_child_runs_folded_in_bf16_and_labels_as_the_trained_network(tmp_path):
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})
+    for _ in range(60):
+        trainer.train_step(*toy_batch(rng, [1, 2]))
+    loaded = ChildModel.load(trainer.save(tmp_path))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in loaded.model.modules())
+    assert {p.dtype for p in loaded.model.parameters()} == {torch.bfloat16}
+    trainer.model.eval()
+    for _ in range(3):
+        image = toy_batch(rng, [1, 2], 1)[0][0]
+        image = np.kron(image, np.ones((2, 2, 1), np.uint8))  # a 128x96 camera image
+        with torch.no_grad():  # the reference: fp32, full-size logits, smoothed at the input size
+            x = normalise(torch.from_numpy(image[::2, ::2][None].copy()))
+            reference = class_probabilities(trainer.model(x), (96, 128), loaded.smoothing_sigma)
+        probabilities = loaded.probabilities(image)
+        assert probabilities.shape == reference.shape == (3, 96, 128)
+        # bf16 and the smoothing at stride 4 move the labels only along the edges of the squares
+        assert np.abs(probabilities - reference).mean() < 0.03
+        assert (probabilities.argmax(axis=0) == reference.argmax(axis=0)).mean() > 0.95
 
 
 def test_resumed_trainer_continues_exactly(tmp_path):

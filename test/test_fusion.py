@@ -97,3 +97,14 @@ def test_best_tutor_box_prefers_overlap_with_the_mask():
     assert best_tutor_box(boxes, scores, MASK) == ((4, 2, 10, 8), 0.6)
     assert best_tutor_box(boxes, scores, np.zeros_like(MASK)) == ((20, 10, 5, 5), 0.9)
     assert best_tutor_box([], [], MASK) == (None, 0.0)
+
+
+def test_an_item_the_box_head_sees_as_parts_gets_the_box_around_them():
+    parts = [(4 + 2 * k, 2, 2, 8) for k in range(5)]  # five slices of the item, IoU 0.2 each
+    boxes, scores = parts + [(20, 10, 5, 5)], [0.5, 0.7, 0.6, 0.5, 0.4, 0.9]  # and one box elsewhere
+    assert best_tutor_box(boxes, scores, MASK) == ((4, 2, 10, 8), 0.7)
+    config = GateConfig(min_pixels=10)
+    assert quality_gate(fuse(MASK, best_tutor_box(boxes, scores, MASK)[0], 2, 1), 0.9, config) is None
+    assert quality_gate(fuse(MASK, parts[1], 2, 1), 0.9, config) == "mask and box disagree: IoU 0.20 < 0.30"
+    # a box that reaches out of the item would make the enclosing box worse: the best one stays
+    assert best_tutor_box([(4, 2, 10, 8), (12, 0, 10, 10)], [0.6, 0.8], MASK) == ((4, 2, 10, 8), 0.6)
