@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .networks import Segmenter, fold_batchnorm, normalise
+from .networks import Segmenter, bf16_forward, fold_batchnorm, normalise
 from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_checkpoint, save_checkpoint_atomically
 
 CHILD_FORMAT = "quickseg-child"
@@ -276,13 +276,7 @@ def network_logits(model: torch.nn.Module, image: np.ndarray, input_size: tuple[
     width, height = input_size
     resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
     x = normalise(torch.from_numpy(resized[None])).contiguous(memory_format=torch.channels_last)
-    forward = model.logits if isinstance(model, Segmenter) else model
-    parameter = next(model.parameters(), None)
-    if parameter is not None and parameter.dtype == torch.bfloat16:
-        logits = forward(x.to(torch.bfloat16)).float()
-    else:
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            logits = forward(x).float()
+    logits = bf16_forward(model.logits if isinstance(model, Segmenter) else model, model, x).float()
     return logits, height / logits.shape[2]
 
 

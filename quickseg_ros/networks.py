@@ -179,6 +179,16 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     return model
 
 
+def bf16_forward(forward, network: nn.Module, x: torch.Tensor, autocast: bool = True):
+    """``forward(x)`` for inference in bf16: a network whose weights are held in bf16 (folded at
+    load) gets its input cast to it; any other runs under autocast (fp32 with ``autocast`` off)."""
+    weight = next(network.parameters(), None)
+    if weight is not None and weight.dtype == torch.bfloat16:
+        return forward(x.to(torch.bfloat16))
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        return forward(x)
+
+
 IMAGE_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 IMAGE_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from .fusion import mask_box
-from .networks import Tutor, decode_boxes, fold_batchnorm, normalise
+from .networks import Tutor, bf16_forward, decode_boxes, fold_batchnorm, normalise
 from .tutor_data import crop_region, zoom_region
 
 CHECKPOINT_FORMAT = "quickseg-tutor"
@@ -121,10 +121,7 @@ class TutorModel:
     def _forward(self, batch: np.ndarray) -> dict:
         """(N, H, W, 3) uint8, H and W multiples of 32 -> the network's raw outputs (bf16 where it can)."""
         x = normalise(torch.from_numpy(batch)).contiguous(memory_format=torch.channels_last)
-        if self.network.mask_out.weight.dtype == torch.bfloat16:
-            return self.network(x.to(torch.bfloat16))
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.use_bf16):
-            return self.network(x)
+        return bf16_forward(self.network, self.network, x, autocast=self.use_bf16)
 
     @torch.inference_mode()
     def _run(self, batch: np.ndarray, box_threshold: float):
