@@ -53,6 +53,7 @@ test: env
 	$(VENV)/bin/python -m pytest test $(PYTEST_ARGS)
 
 bench: env
+	$(VENV)/bin/python bench/precision.py
 	$(VENV)/bin/python bench/item_store_load.py
 	$(VENV)/bin/python bench/synthesis_speed.py
 	$(VENV)/bin/python bench/tutor_table3.py

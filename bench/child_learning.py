@@ -54,7 +54,7 @@ from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_preci
                                      load_rendered_clutter, overlay, semantic_scores, tutor_box_finder)
 from quickseg_ros.clutter import ClutterConfig, ClutterWorkers, ItemView  # noqa: E402
 from quickseg_ros.instance_detection import InstanceDetector  # noqa: E402
-from quickseg_ros.networks import PSPNet, normalise  # noqa: E402
+from quickseg_ros.networks import PSPNet, cpu_has_bf16, cpu_model_name, normalise, use_bf16  # noqa: E402
 from quickseg_ros.plots import save_curves  # noqa: E402
 from quickseg_ros.progress import Progress  # noqa: E402
 from quickseg_ros.refinement import RefineConfig  # noqa: E402
@@ -167,7 +167,7 @@ class PSPNetTrainer:
     def train_step(self, images: np.ndarray, labels: np.ndarray) -> float:
         self.model.train()
         x = normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16()):
             logits = self.model(x)
         loss = F.cross_entropy(logits.float(), torch.from_numpy(labels))
         self.optimizer.zero_grad(set_to_none=True)
@@ -295,14 +295,18 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
 
 # ------------------------------------------------------------------ phases
 def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, out: dict, pictures: bool = True,
-                     ways=("mosaic", "per_class_images", "connected_components")) -> None:
+                     ways=("mosaic", "mosaic_flip", "per_class_images", "connected_components")) -> None:
     """AP50 of the paper's instance split (tutor boxes on the mosaic of masked regions) against
-    connected components, and the latency of the mosaic and of one whole masked image per class."""
+    connected components, and the latency of the mosaic (with and without the child's test-time
+    flip) and of one whole masked image per class."""
     results = {}
-    for way, mosaic in (("mosaic", True), ("per_class_images", False)):
+    flipping = ChildModel(child.model, child.labels, child.input_size, child.version, child.smoothing_sigma,
+                          test_time_flip=True)
+    for way, mosaic, segmenter in (("mosaic", True, child), ("mosaic_flip", True, flipping),
+                                   ("per_class_images", False, child)):
         if way not in ways:
             continue
-        detector = InstanceDetector(child.probabilities_at_input_size, tutor_box_finder(tutor), child.labels,
+        detector = InstanceDetector(segmenter.probabilities_at_input_size, tutor_box_finder(tutor), child.labels,
                                     mosaic=mosaic)
         detector.warm_up(scenes[0].image.shape[1::-1])  # as the detection server does when it loads a child
         detector.detect(scenes[0].image)
@@ -317,7 +321,7 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
         results[way] = {**average_precision_50(scenes, with_tutor, child.labels),
                         "latency_ms_p50": float(np.median(latencies)),
                         "latency_ms_p90": float(np.percentile(latencies, 90))}
-        if mosaic and pictures:
+        if way == "mosaic" and pictures:
             for k in range(2):
                 detection = detector.detect(scenes[k].image)
                 picture = overlay(scenes[k].image, detection.class_labels, child.labels,
@@ -331,24 +335,25 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
 
 def error_analysis(child: ChildModel, scenes) -> dict:
     """Where the child's labels go wrong, pixel by pixel: an item taken for background (missed),
-    background taken for an item (false), one item taken for another (confused); and what a
-    second, mirrored pass averaged in would give (test-time flip), with the cost of that pass."""
+    background taken for an item (false), one item taken for another (confused); and what the
+    same child with its test-time flip gives (``ChildModel(test_time_flip=True)``: a mirrored
+    pass in the same batch, averaged in), with what the flip adds to the child's time."""
+    flipping = ChildModel(child.model, child.labels, child.input_size, child.version, child.smoothing_sigma,
+                          test_time_flip=True)
     class_of = {label: class_id for class_id, label in child.labels.items()}
     plain, flipped = Confusion(max(child.labels) + 1), Confusion(max(child.labels) + 1)
     counts = {"missed": 0, "false": 0, "confused": 0, "pixels": 0}
-    present, pass_ms = set(), []
+    present, plain_ms, flip_ms = set(), [], []
     for scene in scenes:
         truth = scene.class_map(class_of)
         present.update(int(c) for c in np.unique(truth) if c)
-        probabilities = child.probabilities(scene.image)
-        mirror = np.ascontiguousarray(scene.image[:, ::-1])
-        mirrored = child.probabilities(mirror)[:, :, ::-1]
-        start = time.perf_counter()  # what a detector would add: the pass at the child's input size
-        child.probabilities_at_input_size(mirror)
-        pass_ms.append(1000 * (time.perf_counter() - start))
-        predicted = probabilities.argmax(axis=0)
+        predicted = child.probabilities(scene.image).argmax(axis=0)
         plain.add(truth, predicted)
-        flipped.add(truth, (probabilities + mirrored).argmax(axis=0))
+        flipped.add(truth, flipping.probabilities(scene.image).argmax(axis=0))
+        for model, times in ((child, plain_ms), (flipping, flip_ms)):  # what a detector runs: the input size
+            start = time.perf_counter()
+            model.probabilities_at_input_size(scene.image)
+            times.append(1000 * (time.perf_counter() - start))
         item, said_item = truth > 0, predicted > 0
         counts["missed"] += int((item & ~said_item).sum())
         counts["false"] += int((~item & said_item).sum())
@@ -356,7 +361,8 @@ def error_analysis(child: ChildModel, scenes) -> dict:
         counts["pixels"] += truth.size
     wrong = counts["missed"] + counts["false"] + counts["confused"]
     return {"miou": plain.mean_iou(sorted(present)), "miou_flip": flipped.mean_iou(sorted(present)),
-            "second_pass_ms_p50": float(np.median(pass_ms)), "wrong_fraction": wrong / counts["pixels"],
+            "second_pass_ms_p50": float(np.median(flip_ms) - np.median(plain_ms)),
+            "wrong_fraction": wrong / counts["pixels"],
             **{f"{k}_share": counts[k] / max(1, wrong) for k in ("missed", "false", "confused")}}
 
 
@@ -385,6 +391,13 @@ def with_images(row: dict) -> str:
     return f"{both_sizes(row)}, {row['images']}"
 
 
+# Every run before 2026-12-17 afternoon was on one machine, whose results did not name its bf16
+EARLIER_MACHINE = "x86_64 2-thread CPU (with bf16 in hardware: AMX)"
+# report section heading -> the phase whose results it shows
+SECTION_PHASES = {"## Detection scale": "scales", "## Instances": "instances", "## Where the child errs": "errors",
+                  "## No forgetting: ": "forget", "## Design choices": "choices", "## Table IV: ": "table4"}
+
+
 def earlier_quick_runs(results: dict) -> list[dict]:
     """The quick curves of earlier defaults, newest first (child.json once kept only one)."""
     before = results.get("quick_before") or []
@@ -397,8 +410,8 @@ def write_report(results: dict) -> None:
     cells = results["cells"]
     lines = ["# The child on this machine: quick learning, Table IV, forgetting, instances, speed", "",
              f"Measured by `bench/child_learning.py` on {results['machine']} ({results['threads']} torch threads), "
-             f"{results['date']}. Training at {TRAIN_SIZE[0]}x{TRAIN_SIZE[1]}, batch {BATCH}, bf16 autocast + "
-             "channels_last; the clock counts training and waits for synthesis, never evaluation.", "",
+             f"{results['date']}. Training at {TRAIN_SIZE[0]}x{TRAIN_SIZE[1]}, batch {BATCH}, "
+             f"{'bf16 autocast' if results.get('bf16', True) else 'fp32'} + channels_last; the clock counts training and waits for synthesis, never evaluation.", "",
              f"Teaching: the shipped tutor annotated {results['teaching']['annotated']} single-item images "
              "(turntable views of the 8 rendered items, platform composites of the photos of the 16 other novel "
              f"items), its gate accepted {results['teaching']['accepted']}; only those reach a child. As in a "
@@ -430,6 +443,10 @@ def write_report(results: dict) -> None:
                   "did); the second at the input size the cell's detection server uses (its `detection_scale`, "
                   "chosen in \"Detection scale\" below): the rendered tote's camera sees items smaller than the "
                   "turntable cameras did."]
+        pspnet_machine = results.get("machines", {}).get("pspnet_quick", EARLIER_MACHINE)
+        if results.get("pspnet_quick") and pspnet_machine != results["machine"]:
+            lines += ["", f"The PSPNet column was measured on another machine, {pspnet_machine}: the same minutes, "
+                      "not the same images."]
         lines += ["", "![quick learning](child_quick_learning.png)", ""]
         for before in earlier_quick_runs(results):  # newest first
             kind = "the same defaults" if "their previous run" in before["setup"] else "with earlier defaults"
@@ -497,12 +514,16 @@ def write_report(results: dict) -> None:
     if "instances" in results:
         lines += ["## Instances (each test's child at its last quick-learning mark, at its detection scale)", "",
                   "| test set | mask AP50 tutor boxes | box AP50 tutor boxes | mask AP50 connected components | "
-                  "box AP50 connected components | detection ms p50 / p90, mosaic | same, one masked image per class |",
-                  "|---|---|---|---|---|---|---|"]
+                  "box AP50 connected components | detection ms p50 / p90, mosaic | the same with the child's "
+                  "test-time flip (mask / box AP50, ms p50 / p90) | one masked image per class |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name, r in results["instances"].items():
             m, c, b = r["mosaic"], r["connected_components"], r["per_class_images"]
+            f = r.get("mosaic_flip")
+            flip = (f"{f['mask_ap50']:.1f} / {f['box_ap50']:.1f}, {f['latency_ms_p50']:.0f} / "
+                    f"{f['latency_ms_p90']:.0f}" if f else "-")
             lines.append(f"| {name} | {m['mask_ap50']:.1f} | {m['box_ap50']:.1f} | {c['mask_ap50']:.1f} | "
-                         f"{c['box_ap50']:.1f} | {m['latency_ms_p50']:.0f} / {m['latency_ms_p90']:.0f} | "
+                         f"{c['box_ap50']:.1f} | {m['latency_ms_p50']:.0f} / {m['latency_ms_p90']:.0f} | {flip} | "
                          f"{b['latency_ms_p50']:.0f} / {b['latency_ms_p90']:.0f} (AP50 {b['mask_ap50']:.1f}) |")
         scales = ", ".join(f"{name} {r.get('detection_scale', 1.0):g}" for name, r in results["instances"].items())
         lines += ["", f"Detection scales: {scales}. "
@@ -519,26 +540,29 @@ def write_report(results: dict) -> None:
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
     if "errors" in results:
-        lines += ["## Where the child errs, and a test-time flip (tried, not kept)", "",
+        lines += ["## Where the child errs, and the test-time flip", "",
                   "Each test's quick child at its detection scale, all 30 scenes. Of the pixels it labels wrong: "
                   "an item taken for background (missed), background taken for an item (false), one item taken "
-                  "for another (confused). Beside it the mIoU with a second pass on the mirrored image averaged "
-                  "in, and what that pass costs.", "",
-                  "| test set | child input | pixels wrong | missed | false | confused | mIoU | mIoU with a "
-                  "flipped second pass | second pass ms p50 |", "|---|---|---|---|---|---|---|---|---|"]
+                  "for another (confused). Beside it the mIoU of the same child with its test-time flip "
+                  "(`ChildModel(test_time_flip=True)`, the detection server's `test_time_flip`: the mirrored "
+                  "image in the same batch, the two passes' probabilities averaged), and the child's time it "
+                  "adds at its input size.", "",
+                  "| test set | child input | pixels wrong | missed | false | confused | mIoU | mIoU with the "
+                  "test-time flip | flip adds, ms p50 |", "|---|---|---|---|---|---|---|---|---|"]
         for name, e in results["errors"].items():
             lines.append(f"| {name} | {e['size'][0]}x{e['size'][1]} | {100 * e['wrong_fraction']:.1f}% | "
                          f"{100 * e['missed_share']:.0f}% | {100 * e['false_share']:.0f}% | "
                          f"{100 * e['confused_share']:.0f}% | {e['miou']:.1f} | {e['miou_flip']:.1f} | "
                          f"{e['second_pass_ms_p50']:.0f} |")
         gains = [e["miou_flip"] - e["miou"] for e in results["errors"].values()]
-        with_flip = [f"{name} {results['instances'][name]['mosaic']['latency_ms_p50'] + e['second_pass_ms_p50']:.0f}"
-                     for name, e in results["errors"].items() if name in results.get("instances", {})]
-        lines += ["", f"The flip adds {min(gains):+.1f} to {max(gains):+.1f} mIoU for a second child pass "
-                  + (f"(detection p50 with it, from \"Instances\" above: {', '.join(with_flip)} ms, against "
-                     "150 ms)" if with_flip else "") + ": not kept, a small gain for the child's cost doubled. "
-                  "Measured on " + "; ".join(f"{name}: {e['child']}" for name, e in results["errors"].items())
-                  + ".", ""]
+        with_flip = [f"{name} {r['mosaic_flip']['latency_ms_p50']:.0f} / {r['mosaic_flip']['latency_ms_p90']:.0f}"
+                     for name, r in results.get("instances", {}).items() if "mosaic_flip" in r]
+        lines += ["", f"The flip adds {min(gains):+.1f} to {max(gains):+.1f} mIoU"
+                  + (f"; the whole detection with it (\"Instances\" above) takes {', '.join(with_flip)} ms p50 / "
+                     "p90, against the 150 ms budget" if with_flip else "")
+                  + ". It is off by default (`config/detection_server.yaml`): a cell whose detection has the "
+                  "time turns it on. Measured on "
+                  + "; ".join(f"{name}: {e['child']}" for name, e in results["errors"].items()) + ".", ""]
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
@@ -608,6 +632,12 @@ def write_report(results: dict) -> None:
                   "min to the 24-item child", "",
                   "Change of the old items' mIoU from the arrival to 4 minutes later: "
                   + ", ".join(f"{n} {v:+.1f}" for n, v in old["change"].items()) + " points.", ""]
+    # a section kept from a run on another machine says so under its heading
+    for prefix, key in SECTION_PHASES.items():
+        machine = results.get("machines", {}).get(key, EARLIER_MACHINE)
+        heading = next((k for k, line in enumerate(lines) if line.startswith(prefix)), None)
+        if heading is not None and machine != results["machine"]:
+            lines[heading + 2:heading + 2] = [f"*Kept from an earlier run on another machine: {machine}.*", ""]
     (RESULTS / "child.md").write_text("\n".join(lines) + "\n")
 
 
@@ -746,8 +776,14 @@ def main(argv=None) -> int:
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
     if results and "cells" not in results:  # the earlier layout: one child for both tests, 24 items
         results = {"previous_layout": {k: results[k] for k in ("table4", "forget", "date") if k in results}}
+    # the machine of the results kept from earlier runs (before 2026-12-17 all on one with AMX-bf16)
+    previous_machine = results.get("machine", "")
+    if previous_machine and "bf16" not in previous_machine:
+        previous_machine = EARLIER_MACHINE
     results.update({
-        "machine": f"{platform.machine()} {torch.get_num_threads()}-thread CPU", "threads": torch.get_num_threads(),
+        "machine": f"{cpu_model_name()}, {platform.machine()}, {torch.get_num_threads()} threads "
+                   f"({'with' if cpu_has_bf16() else 'without'} bf16 in hardware)",
+        "threads": torch.get_num_threads(), "bf16": use_bf16(),
         "date": time.strftime("%Y-%m-%d"),
         "cells": {name: {"items": items, "description": desc} for name, (items, _, desc) in cells.items()}})
     cells = {name: cell for name, cell in cells.items() if name in chosen}
@@ -755,6 +791,8 @@ def main(argv=None) -> int:
     taught, counts = teaching_set(tutor, needed={item for items, _, _ in cells.values() for item in items})
     print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
     phases = args.phases.split(",")
+    for phase in phases:  # which machine each phase's results come from (the report names others)
+        results.setdefault("machines", {})[phase] = results["machine"]
     trains = bool(set(phases) & {"quick", "forget", "table4", "choices", "pspnet_quick"})
     if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
         # the report's teaching figures: those of the newest children, counting every item where they can
@@ -782,6 +820,8 @@ def main(argv=None) -> int:
             setup = results.get("quick_setup", EARLIER_QUICK_SETUP)
             if setup == QUICK_SETUP:
                 setup += f" (the same defaults, their previous run, {results.get('quick_date', 'an earlier day')})"
+            if previous_machine and previous_machine != results["machine"]:
+                setup += f", on another machine: {previous_machine}"
             results["quick_before"] = [{"setup": setup, "rows": results.pop("quick")},
                                        *earlier_quick_runs(results)][:6]
         results["quick_date"] = time.strftime("%Y-%m-%d %H:%M")

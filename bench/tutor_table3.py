@@ -25,10 +25,11 @@ sys.path.insert(0, str(ROOT))
 from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
 from quickseg_ros.fusion import mask_box  # noqa: E402
 from quickseg_ros.refinement import RefineConfig  # noqa: E402
+from quickseg_ros.networks import cpu_has_bf16, cpu_model_name, use_bf16  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, TutorModel  # noqa: E402
 from quickseg_ros.tutor_data import Augmentations, load_split  # noqa: E402
 from quickseg_ros.tutor_eval import (annotation_segmenter, background_subtraction, composite_test_set,  # noqa: E402
-                                     otsu_threshold, rendered_test_set, score_masks)
+                                     otsu_threshold, rendered_test_set, score_masks, MaskErrors)  # noqa: E402
 from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
 
 
@@ -61,9 +62,9 @@ def main() -> None:
     composites = composite_test_set(options.data)
     rows = []
 
-    def evaluate(name, segment, budget, accepted=None):
-        r = score_masks(rendered, segment)
-        c = score_masks(composites, segment)
+    def evaluate(name, segment, budget, accepted=None, errors=(None, None)):
+        r = score_masks(rendered, segment, errors[0])
+        c = score_masks(composites, segment, errors[1])
         gate = f"{100 * np.mean(accepted):.0f}%" if accepted else "-"
         rows.append((name, budget, *r, *c, gate))
         print(f"{name:<28} rendered mask {r[0]:5.1f} box {r[1]:5.1f} | composites mask {c[0]:5.1f} box {c[1]:5.1f}",
@@ -87,17 +88,19 @@ def main() -> None:
             evaluate(f"tutor, {name}", annotation_segmenter(model, accepted, refine=None, mask_threshold=0.5),
                      f"{options.backbone}, {options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
     speed_ms = unrefined_speed_ms = float("nan")
+    shipped_errors = (None, None)
     known_rows = []
     known_views = rendered_test_set(options.data, split="known")
     if SHIPPED_TUTOR.exists():
         shipped = TutorModel.load(SHIPPED_TUTOR)
         meta = shipped.metadata
         accepted, unrefined = [], []
+        shipped_errors = (MaskErrors(), MaskErrors())
         evaluate(f"shipped tutor (all augmentations), mask refined by GrabCut (band {RefineConfig().band} px: "
                  "the annotator's default)", annotation_segmenter(shipped, accepted),
                  f"{shipped.network.backbone.name}, {meta.get('training_data', {}).get('minutes', '?')} min, "
                  f"{meta.get('images_seen', '?')} images",
-                 accepted)
+                 accepted, shipped_errors)
         evaluate(f"shipped tutor, its mask as it is (no refinement; threshold {MASK_THRESHOLD:g})",
                  annotation_segmenter(shipped, unrefined, refine=None), "same", unrefined)
         evaluate("shipped tutor, its mask as it is, threshold 0.5",
@@ -129,7 +132,8 @@ def main() -> None:
     options.out.parent.mkdir(parents=True, exist_ok=True)
     lines = [
         "# Tutor label quality on novel items (the paper's Table III)", "",
-        f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
+        f"Machine: {cpu_model_name()} ({platform.machine()}, {'with' if cpu_has_bf16() else 'without'} bf16 in "
+        f"hardware: the networks in {'bf16' if use_bf16() else 'fp32'}), {torch.get_num_threads()} torch threads, "
         f"torch {torch.__version__}. Produced by `python bench/tutor_table3.py`.", "",
         f"Test sets (novel items only, never used in training): **rendered** = {len(rendered)} rendered turntable "
         f"views of the 4 novel rendered items (exact masks); **composites** = {len(composites)} cut-outs of the other "
@@ -154,6 +158,27 @@ def main() -> None:
                   "| mask threshold | known items' views, mask mIoU | box mIoU |", "|---|---|---|"]
         lines += [f"| {t:g} | {m:.1f} | {b:.1f} |" for t, m, b in known_rows]
         lines += [""]
+    if shipped_errors[0] is not None:
+        rendered_errors, composite_errors = shipped_errors
+        elevations = json.loads((options.data / "rendered_dev" / "manifest.json").read_text())["teach"][
+            "elevations_deg"]
+        by_camera = rendered_errors.by("camera")
+        lines += ["Where the shipped tutor's labels (the first tutor row) go wrong. Per turntable camera, "
+                  "rendered views (mask mIoU over the 4 novel rendered items):", "",
+                  "| camera | " + " | ".join(by_camera) + " |", "|---|" + "---|" * len(by_camera),
+                  "| elevation (degrees) | " + " | ".join(f"{elevations[int(c[3:])]:g}" if c[3:].isdigit() and
+                                                          int(c[3:]) < len(elevations) else "?"
+                                                          for c in by_camera) + " |",
+                  "| mask mIoU | " + " | ".join(f"{v:.1f}" for v in by_camera.values()) + " |", "",
+                  "Per item: rendered " + ", ".join(f"{k} {v:.1f}" for k, v in rendered_errors.by("item").items())
+                  + "; composites, the five worst " + ", ".join(
+                      f"{k} {v:.1f}" for k, v in sorted(composite_errors.by("item").items(), key=lambda kv: kv[1])[:5])
+                  + ".", "",
+                  f"Of the wrong pixels, platform taken for the item (too much) rather than item missed: "
+                  f"{100 * rendered_errors.too_much_share():.0f} % on the rendered views, "
+                  f"{100 * composite_errors.too_much_share():.0f} % on the composites. On the rendered views "
+                  "that was, by eye on 2026-12-17, mostly the item's shadow and the platform next to its base, worst from the low "
+                  "cameras, and the duct tape's hole.", ""]
     if speed_ms == speed_ms:
         lines += [f"Annotation speed (mask + box + refinement + fusion + gate, batches of 5 camera frames, 640x480): "
                   f"**{speed_ms:.0f} ms per image = {1000 / speed_ms:.1f} images/s** against the 6 images/s the cell "

@@ -13,7 +13,7 @@ child_trainer:
     lr_step_iterations: 2000
     lr_gamma: 0.5
     frozen_stages: 0          # stem + this many stages frozen (faster steps, lower mIoU here)
-    bf16: true
+    precision: auto           # bf16 where the CPU computes it (AVX512-BF16, AMX), else fp32; or bf16 / fp32
     hard_pixel_fraction: 1.0   # loss over the hardest share of pixels (hard example mining); 1 = all
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5

@@ -16,4 +16,7 @@ detection_server:
     # the child's input is enlarged by it (the rendered tote: 1.75, bench/results/child.md)
     detection_scale: 1.0
     smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
+    # a second child pass on the mirrored image, averaged in: more mIoU for the time of that pass
+    # (bench/results/child.md, "Test-time flip"); on where the detection has the time for it
+    test_time_flip: false
     torch_threads: 0

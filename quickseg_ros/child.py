@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .networks import Segmenter, bf16_forward, fold_batchnorm, normalise
+from .networks import Segmenter, bf16_forward, fold_batchnorm, normalise, use_bf16
 from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_checkpoint, save_checkpoint_atomically
 
 CHILD_FORMAT = "quickseg-child"
@@ -43,7 +43,10 @@ class ChildConfig:
     # child start always brings its head. Measured: the tutor's head is a worse start than a
     # fresh one (35.0 against 41.1 mIoU on the rendered tote, bench/results/child.md)
     start_head: bool = False
-    bf16: bool = True
+    # bf16 autocast in training: None = where the CPU computes bf16 (AVX512-BF16, AMX), fp32
+    # elsewhere, where emulated bf16 is about 10x slower (bench/results/precision.md). A
+    # machine's property, not the model's: a resumed trainer decides again.
+    bf16: Optional[bool] = None
     # the loss averaged over this share of each batch's pixels, the hardest (highest loss) ones:
     # 1 = plain cross entropy over all of them (online hard example mining below 1). Measured
     # and not kept (bench/results/child.md): 0.25 and 0.5 gained 2-3 mIoU on the novel piles
@@ -77,6 +80,7 @@ class ChildTrainer:
     def __init__(self, config: Optional[ChildConfig] = None, labels: Optional[dict[int, str]] = None,
                  start_checkpoint: Optional[Path] = None):
         self.config = config = config or ChildConfig()
+        self.bf16 = use_bf16() if config.bf16 is None else bool(config.bf16)
         self.state = TrainerState(labels=dict(labels or {}))
         self.model = Segmenter(config.backbone, self._num_classes(self.state.labels), config.head_channels)
         if start_checkpoint is not None:
@@ -155,7 +159,7 @@ class ChildTrainer:
         if int(y.max()) >= self.model.num_classes:
             raise ValueError(f"label {int(y.max())} but the classifier has {self.model.num_classes} classes: "
                              "call set_labels first")
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             logits = self._forward(x)
         loss = pixel_loss(logits.float(), y, self.config.hard_pixel_fraction)
         self.optimizer.zero_grad(set_to_none=True)
@@ -186,10 +190,13 @@ class ChildTrainer:
         return path
 
     @classmethod
-    def resume(cls, path: Path) -> "ChildTrainer":
+    def resume(cls, path: Path, bf16: Optional[bool] = None) -> "ChildTrainer":
+        """The trainer of a checkpoint, training on in ``bf16`` (ChildConfig.bf16: None = where
+        the CPU has it), whatever the machine that wrote it used."""
         payload = load_checkpoint(path, CHILD_FORMAT)
         try:
-            config = ChildConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()})
+            stored = {k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()}
+            config = ChildConfig(**{**stored, "bf16": bf16})
             trainer = cls(config, {int(k): str(v) for k, v in payload["labels"].items()})
             trainer.model.load_state_dict(payload["state_dict"], strict=True)
             trainer.optimizer.load_state_dict(payload["optimizer"])
@@ -246,20 +253,23 @@ def check_smoothing_sigma(sigma: float) -> float:
 
 def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = None,
                         smoothing_sigma: float = SMOOTHING_SIGMA, stride: float = 1.0) -> np.ndarray:
-    """A network's (1, C, h, w) logits, one per ``stride`` input pixels -> (C, H, W) float32
-    probabilities at ``size`` (H, W; None = the logits' own), smoothed by ``smoothing_sigma``
-    input pixels. Smoothed where the logits are and only then resized: at the child's stride 4
-    that is 16x fewer pixels to blur, with the same labels on 99.5 % of the pixels or more
-    (bench/results/detection_speed.md)."""
+    """A network's (N, C, h, w) logits, one per ``stride`` input pixels, for N passes over one
+    image (N = 2 with a test-time flip: the mirrored pass already mirrored back) -> (C, H, W)
+    float32 probabilities at ``size`` (H, W; None = the logits' own), the passes' softmax
+    averaged, smoothed by ``smoothing_sigma`` input pixels. Smoothed where the logits are and
+    only then resized: at the child's stride 4 that is 16x fewer pixels to blur, with the same
+    labels on 99.5 % of the pixels or more (bench/results/detection_speed.md)."""
     height, width = logits.shape[2:]
     h, w = size or (height, width)
+    softmax = torch.softmax(logits, dim=1)
+    softmax = softmax[0] if softmax.shape[0] == 1 else softmax.mean(dim=0)
     if not smoothing_sigma:
         if (h, w) != (height, width):
-            logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
-        return torch.softmax(logits, dim=1)[0].numpy()
+            softmax = F.interpolate(softmax[None], size=(h, w), mode="bilinear", align_corners=False)[0]
+        return softmax.numpy()
     # OpenCV blurs (and resizes) all channels of an (H, W, C) array in one call; it drops the
     # channel axis of a single one, hence the reshape
-    probabilities = np.ascontiguousarray(torch.softmax(logits, dim=1)[0].permute(1, 2, 0).numpy())
+    probabilities = np.ascontiguousarray(softmax.permute(1, 2, 0).numpy())
     channels = probabilities.shape[2]
     smoothed = cv2.GaussianBlur(probabilities, (0, 0), smoothing_sigma / stride)
     if (h, w) != (height, width):
@@ -268,15 +278,22 @@ def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = 
 
 
 @torch.inference_mode()
-def network_logits(model: torch.nn.Module, image: np.ndarray, input_size: tuple[int, int]) -> tuple[torch.Tensor, float]:
+def network_logits(model: torch.nn.Module, image: np.ndarray, input_size: tuple[int, int],
+                   mirrored: bool = False) -> tuple[torch.Tensor, float]:
     """RGB uint8 (H, W, 3) -> (the network's (1, C, h, w) float32 logits for the image resized to
     ``input_size`` (width, height), input pixels per logit): a Segmenter's at its head's stride,
-    any other network's as its forward gives them. bf16: a network held in bf16 as it is, any
-    other under autocast."""
+    any other network's as its forward gives them. ``mirrored``: a second pass on the mirrored
+    image in the same batch, its logits mirrored back, (2, C, h, w). bf16: a network held in
+    bf16 as it is, any other under autocast."""
     width, height = input_size
     resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-    x = normalise(torch.from_numpy(resized[None])).contiguous(memory_format=torch.channels_last)
+    x = normalise(torch.from_numpy(resized[None]))
+    if mirrored:
+        x = torch.cat([x, x.flip(3)])
+    x = x.contiguous(memory_format=torch.channels_last)
     logits = bf16_forward(model.logits if isinstance(model, Segmenter) else model, model, x).float()
+    if mirrored:
+        logits = torch.cat([logits[:1], logits[1:].flip(3)])
     return logits, height / logits.shape[2]
 
 
@@ -284,16 +301,21 @@ class ChildModel:
     """Inference with a child checkpoint (or a live trainer's network)."""
 
     def __init__(self, model: Segmenter, labels: dict[int, str], input_size: tuple[int, int], version: int = 0,
-                 smoothing_sigma: float = SMOOTHING_SIGMA):
+                 smoothing_sigma: float = SMOOTHING_SIGMA, test_time_flip: bool = False):
         """``model``: run as it is given (a live trainer's network is evaluated in place);
-        ``load`` gives a network of its own, folded and in bf16."""
+        ``load`` gives a network of its own, folded, in bf16 where the CPU has it.
+        ``test_time_flip``: every image also passes mirrored, in the same batch, and the two
+        passes' probabilities are averaged (bench/results/child.md, "Where the child errs, and
+        the test-time flip": a little more mIoU for a second pass)."""
         self.model = model.eval().to(memory_format=torch.channels_last)
         self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
         self.smoothing_sigma = check_smoothing_sigma(smoothing_sigma)
+        self.test_time_flip = bool(test_time_flip)
 
     @classmethod
     def load(cls, path: Path, input_size: Optional[tuple[int, int]] = None,
-             detection_scale: float = 1.0, smoothing_sigma: float = SMOOTHING_SIGMA) -> "ChildModel":
+             detection_scale: float = 1.0, smoothing_sigma: float = SMOOTHING_SIGMA,
+             test_time_flip: bool = False) -> "ChildModel":
         """``input_size``: the network's input (default its training size x ``detection_scale``)."""
         check_detection_scale(detection_scale)  # a bad scale is the caller's error, not the file's
         check_smoothing_sigma(smoothing_sigma)
@@ -302,22 +324,25 @@ class ChildModel:
             arch = payload["architecture"]
             model = Segmenter(arch["backbone"], int(arch["num_classes"]), int(arch["head_channels"]))
             model.load_state_dict(payload["state_dict"], strict=True)
-            # for inference only: batch norm folded into the convolutions, weights in bf16 (the
-            # precision autocast ran them at): up to a tenth less time, the same labels
-            model = fold_batchnorm(model.eval()).to(torch.bfloat16)
+            # for inference only: batch norm folded into the convolutions, and where the CPU has
+            # bf16 the weights held in it (the precision autocast ran them at): up to a tenth
+            # less time, the same labels
+            model = fold_batchnorm(model.eval())
+            if use_bf16():
+                model = model.to(torch.bfloat16)
             size = tuple(input_size or detection_input_size(tuple(payload["config"]["train_size"]),
                                                             detection_scale))
             labels = {int(k): str(v) for k, v in payload["labels"].items()}
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
                                   f"{str(error).splitlines()[0]}") from None
-        return cls(model, labels, size, int(payload["version"]), smoothing_sigma)
+        return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip)
 
     def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or
         at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the
         instance detector works on); smoothed by ``smoothing_sigma`` input pixels."""
-        logits, stride = network_logits(self.model, image, self.input_size)
+        logits, stride = network_logits(self.model, image, self.input_size, mirrored=self.test_time_flip)
         width, height = self.input_size
         return class_probabilities(logits, (height, width) if at_input_size else image.shape[:2],
                                    self.smoothing_sigma, stride)

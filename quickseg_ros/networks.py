@@ -8,7 +8,9 @@ CenterNet-style box head (centre heatmap, size, offset) that finds every instanc
 """
 from __future__ import annotations
 
+import os
 from functools import lru_cache
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -179,13 +181,72 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     return model
 
 
-def bf16_forward(forward, network: nn.Module, x: torch.Tensor, autocast: bool = True):
-    """``forward(x)`` for inference in bf16: a network whose weights are held in bf16 (folded at
-    load) gets its input cast to it; any other runs under autocast (fp32 with ``autocast`` off)."""
+BF16_ENV = "QUICKSEG_BF16"  # "1" / "0" force bf16 on or off for every network of the process
+
+
+def cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
+            for line in info:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_model_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), for benchmark reports."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
+@lru_cache(maxsize=None)
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bf16 in hardware (AVX512-BF16 or AMX). Without it, oneDNN
+    emulates bf16 and a network runs about 10x slower than in fp32 (an AVX2 AMD EPYC here: the
+    child's training step 0.2 against 3.1 images/s, bench/results/precision.md)."""
+    probe = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if all(callable(f) for f in probe):
+        try:
+            return any(bool(f()) for f in probe)
+        except RuntimeError:
+            pass
+    return bool(cpu_flags() & {"avx512_bf16", "amx_bf16"})
+
+
+def use_bf16() -> bool:
+    """bf16 where the CPU has it, fp32 elsewhere; ``QUICKSEG_BF16`` = 1 or 0 overrides."""
+    forced = os.environ.get(BF16_ENV, "").strip().lower()
+    if forced in ("1", "true", "yes", "on"):
+        return True
+    if forced in ("0", "false", "no", "off"):
+        return False
+    if forced not in ("", "auto"):
+        raise ValueError(f"{BF16_ENV} must be 1, 0 or auto, got {forced!r}")
+    return cpu_has_bf16()
+
+
+def weight_precision(network: nn.Module) -> str:
+    """'bf16' or 'fp32': what a network's weights are held in (for the nodes' logs)."""
+    weight = next(network.parameters(), None)
+    return "bf16" if weight is not None and weight.dtype == torch.bfloat16 else "fp32"
+
+
+def bf16_forward(forward, network: nn.Module, x: torch.Tensor, autocast: Optional[bool] = None):
+    """``forward(x)`` for inference: a network whose weights are held in bf16 (folded at load)
+    gets its input cast to it; any other runs under bf16 autocast if ``autocast`` (None: where
+    the CPU has bf16, ``use_bf16``), else in fp32."""
     weight = next(network.parameters(), None)
     if weight is not None and weight.dtype == torch.bfloat16:
         return forward(x.to(torch.bfloat16))
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16() if autocast is None else autocast):
         return forward(x)
 
 

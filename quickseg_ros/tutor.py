@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from .fusion import mask_box
-from .networks import Tutor, bf16_forward, decode_boxes, fold_batchnorm, normalise
+from .networks import Tutor, bf16_forward, decode_boxes, fold_batchnorm, normalise, use_bf16
 from .tutor_data import crop_region, zoom_region
 
 CHECKPOINT_FORMAT = "quickseg-tutor"
@@ -96,7 +96,7 @@ class TutorModel:
         self.network = network.eval()
         self.input_size = tuple(input_size)  # width, height the network runs at
         self.metadata = metadata
-        self.use_bf16 = torch.backends.mkldnn.is_available()
+        self.use_bf16 = use_bf16()  # where the CPU computes bf16; emulated it is 10x slower than fp32
         self.network = self.network.to(memory_format=torch.channels_last)
 
     @classmethod

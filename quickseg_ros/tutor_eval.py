@@ -28,6 +28,7 @@ class LabelledImage:
     mask: np.ndarray  # bool
     empty: np.ndarray  # RGB empty platform as the same camera sees it
     label: str
+    camera: str = ""  # the turntable camera of a rendered view
 
 
 def rendered_test_set(data_root: Path, split: str = "novel") -> list[LabelledImage]:
@@ -35,7 +36,7 @@ def rendered_test_set(data_root: Path, split: str = "novel") -> list[LabelledIma
     exact masks and the empty platform each camera sees."""
     views = load_views(data_root, load_split(data_root)[split])
     platforms = empty_platforms(views)
-    return [LabelledImage(v.image, v.mask > 0, p, v.label) for v, p in zip(views, platforms)]
+    return [LabelledImage(v.image, v.mask > 0, p, v.label, v.camera) for v, p in zip(views, platforms)]
 
 
 def composite_test_set(data_root: Path, per_item: int = 8, seed: int = 11) -> list[LabelledImage]:
@@ -114,11 +115,40 @@ def annotation_segmenter(model, accepted: Optional[list] = None, mask_priority: 
     return segment
 
 
-def score_masks(test_set: list[LabelledImage], segment: Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]]):
-    """Mean mask IoU and box IoU in percent; ``segment`` returns (mask, box or None)."""
+def score_masks(test_set: list[LabelledImage], segment: Callable[[LabelledImage], tuple[np.ndarray, Optional[tuple]]],
+                errors: Optional["MaskErrors"] = None):
+    """Mean mask IoU and box IoU in percent; ``segment`` returns (mask, box or None); each
+    image's mask is also added to ``errors``, if given."""
     mask_ious, box_ious = [], []
     for sample in test_set:
         mask, box = segment(sample)
         mask_ious.append(iou(mask, sample.mask))
         box_ious.append(box_iou(box, mask_box(sample.mask)) if box is not None else 0.0)
+        if errors is not None:
+            errors.add(sample, mask)
     return 100 * float(np.mean(mask_ious)), 100 * float(np.mean(box_ious))
+
+
+class MaskErrors:
+    """Where masks go wrong: mask mIoU per item and per camera, and of the wrong pixels the share
+    that is platform taken for the item (too much) rather than item missed."""
+
+    def __init__(self):
+        self.ious: dict[tuple[str, str], list[float]] = {}
+        self.too_much, self.missed = 0, 0
+
+    def add(self, sample: LabelledImage, mask: np.ndarray) -> None:
+        self.ious.setdefault((sample.label, sample.camera), []).append(iou(mask, sample.mask))
+        self.too_much += int((mask & ~sample.mask).sum())
+        self.missed += int((~mask & sample.mask).sum())
+
+    def by(self, key: str) -> dict[str, float]:
+        """Mask mIoU in percent per ``key`` ("item" or "camera")."""
+        index = 0 if key == "item" else 1
+        grouped: dict[str, list[float]] = {}
+        for names, values in self.ious.items():
+            grouped.setdefault(names[index], []).extend(values)
+        return {name: 100 * float(np.mean(v)) for name, v in sorted(grouped.items())}
+
+    def too_much_share(self) -> float:
+        return self.too_much / max(1, self.too_much + self.missed)

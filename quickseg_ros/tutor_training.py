@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .networks import BACKBONES, Tutor, normalise, upsample_bilinear
+from .networks import BACKBONES, Tutor, normalise, upsample_bilinear, use_bf16
 from .plots import save_curves
 from .progress import Progress, format_duration
 from .tutor import CHECKPOINT_FORMAT, TutorModel, half_precision, save_checkpoint_atomically, training_metadata
@@ -85,12 +85,13 @@ def train(sampler: TutorSampler, minutes: float, samples: int, batch_size: int =
     step, seen, history = 0, 0, []
     progress = Progress("train tutor", budget_s, "s", interval_s=15, show_rate=False)
     network.train()
+    bf16 = use_bf16()  # where the CPU computes bf16; emulated it is 10x slower than fp32
     while (elapsed := time.monotonic() - start) < budget_s:
         for group in optimiser.param_groups:  # cosine decay over the time budget
             group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * min(1.0, elapsed / budget_s)))
         index = rng.integers(0, samples, batch_size)
         x = normalise(torch.from_numpy(images[index])).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = network(x)
         loss = tutor_loss(out, torch.from_numpy(masks[index]).float(), *(torch.from_numpy(t[index])
                                                                           for t in (heat, size, offset, weight)))

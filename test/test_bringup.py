@@ -86,8 +86,9 @@ def test_parameter_files_hold_the_nodes_defaults_and_the_trainer_defaults_are_th
     library = ChildConfig()
     assert (trainer["width"], trainer["height"]) == library.train_size
     for name in ("backbone", "head_channels", "batch_size", "learning_rate", "lr_step_iterations", "lr_gamma",
-                 "frozen_stages", "bf16"):
+                 "frozen_stages"):
         assert trainer[name] == getattr(library, name), name
+    assert trainer["precision"] == "auto" and library.bf16 is None  # both: bf16 where the CPU has it
 
 
 def test_overrides_are_checked():

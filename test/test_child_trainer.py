@@ -7,7 +7,7 @@ import torch
 
 from quickseg_ros.child import (ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
                                 detection_input_size)
-from quickseg_ros.networks import Tutor, normalise
+from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
 TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
@@ -76,7 +76,10 @@ def test_a_step_after_an_evaluation_trains_the_heads_batch_norm_as_before_it():
     assert torch.equal(backbone_norm.running_mean, frozen_mean)
 
 
-def test_a_loaded_child_runs_folded_in_bf16_and_labels_as_the_trained_network(tmp_path):
+@pytest.mark.parametrize("bf16", ["1", "0"])
+def test_a_loaded_child_runs_folded_in_the_cpus_precision_and_labels_as_the_trained_network(tmp_path, monkeypatch,
+                                                                                           bf16):
+    monkeypatch.setenv(BF16_ENV, bf16)  # as on a CPU with bf16 in hardware ("1") and one without
     torch.manual_seed(0)
     rng = np.random.default_rng(1)
     trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})
@@ -84,7 +87,7 @@ def test_a_loaded_child_runs_folded_in_bf16_and_labels_as_the_trained_network(tm
         trainer.train_step(*toy_batch(rng, [1, 2]))
     loaded = ChildModel.load(trainer.save(tmp_path))
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in loaded.model.modules())
-    assert {p.dtype for p in loaded.model.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in loaded.model.parameters()} == {torch.bfloat16 if bf16 == "1" else torch.float32}
     trainer.model.eval()
     for _ in range(3):
         image = toy_batch(rng, [1, 2], 1)[0][0]
@@ -97,6 +100,24 @@ def test_a_loaded_child_runs_folded_in_bf16_and_labels_as_the_trained_network(tm
         # bf16 and the smoothing at stride 4 move the labels only along the edges of the squares
         assert np.abs(probabilities - reference).mean() < 0.03
         assert (probabilities.argmax(axis=0) == reference.argmax(axis=0)).mean() > 0.95
+
+
+def test_precision_follows_the_cpu_unless_told_and_a_resumed_trainer_decides_again(tmp_path, monkeypatch):
+    from quickseg_ros.networks import cpu_has_bf16, use_bf16
+    monkeypatch.delenv(BF16_ENV, raising=False)
+    assert use_bf16() == cpu_has_bf16()
+    for value, expected in (("1", True), ("off", False), ("auto", cpu_has_bf16())):
+        monkeypatch.setenv(BF16_ENV, value)
+        assert use_bf16() == expected
+    monkeypatch.setenv(BF16_ENV, "maybe")
+    with pytest.raises(ValueError, match="QUICKSEG_BF16 must be 1, 0 or auto"):
+        use_bf16()
+    monkeypatch.setenv(BF16_ENV, "0")
+    assert not ChildTrainer(replace(TINY, bf16=None), {1: "red"}).bf16  # None: the machine decides
+    assert ChildTrainer(replace(TINY, bf16=True), {1: "red"}).bf16  # told
+    path = ChildTrainer(replace(TINY, bf16=True), {1: "red"}).save(tmp_path)  # written where bf16 is fast
+    assert not ChildTrainer.resume(path).bf16 and ChildTrainer.resume(path).config.bf16 is None
+    assert ChildTrainer.resume(path, bf16=True).bf16
 
 
 def test_resumed_trainer_continues_exactly(tmp_path):
@@ -212,6 +233,39 @@ def test_smoothing_takes_a_lone_pixels_label_from_its_neighbours_and_keeps_proba
     assert ChildModel.load(path).smoothing_sigma == 3.0 and ChildModel.load(path, smoothing_sigma=0).smoothing_sigma == 0
     with pytest.raises(ValueError, match="smoothing sigma"):
         ChildModel.load(path, smoothing_sigma=-2)
+
+
+class LeftHalfIsClassOne(torch.nn.Module):
+    """A network blind to the image: class 1 on the left half of its input, class 2 on the right."""
+
+    def forward(self, x):
+        logits = torch.zeros(x.shape[0], 3, x.shape[2], x.shape[3])
+        half = x.shape[3] // 2
+        logits[:, 1, :, :half], logits[:, 2, :, half:] = 5.0, 5.0
+        return logits
+
+
+def test_a_test_time_flip_averages_the_image_and_its_mirror_image_mirrored_back(tmp_path):
+    image = np.random.default_rng(8).integers(0, 255, (96, 128, 3), np.uint8)
+    blind = ChildModel(LeftHalfIsClassOne(), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=0, test_time_flip=True)
+    # the mirrored pass says class 2 where the plain one says class 1, so the average is even
+    even = blind.probabilities(image)
+    np.testing.assert_allclose(even[1], even[2], atol=1e-6)
+    assert (even[1] > 0.49).all()  # against 0.99 / 0.007 for one pass
+    path = ChildTrainer(TINY, {1: "red", 2: "blue"}).save(tmp_path)
+    for sigma in (0.0, 3.0):
+        plain = ChildModel.load(path, smoothing_sigma=sigma)
+        flipped = ChildModel.load(path, smoothing_sigma=sigma, test_time_flip=True)
+        assert not plain.test_time_flip and flipped.test_time_flip
+        for at_input_size in (True, False):
+            expected = 0.5 * (plain.probabilities(image, at_input_size)
+                              + plain.probabilities(np.ascontiguousarray(image[:, ::-1]), at_input_size)[:, :, ::-1])
+            got = flipped.probabilities(image, at_input_size)
+            assert got.shape == expected.shape
+            np.testing.assert_allclose(got.sum(axis=0), 1.0, atol=1e-4)
+            # one batch of two against two single passes: bf16 rounding apart, the same
+            assert np.abs(got - expected).max() < 0.02
+            assert np.abs(got - plain.probabilities(image, at_input_size)).max() > 0.001
 
 
 def test_hard_pixel_loss_averages_the_hardest_share_of_the_pixels():

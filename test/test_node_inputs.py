@@ -205,6 +205,7 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
         Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
         Parameter("detection_scale", value=1.5)]))
     assert node.model.child.input_size == (96, 72) and node.model.child.smoothing_sigma == 3.0
+    assert not node.model.child.test_time_flip
     detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
     reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(np.zeros((48, 64, 3), np.uint8),
                                                                                   "rgb8")))
@@ -215,6 +216,19 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
     with pytest.raises(ValueError, match="smoothing sigma must be within"):
         DetectionServer(context=ros.context, parameter_overrides=[
             Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("smoothing_sigma", value=-1.0)])
+
+
+def test_a_test_time_flip_is_configured_at_start_and_the_flipped_child_serves(ros, tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("test_time_flip", value=True)]))
+    assert node.model.child.test_time_flip
+    detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    image = np.random.default_rng(3).integers(0, 255, (48, 64, 3), np.uint8)
+    reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(image, "rgb8")))
+    assert reply.success and (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)
 
 
 def test_mask_refinement_is_configured_at_start_and_a_bad_band_is_refused(ros, tmp_path):
@@ -241,3 +255,18 @@ def test_the_mask_threshold_is_configured_at_start_and_one_outside_0_1_is_refuse
         with pytest.raises(ValueError, match="mask threshold must be within"):
             TutorAnnotator(context=ros.context, namespace="bad", parameter_overrides=[
                 Parameter("store_dir", value=str(tmp_path / "bad")), Parameter("mask_threshold", value=value)])
+
+
+def test_the_trainers_precision_is_configured_at_start_and_an_unknown_one_is_refused(ros, tmp_path, monkeypatch):
+    from quickseg_ros.nodes.child_trainer import ChildTrainerNode
+    monkeypatch.setenv("QUICKSEG_BF16", "0")  # as on a CPU without bf16 in hardware
+    common = [Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("store_dir", value="none"),
+              Parameter("width", value=64), Parameter("height", value=48)]
+    auto = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=common))
+    assert auto.config.bf16 is None and not auto.trainer.bf16
+    forced = ros.add(ChildTrainerNode(context=ros.context, namespace="forced", parameter_overrides=[
+        *common, Parameter("checkpoint_dir", value=str(tmp_path / "other")), Parameter("precision", value="bf16")]))
+    assert forced.trainer.bf16
+    with pytest.raises(ValueError, match="precision must be one of auto, bf16, fp32"):
+        ChildTrainerNode(context=ros.context, namespace="bad", parameter_overrides=[
+            *common, Parameter("precision", value="half")])

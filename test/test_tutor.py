@@ -91,6 +91,19 @@ def test_checkpoint_round_trip_and_prediction(tmp_path):
     assert annotation.mask_probability.shape == (96, 128)
 
 
+@pytest.mark.parametrize("bf16", ["1", "0"])
+def test_a_loaded_tutor_holds_its_weights_in_the_cpus_precision_with_the_same_masks(tmp_path, monkeypatch, bf16):
+    tiny_checkpoint(tmp_path / "t.pt")
+    image = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    monkeypatch.setenv("QUICKSEG_BF16", "0")
+    reference = TutorModel.load(tmp_path / "t.pt").predict([image])[0].mask_probability
+    monkeypatch.setenv("QUICKSEG_BF16", bf16)
+    model = TutorModel.load(tmp_path / "t.pt")
+    assert model.use_bf16 == (bf16 == "1")
+    assert {p.dtype for p in model.network.parameters()} == {torch.bfloat16 if bf16 == "1" else torch.float32}
+    assert np.abs(model.predict([image])[0].mask_probability - reference).max() < (0.05 if bf16 == "1" else 1e-5)
+
+
 def test_truncated_checkpoint_is_refused(tmp_path):
     tiny_checkpoint(tmp_path / "t.pt")
     data = (tmp_path / "t.pt").read_bytes()

@@ -33,6 +33,7 @@ from ..child_eval import Confusion
 from ..clutter import Scene
 from ..image_conversion import ImageConversionError, image_msg_to_array
 from ..item_store import ItemStore
+from ..networks import cpu_has_bf16
 from ..paths import data_home
 from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
 from ..tutor import CheckpointError
@@ -40,11 +41,23 @@ from ..training_stream import BatchMixer
 from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_seconds
 
 
-def newest_loadable_checkpoint(directory: Path, logger=None) -> tuple[Optional[ChildTrainer], Optional[Path]]:
-    """The trainer resumed from the newest child_*.pt that loads; damaged ones are skipped."""
+PRECISIONS = {"auto": None, "bf16": True, "fp32": False}
+
+
+def precision_choice(text: str) -> Optional[bool]:
+    """The precision parameter -> ChildConfig.bf16."""
+    if text not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {text!r}")
+    return PRECISIONS[text]
+
+
+def newest_loadable_checkpoint(directory: Path, logger=None, bf16: Optional[bool] = None
+                               ) -> tuple[Optional[ChildTrainer], Optional[Path]]:
+    """The trainer resumed from the newest child_*.pt that loads, training on in ``bf16`` (None:
+    where the CPU has it); damaged ones are skipped."""
     for path in sorted(directory.glob("child_*.pt"), reverse=True):
         try:
-            return ChildTrainer.resume(path), path
+            return ChildTrainer.resume(path, bf16), path
         except CheckpointError as error:
             if logger:
                 logger.error(f"skipping damaged checkpoint: {error}")
@@ -59,6 +72,9 @@ class ChildTrainerNode(Node):
                                                     "'none' = only live annotated_images")
         start = declare(self, "start_checkpoint", "", "What a new child starts from: a child start (backbone + "
                                                        "head) or a tutor (backbone); empty = the shipped child start")
+        self.precision = declare(self, "precision", "auto", "Training precision: bf16 autocast, fp32, or auto = "
+                                 "bf16 where the CPU computes it (AVX512-BF16, AMX), fp32 elsewhere (emulated "
+                                 "bf16 is about 10x slower)")
         self.config = ChildConfig(
             backbone=declare(self, "backbone", "resnet18", "Child backbone (the start checkpoint's)"),
             head_channels=int(declare(self, "head_channels", 128, "Channels of the paper's head")),
@@ -69,7 +85,7 @@ class ChildTrainerNode(Node):
             lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
             frozen_stages=int(declare(self, "frozen_stages", 0, "Backbone stages frozen entirely")),
-            bf16=bool(declare(self, "bf16", True, "bfloat16 autocast (fast on CPUs with AMX/AVX512-bf16)")),
+            bf16=precision_choice(self.precision),
             hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "
                                                                                 "hardest pixels; 1 = all")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
@@ -90,7 +106,7 @@ class ChildTrainerNode(Node):
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         for leftover in self.checkpoint_dir.glob(".child_*.tmp"):  # a write killed half-way
             leftover.unlink(missing_ok=True)
-        self.trainer, resumed = newest_loadable_checkpoint(self.checkpoint_dir, self.get_logger())
+        self.trainer, resumed = newest_loadable_checkpoint(self.checkpoint_dir, self.get_logger(), self.config.bf16)
         if self.trainer is None:
             start_path = Path(start) if start else SHIPPED_START
             self.trainer = ChildTrainer(self.config, {}, start_checkpoint=start_path)
@@ -99,6 +115,8 @@ class ChildTrainerNode(Node):
             self.config = self.trainer.config
             self.get_logger().info(f"resumed from '{resumed}': version {self.trainer.state.version}, iteration "
                                    f"{self.trainer.state.iteration}, classes {self.trainer.state.labels}")
+        self.get_logger().info(f"training in {'bf16' if self.trainer.bf16 else 'fp32'} (precision "
+                               f"{self.precision}; this CPU {'has' if cpu_has_bf16() else 'has no'} bf16 in hardware)")
         self.store = None if store_dir == "none" else ItemStore(Path(store_dir) if store_dir else
                                                                 data_home() / "store")
         self.mixer = BatchMixer(self.config.train_size, seed=int(time.time()))

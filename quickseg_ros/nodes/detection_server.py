@@ -34,6 +34,7 @@ from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector
 from ..memory import return_freed_memory
+from ..networks import weight_precision
 from ..paths import data_home
 from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
@@ -76,6 +77,10 @@ class DetectionServer(Node):
         smoothing = declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input "
                             "pixels, smoothing its class probabilities before the labels are taken; 0 = none")
         self.smoothing_sigma = check_smoothing_sigma(float(smoothing))
+        self.test_time_flip = bool(declare(self, "test_time_flip", False,
+                                           "The child also sees each image mirrored, the two passes' class "
+                                           "probabilities averaged: a little more accuracy for a second child "
+                                           "pass (bench/results/child.md)"))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
@@ -116,7 +121,8 @@ class DetectionServer(Node):
     # ------------------------------------------------------------------ models
     def _load(self, path: Path) -> bool:
         try:
-            child = ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma)
+            child = ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma,
+                                    test_time_flip=self.test_time_flip)
         except CheckpointError as error:
             self.get_logger().error(f"not using checkpoint: {error}")
             return False
@@ -135,7 +141,8 @@ class DetectionServer(Node):
             weakref.finalize(previous, self._old_model_freed.set)
             del previous
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
-                               f"at {child.input_size[0]}x{child.input_size[1]}")
+                               f"at {child.input_size[0]}x{child.input_size[1]} in {weight_precision(child.model)}"
+                               + (", with a test-time flip" if child.test_time_flip else ""))
         return True
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:

@@ -31,6 +31,7 @@ from ..annotator import MASK_THRESHOLD, Annotator
 from ..fusion import GateConfig
 from ..image_conversion import ImageConversionError
 from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, normalise_label
+from ..networks import weight_precision
 from ..paths import data_home
 from ..refinement import RefineConfig
 from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
@@ -115,7 +116,8 @@ class TutorAnnotator(Node):
         self._worker = threading.Thread(target=self._run, name="tutor_annotator", daemon=True)
         self._worker.start()
         self.get_logger().info(f"store '{self.store_dir}' ({len(self.store)} images, {len(self.store.labels())} "
-                               f"items); cameras {', '.join(self.cameras)}")
+                               f"items); cameras {', '.join(self.cameras)}; tutor in "
+                               f"{weight_precision(self.annotator.tutor.network)}")
 
     # ------------------------------------------------------------------ teaching state
     def _restore_teaching(self) -> None:
