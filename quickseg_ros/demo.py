@@ -33,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
@@ -74,6 +75,8 @@ class Cell(Node):
         self.create_subscription(AnnotatedImage, "/annotated_images", self._on_annotated, reliable_qos(100))
         self.create_subscription(TrainerStatus, "/child_trainer/status", self._on_status, reliable_qos(10))
         self.create_subscription(TrainerStatus, "/child_trainer/checkpoint", self._on_checkpoint, latched_qos())
+        self.annotator_health: dict[str, str] = {}  # the annotator's latest diagnostics values
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
 
     def _on_frame(self, camera, msg):
         with self.lock:
@@ -90,6 +93,21 @@ class Cell(Node):
     def _on_checkpoint(self, msg):
         with self.lock:
             self.checkpoint = msg
+
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            if status.name.startswith("tutor_annotator"):
+                with self.lock:
+                    self.annotator_health = {kv.key: kv.value for kv in status.values}
+
+    def annotator_value(self, key: str) -> int:
+        """An integer of the annotator's diagnostics (queue depth, frames dropped), 0 before any."""
+        with self.lock:
+            text = self.annotator_health.get(key, "0")
+        try:
+            return int(float(text))
+        except ValueError:
+            return 0
 
     def frames_received(self) -> int:
         with self.lock:
@@ -125,9 +143,13 @@ def wait_for(predicate, timeout: float, what: str, graph: ProcessGraph | None = 
         time.sleep(0.1)
 
 
+# how long an item's turn waits at most for the tutor to label its frames
+QUEUE_DRAIN_TIMEOUT_S = 120.0
+
+
 def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: float) -> dict:
     """The paper's acquisition: each item's turn on the platform while it is being taught."""
-    taught = {}
+    taught, dropped_before = {}, cell.annotator_value("dropped (tutor busy)")
     steps = recording.steps_per_revolution
     progress = Progress("teach", len(recording.items) * steps, "steps")
     for turn, item in enumerate(recording.items):
@@ -142,16 +164,23 @@ def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: 
             progress.update(turn * steps + step + 1, f"item {turn + 1}/{len(recording.items)} '{item.label}': "
                                                      f"{cell.annotated_count(item.label)} labelled{rate}",
                             force=step == 0)
-        # the tutor may still be working on the last step's frames
-        last, settle = -1, time.monotonic()
-        while time.monotonic() - settle < 3.0:
+        # The tutor may still be working on this item's frames: on a slow CPU (or with the
+        # platform faster than the paper's) they wait in its queue, and the next item's frames
+        # would push them out of it. So the next item waits until the queue is empty (its
+        # diagnostics, 1 Hz) and the count of labelled frames has settled.
+        last, settle, deadline = -1, time.monotonic(), time.monotonic() + QUEUE_DRAIN_TIMEOUT_S
+        while time.monotonic() < deadline and (time.monotonic() - settle < 3.0
+                                               or cell.annotator_value("queue depth") > 0):
             count = cell.annotated_count(item.label)
             if count != last:
                 last, settle = count, time.monotonic()
             time.sleep(0.2)
         reply = cell.call(cell.teach, TeachItem.Request(label=item.label, start=False))
+        dropped = cell.annotator_value("dropped (tutor busy)")
         taught[item.label] = {"class_id": int(reply.class_id), "images_stored": int(reply.images_collected),
-                              "frames_shown": steps * len(recording.cameras)}
+                              "frames_shown": steps * len(recording.cameras),
+                              "frames_dropped": dropped - dropped_before}
+        dropped_before = dropped
         if graph.exited():
             raise RuntimeError(f"{graph.exited()} exited while teaching")
     return taught
@@ -363,11 +392,12 @@ def main(argv=None) -> None:
 
 def print_table(metrics: dict, recording, report: Path) -> None:
     detection = metrics["detection"]
-    lines = [f"{'item':<24} {'split':<6} {'stored':>6} {'tutor IoU':>9} {'tote IoU':>9}"]
+    lines = [f"{'item':<24} {'split':<6} {'stored':>6} {'dropped':>7} {'tutor IoU':>9} {'tote IoU':>9}"]
     for item in recording.items:
         taught = metrics["taught"].get(item.label, {})
         tote = detection["per_item_iou"].get(item.label, float("nan"))
         lines.append(f"{item.label:<24} {item.split:<6} {taught.get('images_stored', 0):>6} "
+                     f"{taught.get('frames_dropped', 0):>7} "
                      f"{metrics['tutor_mask_iou'].get(item.label, float('nan')):>9.1f} {tote:>9.1f}")
     trainer = metrics["trainer"]
     lines += ["", f"tote scenes: mIoU {detection['miou']:.1f}, mask AP50 {detection['mask_ap50']:.1f}, box AP50 "
