@@ -200,7 +200,13 @@ def test_five_cameras_at_10_hz_into_the_annotator_while_teaching(ros, tmp_path):
     for t in threads:
         t.join()
     assert wait_until(lambda: not annotator._queue, timeout=30), "the annotator stalled"
-    time.sleep(1.0)
+
+    def accounted() -> int:  # every frame received is annotated, dropped or refused, once
+        return annotator.counts["annotated"] + annotator.counts["dropped (tutor busy)"] + sum(
+            v for k, v in annotator.rejections.items() if k.startswith("bad image"))
+    # the queue is empty as soon as the tutor takes its last batch; on a slow CPU that batch
+    # takes a second or more to come out
+    wait_until(lambda: accounted() == annotator.counts["received"], timeout=30)
     counts = annotator.counts
     dropped = counts["dropped (tutor busy)"]
     lost_in_transport = sent[0] - counts["received"]
@@ -209,8 +215,7 @@ def test_five_cameras_at_10_hz_into_the_annotator_while_teaching(ros, tmp_path):
           f"(tutor busy), {lost_in_transport} lost in transport; frame-to-annotation latency p50 "
           f"{np.percentile(arrivals, 50):.2f} s p99 {np.percentile(arrivals, 99):.2f} s; services answered in "
           f"at most {max(service_times):.2f} s")
-    assert counts["received"] == counts["annotated"] + dropped + sum(
-        v for k, v in annotator.rejections.items() if k.startswith("bad image"))
+    assert counts["received"] == accounted()
     assert counts["annotated"] > 0 and counts["stored"] > 0
     assert max(service_times) < 5.0  # the executor is never starved by the frames
     # a bounded queue bounds the latency: at most queue_size (10) frames wait ahead of any frame
