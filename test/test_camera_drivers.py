@@ -119,8 +119,10 @@ def test_bag_source_replays_recorded_bytes_unchanged(ros, tmp_path):
 def test_missing_folder_is_reported_and_the_driver_waits_for_it(ros, processes, tmp_path):
     folder = tmp_path / "not_yet"
     images = collect(ros, "cam0")
+    # looping: the 4 frames come again and again, so a subscription that matches late (DDS
+    # discovery on a loaded machine) still sees them (once, they could all pass before it)
     process = processes.start("camera_driver", "--ros-args", "-p", "source_type:=folder", "-p",
-                              f"source:={folder}", "-p", "rate_hz:=20.0", "-p", "retry_s:=0.2")
+                              f"source:={folder}", "-p", "rate_hz:=20.0", "-p", "retry_s:=0.2", "-p", "loop:=true")
     time.sleep(2.0)
     assert process.poll() is None, "the driver must keep running"
     assert images == []
