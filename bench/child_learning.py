@@ -300,8 +300,7 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
     connected components, and the latency of the mosaic (with and without the child's test-time
     flip) and of one whole masked image per class."""
     results = {}
-    flipping = ChildModel(child.model, child.labels, child.input_size, child.version, child.smoothing_sigma,
-                          test_time_flip=True)
+    flipping = child.with_test_time_flip()
     for way, mosaic, segmenter in (("mosaic", True, child), ("mosaic_flip", True, flipping),
                                    ("per_class_images", False, child)):
         if way not in ways:
@@ -338,8 +337,7 @@ def error_analysis(child: ChildModel, scenes) -> dict:
     background taken for an item (false), one item taken for another (confused); and what the
     same child with its test-time flip gives (``ChildModel(test_time_flip=True)``: a mirrored
     pass in the same batch, averaged in), with what the flip adds to the child's time."""
-    flipping = ChildModel(child.model, child.labels, child.input_size, child.version, child.smoothing_sigma,
-                          test_time_flip=True)
+    flipping = child.with_test_time_flip()
     class_of = {label: class_id for class_id, label in child.labels.items()}
     plain, flipped = Confusion(max(child.labels) + 1), Confusion(max(child.labels) + 1)
     counts = {"missed": 0, "false": 0, "confused": 0, "pixels": 0}

@@ -338,6 +338,11 @@ class ChildModel:
                                   f"{str(error).splitlines()[0]}") from None
         return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip)
 
+    def with_test_time_flip(self) -> "ChildModel":
+        """The same network and settings, with the test-time flip on."""
+        return ChildModel(self.model, self.labels, self.input_size, self.version, self.smoothing_sigma,
+                          test_time_flip=True)
+
     def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or
         at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the

@@ -184,27 +184,25 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
 BF16_ENV = "QUICKSEG_BF16"  # "1" / "0" force bf16 on or off for every network of the process
 
 
-def cpu_flags() -> set[str]:
+def cpuinfo_field(name: str) -> str:
+    """The first ``name : value`` of /proc/cpuinfo ("" where there is none)."""
     try:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
             for line in info:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
-def cpu_model_name() -> str:
-    """The CPU's model name (/proc/cpuinfo), for benchmark reports."""
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
-            for line in info:
-                if line.startswith("model name"):
+                if line.split(":", 1)[0].strip() == name:
                     return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return "unknown CPU"
+    return ""
+
+
+def cpu_flags() -> set[str]:
+    return set(cpuinfo_field("flags").split())
+
+
+def cpu_model_name() -> str:
+    """The CPU's model name, for benchmark reports."""
+    return cpuinfo_field("model name") or "unknown CPU"
 
 
 @lru_cache(maxsize=None)
@@ -243,8 +241,7 @@ def bf16_forward(forward, network: nn.Module, x: torch.Tensor, autocast: Optiona
     """``forward(x)`` for inference: a network whose weights are held in bf16 (folded at load)
     gets its input cast to it; any other runs under bf16 autocast if ``autocast`` (None: where
     the CPU has bf16, ``use_bf16``), else in fp32."""
-    weight = next(network.parameters(), None)
-    if weight is not None and weight.dtype == torch.bfloat16:
+    if weight_precision(network) == "bf16":
         return forward(x.to(torch.bfloat16))
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16() if autocast is None else autocast):
         return forward(x)

@@ -266,6 +266,7 @@ def test_a_test_time_flip_averages_the_image_and_its_mirror_image_mirrored_back(
             # one batch of two against two single passes: bf16 rounding apart, the same
             assert np.abs(got - expected).max() < 0.02
             assert np.abs(got - plain.probabilities(image, at_input_size)).max() > 0.001
+            np.testing.assert_array_equal(plain.with_test_time_flip().probabilities(image, at_input_size), got)
 
 
 def test_hard_pixel_loss_averages_the_hardest_share_of_the_pixels():
