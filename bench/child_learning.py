@@ -81,7 +81,9 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                # first mark on its head's batch norm trained on frozen statistics (the product's trainer
                # node always put it back in training mode)
                + ", the head's batch norm on batch statistics between evaluations"
-               + ", the gate taking the box around an item's parts")
+               + ", the gate taking the box around an item's parts"
+               + (", each class's classifier row fitted the first time the class shows in a batch"
+                  if ChildConfig().fit_new_classes else ""))
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline

@@ -53,10 +53,19 @@ class ChildConfig:
     # at 10 minutes but none on the rendered tote, their curves dipped on the way, and with the
     # learning rate halved (the mined loss is larger) the gain was gone
     hard_pixel_fraction: float = 1.0
+    # a class's classifier row, until then untrained (a new child's every row, a new item's
+    # when it arrives), fitted the first time the class shows in a batch (fit_classifier_rows:
+    # the class's mean feature there, refined by a softmax regression on that batch's features
+    # with every trained row held), so the class is told apart from the first step on instead
+    # of after hundreds of SGD steps from near zero (bench/results/child.md)
+    fit_new_classes: bool = True
+    fit_min_pixels: int = 16  # at the head's stride (4): fewer pixels of a class wait for a later batch
 
     def __post_init__(self):
         if not 0.0 < self.hard_pixel_fraction <= 1.0:
             raise ValueError(f"hard_pixel_fraction must be in (0, 1], got {self.hard_pixel_fraction}")
+        if self.fit_min_pixels < 1:
+            raise ValueError(f"fit_min_pixels must be at least 1, got {self.fit_min_pixels}")
 
 
 @dataclass
@@ -65,6 +74,9 @@ class TrainerState:
     images_seen: int = 0
     version: int = 0  # of the newest checkpoint written
     labels: dict[int, str] = field(default_factory=dict)  # class id -> label
+    # class ids (0 = background) whose classifier rows have learnt: every other row waits for
+    # its fit (ChildConfig.fit_new_classes); a checkpoint's rows have all learnt
+    fitted_classes: set[int] = field(default_factory=set)
 
 
 def pixel_loss(logits: torch.Tensor, labels: torch.Tensor, hard_fraction: float = 1.0) -> torch.Tensor:
@@ -74,6 +86,51 @@ def pixel_loss(logits: torch.Tensor, labels: torch.Tensor, hard_fraction: float 
         return F.cross_entropy(logits, labels)
     per_pixel = F.cross_entropy(logits, labels, reduction="none").flatten()
     return per_pixel.topk(max(1, int(hard_fraction * per_pixel.numel())), sorted=False).values.mean()
+
+
+def fit_classifier_rows(features: torch.Tensor, targets: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                        rows: list[int], learnt: set[int], iterations: int = 20,
+                        l2: float = 1e-2, start_norm: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """New weights (len(rows), C) and biases (len(rows),) for the classifier ``rows`` from (P, C)
+    float32 pixel features and their (P,) class ids; every other row of ``weight`` (K, C) and
+    ``bias`` (K,) is held as it is. Every row must have pixels.
+
+    Start: each row's nearest class mean in linear form (logit_k = f.mu_k / v - |mu_k|^2 / 2v +
+    log prior_k, v the pooled per-channel variance of a feature around its class mean), scaled
+    so that its largest row has norm ``start_norm``; then L-BFGS steps of the cross entropy over the
+    pixels of the fitted rows and of the ``learnt`` ones (a class in neither has no row to go to
+    yet), plus ``l2`` x the rows' squared norm. The L2 term keeps the rows at the scale SGD's
+    weight decay holds trained rows at (norms about 1-2 after 10 minutes): unpenalised, the
+    rows one batch separates grow to norms of 15-27 and logits of 100s, and the steps after
+    them diverged (loss 0.1 -> 12)."""
+    index = torch.as_tensor(list(rows), dtype=torch.long)
+    position = torch.full((weight.shape[0],), -1, dtype=torch.long)
+    position[index] = torch.arange(len(index))
+    of_pixel = position[targets]
+    means = torch.stack([features[of_pixel == i].mean(dim=0) for i in range(len(index))])
+    counts = torch.bincount(of_pixel[of_pixel >= 0], minlength=len(index)).float()
+    own = of_pixel >= 0
+    variance = (features[own] - means[of_pixel[own]]).pow(2).mean().clamp_min(1e-6)
+    start_weight = means / variance
+    start_bias = -means.pow(2).sum(dim=1) / (2 * variance) + torch.log(counts / counts.sum())
+    shrink = start_norm / start_weight.norm(dim=1).max()
+    start_weight, start_bias = start_weight * shrink, start_bias * shrink
+    taking_part = own | torch.isin(targets, torch.as_tensor(sorted(learnt), dtype=torch.long))
+    features, targets = features[taking_part], targets[taking_part]
+    held_logits = (features @ weight.T + bias).detach()
+    fitted_weight = start_weight.clone().requires_grad_(True)
+    fitted_bias = start_bias.clone().requires_grad_(True)
+    optimizer = torch.optim.LBFGS([fitted_weight, fitted_bias], max_iter=iterations, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimizer.zero_grad()
+        logits = held_logits.index_copy(1, index, (features @ fitted_weight.T + fitted_bias))
+        loss = F.cross_entropy(logits, targets) + l2 * fitted_weight.pow(2).sum()
+        loss.backward()
+        return loss
+    with torch.enable_grad():
+        optimizer.step(closure)
+    return fitted_weight.detach(), fitted_bias.detach()
 
 
 class ChildTrainer:
@@ -159,6 +216,8 @@ class ChildTrainer:
         if int(y.max()) >= self.model.num_classes:
             raise ValueError(f"label {int(y.max())} but the classifier has {self.model.num_classes} classes: "
                              "call set_labels first")
+        if self.config.fit_new_classes:
+            self._fit_new_classes(x, y)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             logits = self._forward(x)
         loss = pixel_loss(logits.float(), y, self.config.hard_pixel_fraction)
@@ -169,6 +228,57 @@ class ChildTrainer:
         self.state.images_seen += len(images)
         return float(loss.detach())
 
+    @torch.no_grad()
+    def _fit_new_classes(self, x: torch.Tensor, y: torch.Tensor) -> list[int]:
+        """Fit the rows of the classes that show in this batch for the first time
+        (ChildConfig.fit_new_classes); returns their ids. Distributed, every replica fits on its
+        own batch and the rows are averaged by pixel count, so the replicas stay identical."""
+        fresh = [k for k in range(self.model.num_classes) if k not in self.state.fitted_classes]
+        if not fresh:
+            return []
+        stride = 4  # the head's, where the classifier works
+        small = y[:, stride // 2::stride, stride // 2::stride]
+        counts = torch.bincount(small.flatten(), minlength=self.model.num_classes)[fresh].double()
+        if self._distributed:
+            torch.distributed.all_reduce(counts)
+        rows = [k for k, n in zip(fresh, counts.tolist()) if n >= self.config.fit_min_pixels]
+        if not rows:
+            return []
+        classifier = self.model.classifier
+        local = torch.bincount(small.flatten(), minlength=self.model.num_classes)[rows].double()
+        weight = torch.zeros(len(rows), classifier.in_channels, dtype=torch.float64)
+        bias = torch.zeros(len(rows), dtype=torch.float64)
+        present = local > 0
+        if bool(present.any()):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                features = self.model.head(self.model.backbone(x))
+            features = features.float()
+            if features.shape[2:] != small.shape[1:]:
+                small = F.interpolate(y[:, None].float(), size=features.shape[2:], mode="nearest")[:, 0].long()
+            pixels = features.permute(0, 2, 3, 1).reshape(-1, features.shape[1])
+            mine = [k for k, here in zip(rows, present.tolist()) if here]
+            fitted_weight, fitted_bias = fit_classifier_rows(
+                pixels, small.flatten(), classifier.weight[:, :, 0, 0].float(), classifier.bias.float(), mine,
+                self.state.fitted_classes)
+            weight[present] = fitted_weight.double()
+            bias[present] = fitted_bias.double()
+        if self._distributed:  # the count-weighted mean of the replicas' rows
+            weight *= local[:, None]
+            bias *= local
+            for tensor in (weight, bias, local):
+                torch.distributed.all_reduce(tensor)
+            weight /= local.clamp_min(1)[:, None]
+            bias /= local.clamp_min(1)
+        index = torch.as_tensor(rows)
+        classifier.weight[index, :, 0, 0] = weight.to(classifier.weight.dtype)
+        classifier.bias[index] = bias.to(classifier.bias.dtype)
+        for param in (classifier.weight, classifier.bias):  # the rows' old momentum pointed elsewhere
+            buffer = self.optimizer.state.get(param, {}).get("momentum_buffer")
+            if buffer is not None:
+                buffer[index] = 0
+        self.state.fitted_classes.update(rows)
+        return rows
+
     # ---------------------------------------------------------------- checkpoints
     def checkpoint_payload(self) -> dict:
         return {
@@ -178,6 +288,7 @@ class ChildTrainer:
             "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()},
             "labels": {int(k): v for k, v in self.state.labels.items()},
             "iteration": self.state.iteration, "images_seen": self.state.images_seen,
+            "fitted_classes": sorted(self.state.fitted_classes),
             "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
             "created": time.time(),
         }
@@ -205,6 +316,9 @@ class ChildTrainer:
                                   f"{str(error).splitlines()[0]}") from None
         trainer.state.iteration, trainer.state.images_seen = int(payload["iteration"]), int(payload["images_seen"])
         trainer.state.version = int(payload["version"])
+        # a checkpoint from before the fit's time: every row it holds has trained
+        fitted = payload.get("fitted_classes", range(trainer.model.num_classes))
+        trainer.state.fitted_classes = {int(k) for k in fitted}
         return trainer
 
 

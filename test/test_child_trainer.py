@@ -1,4 +1,5 @@
 """Online child training: it learns, grows classes without restarting, resumes exactly."""
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -286,3 +287,59 @@ def test_hard_pixel_loss_averages_the_hardest_share_of_the_pixels():
     rng = np.random.default_rng(6)
     losses = [trainer.train_step(*toy_batch(rng, [1, 2])) for _ in range(40)]
     assert np.mean(losses[-5:]) < np.mean(losses[:5])  # it learns on its hardest pixels
+
+
+def test_fitted_rows_tell_new_classes_apart_and_leave_the_learnt_rows_alone():
+    from quickseg_ros.child import fit_classifier_rows
+    gen = torch.Generator().manual_seed(7)
+    centres = torch.tensor([[0.0, 0.0, 0.0, 0.0], [6.0, 0.0, 2.0, 0.0], [0.0, 6.0, 0.0, 2.0]])
+    targets = torch.tensor([0] * 600 + [1] * 100 + [2] * 50)
+    features = centres[targets] + 0.5 * torch.randn(len(targets), 4, generator=gen)
+    # class 0 has learnt its row (a zero row: its logit is 0 everywhere), 1 and 2 are new
+    weight, bias = torch.zeros(3, 4), torch.zeros(3)
+    weight_before, bias_before = weight.clone(), bias.clone()
+    fitted_weight, fitted_bias = fit_classifier_rows(features, targets, weight, bias, [1, 2], learnt={0})
+    assert fitted_weight.shape == (2, 4) and fitted_bias.shape == (2,)
+    assert torch.equal(weight, weight_before) and torch.equal(bias, bias_before)
+    logits = features @ torch.cat([weight[:1], fitted_weight]).T + torch.cat([bias[:1], fitted_bias])
+    predicted = logits.argmax(dim=1)
+    for class_id in range(3):
+        assert (predicted[targets == class_id] == class_id).float().mean() > 0.97, class_id
+    # pixels of a class that is neither fitted nor learnt take no part: a fourth class's pixels
+    # lying on class 1 leave its row as it was
+    crowded = torch.cat([targets, torch.full((100,), 3)])
+    with_intruder = torch.cat([features, centres[1] + 0.5 * torch.randn(100, 4, generator=gen)])
+    alone = fit_classifier_rows(features, targets, torch.zeros(4, 4), torch.zeros(4), [1, 2], learnt={0})
+    crowded_fit = fit_classifier_rows(with_intruder, crowded, torch.zeros(4, 4), torch.zeros(4), [1, 2], learnt={0})
+    assert torch.allclose(alone[0], crowded_fit[0], atol=1e-4)
+
+
+def test_a_classs_row_is_fitted_the_first_time_it_shows_and_learns_on_from_there(tmp_path):
+    fitting, unfitting = replace(TINY, fit_new_classes=True), replace(TINY, fit_new_classes=False)
+    torch.manual_seed(8)
+    rng = np.random.default_rng(8)
+    batch = toy_batch(rng, [1, 2])
+    trainer = ChildTrainer(fitting, {1: "red", 2: "blue", 3: "green"})
+    torch.manual_seed(8)
+    plain = ChildTrainer(unfitting, {1: "red", 2: "blue", 3: "green"})
+    assert trainer.state.fitted_classes == set()
+    first_loss = trainer.train_step(*batch)
+    assert trainer.state.fitted_classes == {0, 1, 2}, "green has not shown yet: its row waits"
+    # the same network and batch with its rows as initialised: its loss starts near log(4)
+    assert first_loss < 0.5 * plain.train_step(*batch)
+    trainer.train_step(*toy_batch(rng, [1, 2]))
+    assert 3 not in trainer.state.fitted_classes
+    images, labels = toy_batch(rng, [3])
+    unfitted = copy.deepcopy(trainer)
+    unfitted.config = unfitting
+    assert trainer.train_step(images, labels) < unfitted.train_step(images, labels)
+    assert trainer.state.fitted_classes == {0, 1, 2, 3}
+    assert trainer.set_labels({1: "red", 2: "blue", 3: "green", 4: "yellow"}) == [4]
+    assert 4 not in trainer.state.fitted_classes
+    resumed = ChildTrainer.resume(trainer.save(tmp_path))
+    assert resumed.state.fitted_classes == {0, 1, 2, 3}
+    # a checkpoint written before rows were fitted: every row it holds has trained
+    payload = torch.load(tmp_path / "child_000001.pt", weights_only=True)
+    del payload["fitted_classes"]
+    save_checkpoint_atomically(payload, tmp_path / "older.pt")
+    assert ChildTrainer.resume(tmp_path / "older.pt").state.fitted_classes == {0, 1, 2, 3, 4}

@@ -10,7 +10,7 @@ import torch.multiprocessing as mp
 from quickseg_ros.child import ChildConfig, ChildTrainer
 
 CONFIG = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), learning_rate=0.05,
-                     frozen_stages=0, bf16=False)
+                     frozen_stages=0, bf16=False, fit_new_classes=True)
 
 
 def free_port() -> int:
@@ -32,11 +32,13 @@ def replica(rank, world_size, port, out_dir):
         for step in range(3):
             images = rng.integers(0, 255, (2, 48, 64, 3), dtype=np.uint8)
             labels = (images[..., 0] > 128).astype(np.int64)
+            if step == 2 and rank == 0:  # the new class shows on one replica only: its fitted row
+                labels[:, :24] = 2         # must still reach both
             losses.append(trainer.train_step(images, labels))
             if step == 1:  # classes grow on every replica, training goes on
                 trainer.set_labels({1: "red", 2: "blue"})
         weights = torch.cat([p.detach().flatten() for p in trainer.model.parameters()])
-        torch.save({"weights": weights, "losses": losses}, os.path.join(out_dir, f"rank{rank}.pt"))
+        torch.save({"weights": weights, "losses": losses, "fitted": sorted(trainer.state.fitted_classes)}, os.path.join(out_dir, f"rank{rank}.pt"))
     finally:
         dist.destroy_process_group()
 
@@ -46,3 +48,4 @@ def test_two_replicas_stay_identical_while_seeing_different_data(tmp_path):
     a, b = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
     assert a["losses"] != b["losses"], "the replicas trained on different batches"
     assert torch.allclose(a["weights"], b["weights"], atol=1e-6), "gradients are averaged: weights agree"
+    assert a["fitted"] == b["fitted"] == [0, 1, 2], "rows fitted on either replica are fitted on both"

@@ -87,7 +87,9 @@ class ChildTrainerNode(Node):
             frozen_stages=int(declare(self, "frozen_stages", 0, "Backbone stages frozen entirely")),
             bf16=precision_choice(self.precision),
             hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "
-                                                                                "hardest pixels; 1 = all")))
+                                                                                "hardest pixels; 1 = all")),
+            fit_new_classes=bool(declare(self, "fit_new_classes", True, "Fit a class's classifier row the first "
+                                         "time the class shows in a batch, instead of leaving it to SGD")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
