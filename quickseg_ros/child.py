@@ -238,14 +238,15 @@ class ChildTrainer:
             return []
         stride = 4  # the head's, where the classifier works
         small = y[:, stride // 2::stride, stride // 2::stride]
-        counts = torch.bincount(small.flatten(), minlength=self.model.num_classes)[fresh].double()
+        pixels_of = torch.bincount(small.flatten(), minlength=self.model.num_classes).double()
+        counts = pixels_of[fresh]
         if self._distributed:
             torch.distributed.all_reduce(counts)
         rows = [k for k, n in zip(fresh, counts.tolist()) if n >= self.config.fit_min_pixels]
         if not rows:
             return []
         classifier = self.model.classifier
-        local = torch.bincount(small.flatten(), minlength=self.model.num_classes)[rows].double()
+        local = pixels_of[rows]
         weight = torch.zeros(len(rows), classifier.in_channels, dtype=torch.float64)
         bias = torch.zeros(len(rows), dtype=torch.float64)
         present = local > 0
