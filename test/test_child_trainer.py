@@ -315,6 +315,8 @@ def test_fitted_rows_tell_new_classes_apart_and_leave_the_learnt_rows_alone():
 
 
 def test_a_classs_row_is_fitted_the_first_time_it_shows_and_learns_on_from_there(tmp_path):
+    with pytest.raises(ValueError, match="fit_min_pixels must be at least 1, got 0"):
+        replace(TINY, fit_min_pixels=0)
     fitting, unfitting = replace(TINY, fit_new_classes=True), replace(TINY, fit_new_classes=False)
     torch.manual_seed(8)
     rng = np.random.default_rng(8)
