@@ -46,7 +46,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
-from quickseg_ros.child import (SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel, ChildTrainer,  # noqa: E402
+from quickseg_ros.child import (EDGE_RADIUS, SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel,  # noqa: E402
+                                ChildTrainer,
                                 apparent_size_ratio, class_probabilities, detection_input_size, network_logits)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_precision_50,  # noqa: E402
@@ -83,7 +84,9 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                + ", the head's batch norm on batch statistics between evaluations"
                + ", the gate taking the box around an item's parts"
                + (", each class's classifier row fitted the first time the class shows in a batch"
-                  if ChildConfig().fit_new_classes else ""))
+                  if ChildConfig().fit_new_classes else "")
+               + (f", the class probabilities following the image's colour edges (guided filter, {EDGE_RADIUS} cells)"
+                  if EDGE_RADIUS else ""))
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
@@ -180,20 +183,25 @@ class PSPNetTrainer:
 
 
 def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
-    """Each test set's scores with the product's smoothing, and under "unsmoothed" its mIoU
-    without (the same network pass: a paired comparison)."""
+    """Each test set's scores as the product's ChildModel labels (smoothed, following the
+    image's edges), under "without_edges" its mIoU smoothed only, under "unsmoothed" with
+    neither (the same network pass: paired comparisons)."""
     scores = {}
     model.eval()  # the trainer's next step puts it back in training mode
     for name, scenes in test_sets.items():
         logits = {}
 
-        def predict(image, sigma):
+        def predict(image, sigma, edge_radius):
             if id(image) not in logits:  # as the product's ChildModel does it
                 logits[id(image)] = network_logits(model, image, size)
             image_logits, stride = logits[id(image)]
-            return class_probabilities(image_logits, image.shape[:2], sigma, stride).argmax(axis=0).astype(np.uint16)
-        scores[name] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA), labels)
-        scores[name]["unsmoothed"] = semantic_scores(scenes, lambda image: predict(image, 0.0), labels)["miou"]
+            return class_probabilities(image_logits, image.shape[:2], sigma, stride, edges_of=image,
+                                       edge_radius=edge_radius).argmax(axis=0).astype(np.uint16)
+        scores[name] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA, EDGE_RADIUS), labels)
+        if EDGE_RADIUS:
+            scores[name]["without_edges"] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA, 0),
+                                                            labels)["miou"]
+        scores[name]["unsmoothed"] = semantic_scores(scenes, lambda image: predict(image, 0.0, 0), labels)["miou"]
     return scores
 
 
@@ -338,19 +346,23 @@ def error_analysis(child: ChildModel, scenes) -> dict:
     """Where the child's labels go wrong, pixel by pixel: an item taken for background (missed),
     background taken for an item (false), one item taken for another (confused); and what the
     same child with its test-time flip gives (``ChildModel(test_time_flip=True)``: a mirrored
-    pass in the same batch, averaged in), with what the flip adds to the child's time."""
-    flipping = child.with_test_time_flip()
+    pass in the same batch, averaged in), with what the flip adds to the child's time; and the
+    same child with its probabilities not following the image's edges (``edge_radius`` 0), with
+    the time the edges take."""
+    flipping, edgeless = child.with_test_time_flip(), child.with_edge_radius(0)
     class_of = {label: class_id for class_id, label in child.labels.items()}
-    plain, flipped = Confusion(max(child.labels) + 1), Confusion(max(child.labels) + 1)
+    plain, flipped, without_edges = (Confusion(max(child.labels) + 1) for _ in range(3))
     counts = {"missed": 0, "false": 0, "confused": 0, "pixels": 0}
-    present, plain_ms, flip_ms = set(), [], []
+    present, plain_ms, flip_ms, edgeless_ms = set(), [], [], []
     for scene in scenes:
         truth = scene.class_map(class_of)
         present.update(int(c) for c in np.unique(truth) if c)
         predicted = child.probabilities(scene.image).argmax(axis=0)
         plain.add(truth, predicted)
         flipped.add(truth, flipping.probabilities(scene.image).argmax(axis=0))
-        for model, times in ((child, plain_ms), (flipping, flip_ms)):  # what a detector runs: the input size
+        without_edges.add(truth, edgeless.probabilities(scene.image).argmax(axis=0))
+        for model, times in ((child, plain_ms), (flipping, flip_ms), (edgeless, edgeless_ms)):
+            # what a detector runs: the input size
             start = time.perf_counter()
             model.probabilities_at_input_size(scene.image)
             times.append(1000 * (time.perf_counter() - start))
@@ -362,6 +374,8 @@ def error_analysis(child: ChildModel, scenes) -> dict:
     wrong = counts["missed"] + counts["false"] + counts["confused"]
     return {"miou": plain.mean_iou(sorted(present)), "miou_flip": flipped.mean_iou(sorted(present)),
             "second_pass_ms_p50": float(np.median(flip_ms) - np.median(plain_ms)),
+            "edge_radius": child.edge_radius, "miou_without_edges": without_edges.mean_iou(sorted(present)),
+            "edges_ms_p50": float(np.median(plain_ms) - np.median(edgeless_ms)),
             "wrong_fraction": wrong / counts["pixels"],
             **{f"{k}_share": counts[k] / max(1, wrong) for k in ("missed", "false", "confused")}}
 
@@ -424,9 +438,10 @@ def write_report(results: dict) -> None:
                   "mIoU of all the test's items; in brackets its `novel` items only (the rendered tote holds 4 "
                   "`known` items, on which the tutor was trained class-agnostic).", "",
                   "| test set | minutes | images seen | images/s | mIoU (novel only) | mIoU at the cell's detection "
-                  "scale (novel only) | unsmoothed, same child: training size / detection scale | PSPNet mIoU, "
+                  "scale (novel only) | same child not following the image's edges: training size / detection "
+                  "scale | unsmoothed, same child: training size / detection scale | PSPNet mIoU, "
                   "same stream and minutes (images seen) |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, rows in quick.items():
             baseline = {r["seconds"]: r for r in results.get("pspnet_quick", {}).get(name, [])}
             for row in rows:
@@ -435,6 +450,9 @@ def write_report(results: dict) -> None:
                              f"{row['miou']:.1f} ({row['novel_miou']:.1f}) | "
                              + (f"{scaled['miou']:.1f} ({scaled['novel_miou']:.1f}) at {scaled['size'][0]}x"
                                 f"{scaled['size'][1]} | " if scaled else "same (scale 1) | ")
+                             + (f"{row['without_edges']:.1f} / " if "without_edges" in row else "not measured / ")
+                             + (f"{scaled['without_edges']:.1f} | " if scaled and "without_edges" in scaled else
+                                "same | " if not scaled and "without_edges" in row else "not measured | ")
                              + (f"{row['unsmoothed']:.1f} / " if "unsmoothed" in row else "not measured / ")
                              + (f"{scaled['unsmoothed']:.1f} | " if scaled and "unsmoothed" in scaled else
                                 "same | " if not scaled and "unsmoothed" in row else "not measured | ")
@@ -528,8 +546,11 @@ def write_report(results: dict) -> None:
         scales = ", ".join(f"{name} {r.get('detection_scale', 1.0):g}" for name, r in results["instances"].items())
         lines += ["", f"Detection scales: {scales}. "
                   "Detection latency is all stages for one 640x480 image on 2 cores: the child at 320x240 x the scale "
-                  "(batch norm folded into its convolutions, weights in bf16, its probabilities smoothed at its "
-                  "stride 4 and only then brought to its input size; the tutor folded and in bf16 too), "
+                  "(batch norm folded into its convolutions, weights in bf16 where the CPU has it, its "
+                  "probabilities smoothed at its stride 4 and only then brought to its input size"
+                  + (" along the image's colour edges" if all(r.get("edge_radius") for r in results["instances"].values())
+                     else "")
+                  + "; the tutor folded and in bf16 too), "
                   "the tutor's boxes for every present class, the instance split, label images brought back "
                   "to 640x480. Mosaic: each connected piece of each class's mask cut out and packed into one image, "
                   "one tutor pass whose cost follows the area the items cover, its height padded to a multiple of "
@@ -540,23 +561,35 @@ def write_report(results: dict) -> None:
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
     if "errors" in results:
-        lines += ["## Where the child errs, and the test-time flip", "",
+        edges = [e for e in results["errors"].values() if "miou_without_edges" in e]
+        lines += ["## Where the child errs, the image's edges and the test-time flip", "",
                   "Each test's quick child at its detection scale, all 30 scenes. Of the pixels it labels wrong: "
                   "an item taken for background (missed), background taken for an item (false), one item taken "
-                  "for another (confused). Beside it the mIoU of the same child with its test-time flip "
-                  "(`ChildModel(test_time_flip=True)`, the detection server's `test_time_flip`: the mirrored "
-                  "image in the same batch, the two passes' probabilities averaged), and the child's time it "
-                  "adds at its input size.", "",
-                  "| test set | child input | pixels wrong | missed | false | confused | mIoU | mIoU with the "
-                  "test-time flip | flip adds, ms p50 |", "|---|---|---|---|---|---|---|---|---|"]
+                  "for another (confused). Beside it the mIoU of the same child with its class probabilities "
+                  "not following the image's colour edges on their way from the network's stride 4 to the image "
+                  "(`ChildModel(edge_radius=0)`, the detection server's `edge_radius` 0: plain bilinear), and with "
+                  "its test-time flip (`ChildModel(test_time_flip=True)`, the detection server's "
+                  "`test_time_flip`: the mirrored image in the same batch, the two passes' probabilities "
+                  "averaged), and the time each takes at the child's input size.", "",
+                  "| test set | child input | pixels wrong | missed | false | confused | mIoU | mIoU not following "
+                  "the edges | the edges take, ms p50 | mIoU with the test-time flip | flip adds, ms p50 |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, e in results["errors"].items():
             lines.append(f"| {name} | {e['size'][0]}x{e['size'][1]} | {100 * e['wrong_fraction']:.1f}% | "
                          f"{100 * e['missed_share']:.0f}% | {100 * e['false_share']:.0f}% | "
-                         f"{100 * e['confused_share']:.0f}% | {e['miou']:.1f} | {e['miou_flip']:.1f} | "
-                         f"{e['second_pass_ms_p50']:.0f} |")
+                         f"{100 * e['confused_share']:.0f}% | {e['miou']:.1f} | "
+                         + (f"{e['miou_without_edges']:.1f} | {e['edges_ms_p50']:.0f} | " if "miou_without_edges" in e
+                            else "not measured | - | ")
+                         + f"{e['miou_flip']:.1f} | {e['second_pass_ms_p50']:.0f} |")
         gains = [e["miou_flip"] - e["miou"] for e in results["errors"].values()]
         with_flip = [f"{name} {r['mosaic_flip']['latency_ms_p50']:.0f} / {r['mosaic_flip']['latency_ms_p90']:.0f}"
                      for name, r in results.get("instances", {}).items() if "mosaic_flip" in r]
+        if edges:
+            edge_gains = [e["miou"] - e["miou_without_edges"] for e in edges]
+            lines += ["", f"Following the image's edges (a colour guided filter over {edges[0]['edge_radius']} "
+                      f"cells of the stride, `child.follow_edges`) adds {min(edge_gains):+.1f} to "
+                      f"{max(edge_gains):+.1f} mIoU for {min(e['edges_ms_p50'] for e in edges):.0f}-"
+                      f"{max(e['edges_ms_p50'] for e in edges):.0f} ms: on by default."]
         lines += ["", f"The flip adds {min(gains):+.1f} to {max(gains):+.1f} mIoU"
                   + (f"; the whole detection with it (\"Instances\" above) takes {', '.join(with_flip)} ms p50 / "
                      "p90, against the 150 ms budget" if with_flip else "")
@@ -688,14 +721,16 @@ def cell_row(row: dict, name: str, novel: set[str]) -> dict:
     scores = row[name]
     out = {"seconds": row["seconds"], "images": row["images"], "images_per_s": row["images_per_s"],
            "miou": scores["miou"], "per_item": scores["per_item"], "novel_miou": novel_mean(scores["per_item"])}
-    if "unsmoothed" in scores:  # the same network pass without the smoothing
-        out["unsmoothed"] = scores["unsmoothed"]
+    for key in ("unsmoothed", "without_edges"):  # the same network pass without the smoothing, the edges
+        if key in scores:
+            out[key] = scores[key]
     scaled = row.get("at_detection_size", {}).get(name)
     if scaled:
         out["at_detection_size"] = {"size": scaled["size"], "miou": scaled["miou"], "per_item": scaled["per_item"],
                                     "novel_miou": novel_mean(scaled["per_item"])}
-        if "unsmoothed" in scaled:
-            out["at_detection_size"]["unsmoothed"] = scaled["unsmoothed"]
+        for key in ("unsmoothed", "without_edges"):
+            if key in scaled:
+                out["at_detection_size"][key] = scaled[key]
     return out
 
 
@@ -854,6 +889,7 @@ def main(argv=None) -> int:
             instance_quality(ChildModel.load(newest, detection_input_size(TRAIN_SIZE, scale)), tutor, name, scenes,
                              results)
             results["instances"][name]["detection_scale"] = scale
+            results["instances"][name]["edge_radius"] = EDGE_RADIUS  # ChildModel.load's default
             write_report(results)
     if "scales" in phases:  # the quick-learning children at several detection scales: what chose DETECTION_SCALES
         results["scales"] = results.get("scales", {})

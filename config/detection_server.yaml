@@ -16,6 +16,10 @@ detection_server:
     # the child's input is enlarged by it (the rendered tote: 1.75, bench/results/child.md)
     detection_scale: 1.0
     smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
+    # the class probabilities follow the image's colour edges over this many cells of the child's
+    # stride 4 (a guided filter) on their way to its input size: +2.7 / +3.1 mIoU for 25-45 ms on
+    # 2 AVX2 cores (bench/results/child.md, "Where the child errs"); 0 = plain bilinear
+    edge_radius: 4
     # a second child pass on the mirrored image, averaged in: more mIoU for the time of that pass
     # (bench/results/child.md, "Test-time flip"); on where the detection has the time for it
     test_time_flip: false

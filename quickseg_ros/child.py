@@ -366,19 +366,87 @@ def check_smoothing_sigma(sigma: float) -> float:
     return float(sigma)
 
 
+# The class probabilities brought to the image's size along the image's own edges (the fast
+# guided filter of He & Sun 2015, in colour): on the logits' grid each class's probability is
+# fitted, in every window of EDGE_RADIUS cells around a cell, as a linear function of the
+# image's colour there; those coefficients, averaged and brought to the full size, are applied
+# to the full-size image. A label edge then follows the colour edge within the window instead
+# of the network's stride-4 blur. On the 10-minute children (bench/results/child.md, "Where the
+# child errs"): radius 2 / 3 / 4 cells (eps 1e-2) rendered tote 52.6 / 53.0 / 53.1, novel piles
+# 57.1 / 56.8 / 55.6, against 50.5 / 54.2 without; eps 1e-3 at 4 cells 53.3 / 57.2.
+EDGE_RADIUS = 4  # logit cells (the head's stride): 16 input pixels at the child's stride 4
+EDGE_EPS = 1e-3  # the colour variance (in [0, 1] units) below which a window is taken as flat
+
+
+def check_edge_radius(radius: int) -> int:
+    if radius != int(radius) or not 0 <= radius <= 16:
+        raise ValueError(f"the edge radius must be a whole number of logit cells within [0, 16], got {radius}")
+    return int(radius)
+
+
+def _box_mean(array: np.ndarray, radius: int) -> np.ndarray:
+    """The mean over a (2r+1)^2 window around each pixel of an (H, W, K) float32 array (the
+    window mirrored at the border); K any, however many channels OpenCV takes in one call."""
+    height, width, channels = array.shape
+    chunks = [cv2.boxFilter(array[..., k:k + 256], -1, (2 * radius + 1, 2 * radius + 1)).reshape(height, width, -1)
+              for k in range(0, channels, 256)]
+    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks, axis=2)
+
+
+def follow_edges(probabilities: np.ndarray, image: np.ndarray, size: tuple[int, int],
+                 radius: int = EDGE_RADIUS, eps: float = EDGE_EPS) -> np.ndarray:
+    """(h, w, C) float32 class probabilities on the logits' grid + the RGB uint8 image (any
+    size) -> (C, H, W) probabilities at ``size`` (H, W) whose label edges follow the image's
+    colour edges (see EDGE_RADIUS), each pixel's summing to 1."""
+    height, width = size
+    h, w, classes = probabilities.shape
+    full = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32) * (1 / 255)
+    guide = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
+    mean_guide = _box_mean(guide, radius)
+    mean_p = _box_mean(probabilities, radius)
+    pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    products = _box_mean(np.stack([guide[..., i] * guide[..., j] for i, j in pairs], axis=2), radius)
+    covariance = np.empty((h, w, 3, 3), np.float32)
+    for n, (i, j) in enumerate(pairs):
+        covariance[..., i, j] = covariance[..., j, i] = products[..., n] - mean_guide[..., i] * mean_guide[..., j]
+    covariance += eps * np.eye(3, dtype=np.float32)
+    cross = _box_mean((probabilities[..., :, None] * guide[..., None, :]).reshape(h, w, classes * 3), radius)
+    cross = cross.reshape(h, w, classes, 3) - mean_p[..., None] * mean_guide[:, :, None, :]
+    slopes = np.matmul(cross, np.linalg.inv(covariance))  # (h, w, C, 3): probability per unit of colour
+    offsets = mean_p - np.einsum("hwci,hwi->hwc", slopes, mean_guide)
+    # the coefficients averaged over the windows, brought to the full size (OpenCV, all
+    # channels in one pass), applied there in torch (both cores; numpy took twice as long)
+    coefficients = _box_mean(np.concatenate([slopes.reshape(h, w, classes * 3), offsets], axis=2), radius)
+    coefficients = torch.from_numpy(cv2.resize(coefficients, (width, height), interpolation=cv2.INTER_LINEAR)
+                                    .reshape(height, width, 4 * classes))
+    slopes_full = coefficients[..., :3 * classes].view(height, width, classes, 3)
+    out = torch.addcmul(coefficients[..., 3 * classes:], slopes_full[..., 0], torch.from_numpy(full[..., 0:1]))
+    for i in (1, 2):
+        out.addcmul_(slopes_full[..., i], torch.from_numpy(full[..., i:i + 1]))
+    # the fit overshoots a little at strong edges: negative probabilities cut to 0, and each
+    # pixel's shared out again so that they sum to 1
+    out.clamp_(min=0.0)
+    out /= out.sum(dim=2, keepdim=True).clamp_(min=1e-6)
+    return out.permute(2, 0, 1).contiguous().numpy()
+
+
 def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = None,
-                        smoothing_sigma: float = SMOOTHING_SIGMA, stride: float = 1.0) -> np.ndarray:
+                        smoothing_sigma: float = SMOOTHING_SIGMA, stride: float = 1.0,
+                        edges_of: Optional[np.ndarray] = None, edge_radius: int = EDGE_RADIUS) -> np.ndarray:
     """A network's (N, C, h, w) logits, one per ``stride`` input pixels, for N passes over one
     image (N = 2 with a test-time flip: the mirrored pass already mirrored back) -> (C, H, W)
     float32 probabilities at ``size`` (H, W; None = the logits' own), the passes' softmax
     averaged, smoothed by ``smoothing_sigma`` input pixels. Smoothed where the logits are and
     only then resized: at the child's stride 4 that is 16x fewer pixels to blur, with the same
-    labels on 99.5 % of the pixels or more (bench/results/detection_speed.md)."""
+    labels on 99.5 % of the pixels or more (bench/results/detection_speed.md). ``edges_of``:
+    the RGB image the logits are of, whose colour edges the probabilities then follow on their
+    way to ``size`` (follow_edges; ``edge_radius`` 0: not)."""
     height, width = logits.shape[2:]
     h, w = size or (height, width)
     softmax = torch.softmax(logits, dim=1)
     softmax = softmax[0] if softmax.shape[0] == 1 else softmax.mean(dim=0)
-    if not smoothing_sigma:
+    following = edges_of is not None and edge_radius > 0
+    if not smoothing_sigma and not following:
         if (h, w) != (height, width):
             softmax = F.interpolate(softmax[None], size=(h, w), mode="bilinear", align_corners=False)[0]
         return softmax.numpy()
@@ -386,10 +454,14 @@ def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = 
     # channel axis of a single one, hence the reshape
     probabilities = np.ascontiguousarray(softmax.permute(1, 2, 0).numpy())
     channels = probabilities.shape[2]
-    smoothed = cv2.GaussianBlur(probabilities, (0, 0), smoothing_sigma / stride)
+    if smoothing_sigma:
+        probabilities = cv2.GaussianBlur(probabilities, (0, 0), smoothing_sigma / stride).reshape(height, width,
+                                                                                                 channels)
+    if following:
+        return follow_edges(probabilities, edges_of, (h, w), edge_radius)
     if (h, w) != (height, width):
-        smoothed = cv2.resize(smoothed, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(smoothed.reshape(h, w, channels).transpose(2, 0, 1))
+        probabilities = cv2.resize(probabilities, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(probabilities.reshape(h, w, channels).transpose(2, 0, 1))
 
 
 @torch.inference_mode()
@@ -416,24 +488,29 @@ class ChildModel:
     """Inference with a child checkpoint (or a live trainer's network)."""
 
     def __init__(self, model: Segmenter, labels: dict[int, str], input_size: tuple[int, int], version: int = 0,
-                 smoothing_sigma: float = SMOOTHING_SIGMA, test_time_flip: bool = False):
+                 smoothing_sigma: float = SMOOTHING_SIGMA, test_time_flip: bool = False,
+                 edge_radius: int = EDGE_RADIUS):
         """``model``: run as it is given (a live trainer's network is evaluated in place);
         ``load`` gives a network of its own, folded, in bf16 where the CPU has it.
         ``test_time_flip``: every image also passes mirrored, in the same batch, and the two
         passes' probabilities are averaged (bench/results/child.md, "Where the child errs, and
-        the test-time flip": a little more mIoU for a second pass)."""
+        the test-time flip": a little more mIoU for a second pass). ``edge_radius``: the
+        probabilities follow the image's colour edges on their way from the network's stride to
+        the image (follow_edges; 0: plain bilinear)."""
         self.model = model.eval().to(memory_format=torch.channels_last)
         self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
         self.smoothing_sigma = check_smoothing_sigma(smoothing_sigma)
         self.test_time_flip = bool(test_time_flip)
+        self.edge_radius = check_edge_radius(edge_radius)
 
     @classmethod
     def load(cls, path: Path, input_size: Optional[tuple[int, int]] = None,
              detection_scale: float = 1.0, smoothing_sigma: float = SMOOTHING_SIGMA,
-             test_time_flip: bool = False) -> "ChildModel":
+             test_time_flip: bool = False, edge_radius: int = EDGE_RADIUS) -> "ChildModel":
         """``input_size``: the network's input (default its training size x ``detection_scale``)."""
-        check_detection_scale(detection_scale)  # a bad scale is the caller's error, not the file's
+        check_detection_scale(detection_scale)  # a bad setting is the caller's error, not the file's
         check_smoothing_sigma(smoothing_sigma)
+        check_edge_radius(edge_radius)
         payload = load_checkpoint(path, CHILD_FORMAT)
         try:
             arch = payload["architecture"]
@@ -451,21 +528,28 @@ class ChildModel:
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
                                   f"{str(error).splitlines()[0]}") from None
-        return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip)
+        return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip, edge_radius)
 
     def with_test_time_flip(self) -> "ChildModel":
         """The same network and settings, with the test-time flip on."""
         return ChildModel(self.model, self.labels, self.input_size, self.version, self.smoothing_sigma,
-                          test_time_flip=True)
+                          test_time_flip=True, edge_radius=self.edge_radius)
+
+    def with_edge_radius(self, radius: int) -> "ChildModel":
+        """The same network and settings, its probabilities following the image's edges over
+        ``radius`` cells (0: not)."""
+        return ChildModel(self.model, self.labels, self.input_size, self.version, self.smoothing_sigma,
+                          self.test_time_flip, radius)
 
     def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or
         at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the
-        instance detector works on); smoothed by ``smoothing_sigma`` input pixels."""
+        instance detector works on); smoothed by ``smoothing_sigma`` input pixels, following
+        the image's edges over ``edge_radius`` cells."""
         logits, stride = network_logits(self.model, image, self.input_size, mirrored=self.test_time_flip)
         width, height = self.input_size
         return class_probabilities(logits, (height, width) if at_input_size else image.shape[:2],
-                                   self.smoothing_sigma, stride)
+                                   self.smoothing_sigma, stride, edges_of=image, edge_radius=self.edge_radius)
 
     def probabilities_at_input_size(self, image: np.ndarray) -> np.ndarray:
         return self.probabilities(image, at_input_size=True)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from quickseg_ros.child import (ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
+from quickseg_ros.child import (EDGE_RADIUS, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
                                 detection_input_size)
 from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
@@ -86,7 +86,8 @@ def test_a_loaded_child_runs_folded_in_the_cpus_precision_and_labels_as_the_trai
     trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})
     for _ in range(60):
         trainer.train_step(*toy_batch(rng, [1, 2]))
-    loaded = ChildModel.load(trainer.save(tmp_path))
+    # the network's labels as they come out (follow_edges has a test of its own)
+    loaded = ChildModel.load(trainer.save(tmp_path), edge_radius=0)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in loaded.model.modules())
     assert {p.dtype for p in loaded.model.parameters()} == {torch.bfloat16 if bf16 == "1" else torch.float32}
     trainer.model.eval()
@@ -212,8 +213,9 @@ def test_smoothing_takes_a_lone_pixels_label_from_its_neighbours_and_keeps_proba
     logits[0, :, 20, 10] = torch.tensor([0.0, 0.0, 6.0])  # one pixel of class 2 inside class 1
     logits[0, :, 30:33, 50:53] = torch.tensor([8.0, 0.0, 0.0])  # a 3x3 speck of background in class 2
     image = np.zeros((96, 128, 3), np.uint8)
-    plain = ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=0)
-    smoothed = ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=3)
+    # the Gaussian alone (following the edges, tested below, would smooth this flat image too)
+    plain = ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=0, edge_radius=0)
+    smoothed = ChildModel(FixedLogits(logits), {1: "a", 2: "b"}, (64, 48), smoothing_sigma=3, edge_radius=0)
     for at_input_size, (h, w) in ((True, (48, 64)), (False, (96, 128))):
         raw = plain.probabilities(image, at_input_size).argmax(axis=0)
         probabilities = smoothed.probabilities(image, at_input_size)
@@ -234,6 +236,45 @@ def test_smoothing_takes_a_lone_pixels_label_from_its_neighbours_and_keeps_proba
     assert ChildModel.load(path).smoothing_sigma == 3.0 and ChildModel.load(path, smoothing_sigma=0).smoothing_sigma == 0
     with pytest.raises(ValueError, match="smoothing sigma"):
         ChildModel.load(path, smoothing_sigma=-2)
+
+
+def test_following_the_edges_puts_a_label_edge_on_the_images_colour_edge_where_bilinear_misses_it(tmp_path):
+    # a red left part and a blue right part meeting at x = 52 of a 128x96 image; the network,
+    # at stride 4 of its 64x48 input (8 image pixels a cell), saw class 1 up to cell 5 and class 2
+    # from cell 8 on, unsure between: plain bilinear puts the label edge near x = 56, not at 52
+    image = np.zeros((96, 128, 3), np.uint8)
+    image[:, :52] = (200, 30, 30)
+    image[:, 52:] = (30, 30, 200)
+    image = np.clip(image + np.random.default_rng(5).integers(-6, 7, image.shape), 0, 255).astype(np.uint8)
+    logits = torch.zeros(1, 3, 12, 16)
+    logits[0, 1, :, :6], logits[0, 2, :, 8:] = 5.0, 5.0
+    logits[0, 1:, :, 6:8] = 2.0
+    bilinear = ChildModel(FixedLogits(logits), {1: "red", 2: "blue"}, (64, 48), smoothing_sigma=0, edge_radius=0)
+    following = ChildModel(FixedLogits(logits), {1: "red", 2: "blue"}, (64, 48), smoothing_sigma=0)
+    assert following.edge_radius == EDGE_RADIUS > 0
+    for at_input_size, k in ((False, 1), (True, 2)):  # k: image pixels per probability pixel
+        plain = bilinear.probabilities(image, at_input_size).argmax(axis=0)
+        probabilities = following.probabilities(image, at_input_size)
+        assert probabilities.shape == (3, 96 // k, 128 // k) and probabilities.dtype == np.float32
+        np.testing.assert_allclose(probabilities.sum(axis=0), 1.0, atol=1e-4)
+        assert probabilities.min() >= 0.0 and probabilities.max() <= 1.0
+        labels = probabilities.argmax(axis=0)
+        assert (labels[:, :52 // k] == 1).all() and (labels[:, 52 // k:] == 2).all()
+        assert (plain[:, 52 // k:56 // k] == 1).all()  # what it fixes
+    # a flat image has no edge to follow: the probabilities are only smoothed, their labels kept
+    flat = following.probabilities(np.full((96, 128, 3), 90, np.uint8))
+    np.testing.assert_allclose(flat.sum(axis=0), 1.0, atol=1e-4)
+    assert (flat.argmax(axis=0)[:, :40] == 1).all() and (flat.argmax(axis=0)[:, 72:] == 2).all()
+    # the setting: whole cells, checked where it is given
+    for bad in (-1, 17, 2.5):
+        with pytest.raises(ValueError, match="edge radius"):
+            ChildModel(FixedLogits(logits), {1: "red", 2: "blue"}, (64, 48), edge_radius=bad)
+    path = ChildTrainer(TINY, {1: "red"}).save(tmp_path)
+    assert ChildModel.load(path).edge_radius == EDGE_RADIUS and ChildModel.load(path, edge_radius=0).edge_radius == 0
+    assert ChildModel.load(path, edge_radius=2).with_test_time_flip().edge_radius == 2
+    assert following.with_edge_radius(0).edge_radius == 0 and following.with_edge_radius(0).smoothing_sigma == 0
+    with pytest.raises(ValueError, match="edge radius"):
+        ChildModel.load(path, edge_radius=-3)
 
 
 class LeftHalfIsClassOne(torch.nn.Module):

@@ -19,7 +19,7 @@ from sensor_msgs.msg import Image
 from conftest import call_service, wait_until
 from quickseg_msgs.msg import TrainerStatus
 from quickseg_msgs.srv import DetectInstances, ListItems, TeachItem
-from quickseg_ros.child import ChildConfig, ChildTrainer
+from quickseg_ros.child import EDGE_RADIUS, ChildConfig, ChildTrainer
 from quickseg_ros.image_conversion import array_to_image_msg
 from quickseg_ros.nodes.detection_server import DetectionServer
 from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
@@ -205,7 +205,7 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
         Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
         Parameter("detection_scale", value=1.5)]))
     assert node.model.child.input_size == (96, 72) and node.model.child.smoothing_sigma == 3.0
-    assert not node.model.child.test_time_flip
+    assert not node.model.child.test_time_flip and node.model.child.edge_radius == EDGE_RADIUS
     detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
     reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(np.zeros((48, 64, 3), np.uint8),
                                                                                   "rgb8")))
@@ -216,6 +216,16 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
     with pytest.raises(ValueError, match="smoothing sigma must be within"):
         DetectionServer(context=ros.context, parameter_overrides=[
             Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("smoothing_sigma", value=-1.0)])
+    with pytest.raises(ValueError, match="edge radius must be"):
+        DetectionServer(context=ros.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("edge_radius", value=40)])
+    plain = DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("edge_radius", value=0)])
+    try:
+        assert plain.model.child.edge_radius == 0
+    finally:
+        plain.destroy_node()
 
 
 def test_a_test_time_flip_is_configured_at_start_and_the_flipped_child_serves(ros, tmp_path):

@@ -29,7 +29,8 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
-from ..child import SMOOTHING_SIGMA, ChildModel, check_detection_scale, check_smoothing_sigma
+from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, check_detection_scale, check_edge_radius,
+                     check_smoothing_sigma)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector
@@ -77,6 +78,10 @@ class DetectionServer(Node):
         smoothing = declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input "
                             "pixels, smoothing its class probabilities before the labels are taken; 0 = none")
         self.smoothing_sigma = check_smoothing_sigma(float(smoothing))
+        self.edge_radius = check_edge_radius(int(declare(
+            self, "edge_radius", EDGE_RADIUS, "The child's class probabilities follow the image's colour edges "
+            "over this many cells of its stride (a guided filter) on their way to the input size; 0 = plain "
+            "bilinear (bench/results/child.md)")))
         self.test_time_flip = bool(declare(self, "test_time_flip", False,
                                            "The child also sees each image mirrored, the two passes' class "
                                            "probabilities averaged: a little more accuracy for a second child "
@@ -122,7 +127,7 @@ class DetectionServer(Node):
     def _load(self, path: Path) -> bool:
         try:
             child = ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma,
-                                    test_time_flip=self.test_time_flip)
+                                    test_time_flip=self.test_time_flip, edge_radius=self.edge_radius)
         except CheckpointError as error:
             self.get_logger().error(f"not using checkpoint: {error}")
             return False
