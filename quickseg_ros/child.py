@@ -371,16 +371,22 @@ def check_smoothing_sigma(sigma: float) -> float:
 # fitted, in every window of EDGE_RADIUS cells around a cell, as a linear function of the
 # image's colour there; those coefficients, averaged and brought to the full size, are applied
 # to the full-size image. A label edge then follows the colour edge within the window instead
-# of the network's stride-4 blur. On the 10-minute children (bench/results/child.md, "Where the
-# child errs"): radius 2 / 3 / 4 cells (eps 1e-2) rendered tote 52.6 / 53.0 / 53.1, novel piles
-# 57.1 / 56.8 / 55.6, against 50.5 / 54.2 without; eps 1e-3 at 4 cells 53.3 / 57.2.
+# of the network's stride-4 blur. Chosen on two 10-minute children: radius 2 / 3 / 4 cells
+# (eps 1e-2) rendered tote 52.6 / 53.0 / 53.1, novel piles 57.1 / 56.8 / 55.6, against 50.5 /
+# 54.2 without; eps 1e-3 at 4 cells 53.3 / 57.2. On the next run's new children 50.5 / 60.8
+# against 48.6 / 57.4, for 39 / 26 ms on 2 AVX2 cores (bench/results/child.md, "Where the
+# child errs").
 EDGE_RADIUS = 4  # logit cells (the head's stride): 16 input pixels at the child's stride 4
 EDGE_EPS = 1e-3  # the colour variance (in [0, 1] units) below which a window is taken as flat
 
 
 def check_edge_radius(radius: int) -> int:
-    if radius != int(radius) or not 0 <= radius <= 16:
-        raise ValueError(f"the edge radius must be a whole number of logit cells within [0, 16], got {radius}")
+    try:
+        whole = isinstance(radius, (int, float, np.integer)) and not isinstance(radius, bool) and radius == int(radius)
+    except (ValueError, OverflowError):  # NaN, infinity
+        whole = False
+    if not whole or not 0 <= radius <= 16:
+        raise ValueError(f"the edge radius must be a whole number of logit cells within [0, 16], got {radius!r}")
     return int(radius)
 
 

@@ -266,7 +266,7 @@ def test_following_the_edges_puts_a_label_edge_on_the_images_colour_edge_where_b
     np.testing.assert_allclose(flat.sum(axis=0), 1.0, atol=1e-4)
     assert (flat.argmax(axis=0)[:, :40] == 1).all() and (flat.argmax(axis=0)[:, 72:] == 2).all()
     # the setting: whole cells, checked where it is given
-    for bad in (-1, 17, 2.5):
+    for bad in (-1, 17, 2.5, float("nan"), float("inf"), "4", True):
         with pytest.raises(ValueError, match="edge radius"):
             ChildModel(FixedLogits(logits), {1: "red", 2: "blue"}, (64, 48), edge_radius=bad)
     path = ChildTrainer(TINY, {1: "red"}).save(tmp_path)
