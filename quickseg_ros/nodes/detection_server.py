@@ -78,10 +78,10 @@ class DetectionServer(Node):
         smoothing = declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input "
                             "pixels, smoothing its class probabilities before the labels are taken; 0 = none")
         self.smoothing_sigma = check_smoothing_sigma(float(smoothing))
-        self.edge_radius = check_edge_radius(int(declare(
-            self, "edge_radius", EDGE_RADIUS, "The child's class probabilities follow the image's colour edges "
-            "over this many cells of its stride (a guided filter) on their way to the input size; 0 = plain "
-            "bilinear (bench/results/child.md)")))
+        edge_radius = declare(self, "edge_radius", EDGE_RADIUS, "The child's class probabilities follow the "
+                              "image's colour edges over this many cells of its stride (a guided filter) on their "
+                              "way to its input size; 0 = plain bilinear (bench/results/child.md)")
+        self.edge_radius = check_edge_radius(edge_radius)
         self.test_time_flip = bool(declare(self, "test_time_flip", False,
                                            "The child also sees each image mirrored, the two passes' class "
                                            "probabilities averaged: a little more accuracy for a second child "
