@@ -519,7 +519,15 @@ def write_report(results: dict) -> None:
                              "test scenes, which the geometry's range brackets.")
                 chosen = next((r for r in sweep["rows"] if r["scale"] == sweep["chosen"]), None)
                 served = results.get("instances", {}).get(name, {}).get("mosaic")
-                if chosen and chosen["latency_ms_p90"] > 150 and served:
+                if chosen and chosen["latency_ms_p50"] > 150:
+                    # the scale was chosen on a faster machine; say so rather than claim the budget
+                    best = max(sweep["rows"], key=lambda r: r["miou"])
+                    lines.append(f"  On this machine no scale the geometry brackets meets the budget: the chosen "
+                                 f"one's detection took {chosen['latency_ms_p50']:.0f} / "
+                                 f"{chosen['latency_ms_p90']:.0f} ms (p50 / p90), the best mIoU here is at "
+                                 f"{best['scale']:g} ({best['miou']:.1f}, {best['latency_ms_p50']:.0f} ms p50). "
+                                 f"The scale was chosen on {EARLIER_MACHINE}, where it is within 150 ms.")
+                elif chosen and chosen["latency_ms_p90"] > 150 and served:
                     lines.append(f"  In this sweep the chosen scale's detection took {chosen['latency_ms_p50']:.0f}"
                                  f" / {chosen['latency_ms_p90']:.0f} ms (p50 / p90); the same child at the same "
                                  f"scale took {served['latency_ms_p50']:.0f} / {served['latency_ms_p90']:.0f} ms in "
