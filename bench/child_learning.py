@@ -400,6 +400,15 @@ def both_sizes(row: dict) -> str:
         f" / {scaled['miou']:.1f} ({scaled['novel_miou']:.1f})" if scaled else "")
 
 
+def same_child_without(row: dict, scaled: dict | None, key: str) -> str:
+    """A quick table's cell: the same child's mIoU under ``key`` (without the edges, unsmoothed)
+    at the training size / at the detection scale."""
+    at_training = f"{row[key]:.1f} / " if key in row else "not measured / "
+    if not scaled:
+        return at_training + ("same | " if key in row else "not measured | ")
+    return at_training + (f"{scaled[key]:.1f} | " if key in scaled else "not measured | ")
+
+
 def with_images(row: dict) -> str:
     """both_sizes and the images the run had seen by then (the machine's speed varies)."""
     return f"{both_sizes(row)}, {row['images']}"
@@ -450,12 +459,8 @@ def write_report(results: dict) -> None:
                              f"{row['miou']:.1f} ({row['novel_miou']:.1f}) | "
                              + (f"{scaled['miou']:.1f} ({scaled['novel_miou']:.1f}) at {scaled['size'][0]}x"
                                 f"{scaled['size'][1]} | " if scaled else "same (scale 1) | ")
-                             + (f"{row['without_edges']:.1f} / " if "without_edges" in row else "not measured / ")
-                             + (f"{scaled['without_edges']:.1f} | " if scaled and "without_edges" in scaled else
-                                "same | " if not scaled and "without_edges" in row else "not measured | ")
-                             + (f"{row['unsmoothed']:.1f} / " if "unsmoothed" in row else "not measured / ")
-                             + (f"{scaled['unsmoothed']:.1f} | " if scaled and "unsmoothed" in scaled else
-                                "same | " if not scaled and "unsmoothed" in row else "not measured | ")
+                             + same_child_without(row, scaled, "without_edges")
+                             + same_child_without(row, scaled, "unsmoothed")
                              + (f"{other['miou']:.1f} ({other['images']}) |" if other else "not run |"))
         lines += ["", "The first mIoU column runs the child at its training size, 320x240 (as every row before "
                   "did); the second at the input size the cell's detection server uses (its `detection_scale`, "

@@ -17,7 +17,7 @@ detection_server:
     detection_scale: 1.0
     smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
     # the class probabilities follow the image's colour edges over this many cells of the child's
-    # stride 4 (a guided filter) on their way to its input size: +2.7 / +3.1 mIoU for 25-45 ms on
+    # stride 4 (a guided filter) on their way to its input size: +1.9 / +3.4 mIoU for 39 / 26 ms on
     # 2 AVX2 cores (bench/results/child.md, "Where the child errs"); 0 = plain bilinear
     edge_radius: 4
     # a second child pass on the mirrored image, averaged in: more mIoU for the time of that pass

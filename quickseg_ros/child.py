@@ -390,13 +390,19 @@ def check_edge_radius(radius: int) -> int:
     return int(radius)
 
 
+def _by_channel_chunks(function, array: np.ndarray) -> np.ndarray:
+    """``function`` (an OpenCV call on an (H, W, K) array; OpenCV's Python binding takes K up to
+    128) on an (H, W, K) array of any K, 128 channels at a time (each chunk copied: it takes no
+    strided channels either); the channel axis kept even for a single channel."""
+    chunks = [function(np.ascontiguousarray(array[..., k:k + 128])) for k in range(0, array.shape[2], 128)]
+    chunks = [chunk.reshape(*chunk.shape[:2], -1) for chunk in chunks]
+    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks, axis=2)
+
+
 def _box_mean(array: np.ndarray, radius: int) -> np.ndarray:
     """The mean over a (2r+1)^2 window around each pixel of an (H, W, K) float32 array (the
-    window mirrored at the border); K any, however many channels OpenCV takes in one call."""
-    height, width, channels = array.shape
-    chunks = [cv2.boxFilter(array[..., k:k + 256], -1, (2 * radius + 1, 2 * radius + 1)).reshape(height, width, -1)
-              for k in range(0, channels, 256)]
-    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks, axis=2)
+    window mirrored at the border)."""
+    return _by_channel_chunks(lambda chunk: cv2.boxFilter(chunk, -1, (2 * radius + 1, 2 * radius + 1)), array)
 
 
 def follow_edges(probabilities: np.ndarray, image: np.ndarray, size: tuple[int, int],
@@ -423,8 +429,8 @@ def follow_edges(probabilities: np.ndarray, image: np.ndarray, size: tuple[int, 
     # the coefficients averaged over the windows, brought to the full size (OpenCV, all
     # channels in one pass), applied there in torch (both cores; numpy took twice as long)
     coefficients = _box_mean(np.concatenate([slopes.reshape(h, w, classes * 3), offsets], axis=2), radius)
-    coefficients = torch.from_numpy(cv2.resize(coefficients, (width, height), interpolation=cv2.INTER_LINEAR)
-                                    .reshape(height, width, 4 * classes))
+    coefficients = torch.from_numpy(_by_channel_chunks(
+        lambda chunk: cv2.resize(chunk, (width, height), interpolation=cv2.INTER_LINEAR), coefficients))
     slopes_full = coefficients[..., :3 * classes].view(height, width, classes, 3)
     out = torch.addcmul(coefficients[..., 3 * classes:], slopes_full[..., 0], torch.from_numpy(full[..., 0:1]))
     for i in (1, 2):
@@ -456,18 +462,17 @@ def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = 
         if (h, w) != (height, width):
             softmax = F.interpolate(softmax[None], size=(h, w), mode="bilinear", align_corners=False)[0]
         return softmax.numpy()
-    # OpenCV blurs (and resizes) all channels of an (H, W, C) array in one call; it drops the
-    # channel axis of a single one, hence the reshape
+    # OpenCV blurs (and resizes) the channels of an (H, W, C) array in one call, up to 128 of them
     probabilities = np.ascontiguousarray(softmax.permute(1, 2, 0).numpy())
-    channels = probabilities.shape[2]
     if smoothing_sigma:
-        probabilities = cv2.GaussianBlur(probabilities, (0, 0), smoothing_sigma / stride).reshape(height, width,
-                                                                                                 channels)
+        probabilities = _by_channel_chunks(
+            lambda chunk: cv2.GaussianBlur(chunk, (0, 0), smoothing_sigma / stride), probabilities)
     if following:
         return follow_edges(probabilities, edges_of, (h, w), edge_radius)
     if (h, w) != (height, width):
-        probabilities = cv2.resize(probabilities, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(probabilities.reshape(h, w, channels).transpose(2, 0, 1))
+        probabilities = _by_channel_chunks(
+            lambda chunk: cv2.resize(chunk, (w, h), interpolation=cv2.INTER_LINEAR), probabilities)
+    return np.ascontiguousarray(probabilities.transpose(2, 0, 1))
 
 
 @torch.inference_mode()
@@ -536,16 +541,20 @@ class ChildModel:
                                   f"{str(error).splitlines()[0]}") from None
         return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip, edge_radius)
 
+    def _with(self, **changes) -> "ChildModel":
+        """The same network and settings but ``changes`` (ChildModel's keyword arguments)."""
+        settings = {"smoothing_sigma": self.smoothing_sigma, "test_time_flip": self.test_time_flip,
+                    "edge_radius": self.edge_radius, **changes}
+        return ChildModel(self.model, self.labels, self.input_size, self.version, **settings)
+
     def with_test_time_flip(self) -> "ChildModel":
         """The same network and settings, with the test-time flip on."""
-        return ChildModel(self.model, self.labels, self.input_size, self.version, self.smoothing_sigma,
-                          test_time_flip=True, edge_radius=self.edge_radius)
+        return self._with(test_time_flip=True)
 
     def with_edge_radius(self, radius: int) -> "ChildModel":
         """The same network and settings, its probabilities following the image's edges over
         ``radius`` cells (0: not)."""
-        return ChildModel(self.model, self.labels, self.input_size, self.version, self.smoothing_sigma,
-                          self.test_time_flip, radius)
+        return self._with(edge_radius=radius)
 
     def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from quickseg_ros.child import (EDGE_RADIUS, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
-                                detection_input_size)
+                                detection_input_size, follow_edges)
 from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
@@ -265,6 +265,16 @@ def test_following_the_edges_puts_a_label_edge_on_the_images_colour_edge_where_b
     flat = following.probabilities(np.full((96, 128, 3), 90, np.uint8))
     np.testing.assert_allclose(flat.sum(axis=0), 1.0, atol=1e-4)
     assert (flat.argmax(axis=0)[:, :40] == 1).all() and (flat.argmax(axis=0)[:, 72:] == 2).all()
+    # a cell of many items: 4 coefficients a class are more channels than OpenCV takes in one call
+    many = np.random.default_rng(6).random((12, 16, 150)).astype(np.float32)
+    many /= many.sum(axis=2, keepdims=True)
+    spread = follow_edges(many, image, (96, 128))
+    assert spread.shape == (150, 96, 128)
+    np.testing.assert_allclose(spread.sum(axis=0), 1.0, atol=1e-4)
+    for radius in (0, EDGE_RADIUS):  # and the smoothing and plain resizing before it
+        smoothed = class_probabilities(torch.randn(1, 150, 12, 16), (96, 128), 3.0, 4.0, image, radius)
+        assert smoothed.shape == (150, 96, 128)
+        np.testing.assert_allclose(smoothed.sum(axis=0), 1.0, atol=1e-4)
     # the setting: whole cells, checked where it is given
     for bad in (-1, 17, 2.5, float("nan"), float("inf"), "4", True):
         with pytest.raises(ValueError, match="edge radius"):
