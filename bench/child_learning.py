@@ -51,7 +51,6 @@ from quickseg_ros.child import (EDGE_RADIUS, SHIPPED_START, SMOOTHING_SIGMA, Chi
                                 apparent_size_ratio, class_probabilities, detection_input_size, network_logits)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_precision_50,  # noqa: E402
-                                     connected_component_instances,
                                      load_rendered_clutter, overlay, semantic_scores, tutor_box_finder)
 from quickseg_ros.clutter import ClutterConfig, ClutterWorkers, ItemView  # noqa: E402
 from quickseg_ros.instance_detection import InstanceDetector  # noqa: E402
@@ -85,6 +84,8 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                + ", the gate taking the box around an item's parts"
                + (", each class's classifier row fitted the first time the class shows in a batch"
                   if ChildConfig().fit_new_classes else "")
+               + (f", the Lovasz-softmax loss (each class's IoU) added to the cross entropy, weight "
+                  f"{ChildConfig().iou_loss_weight:g}" if ChildConfig().iou_loss_weight else "")
                + (f", the class probabilities following the image's colour edges (guided filter, {EDGE_RADIUS} cells)"
                   if EDGE_RADIUS else ""))
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
@@ -306,17 +307,20 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
 # ------------------------------------------------------------------ phases
 def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, out: dict, pictures: bool = True,
                      ways=("mosaic", "mosaic_flip", "per_class_images", "connected_components")) -> None:
-    """AP50 of the paper's instance split (tutor boxes on the mosaic of masked regions) against
-    connected components, and the latency of the mosaic (with and without the child's test-time
-    flip) and of one whole masked image per class."""
+    """AP50 and latency of the paper's instance split (tutor boxes on the mosaic of masked
+    regions, with and without the child's test-time flip; one whole masked image per class)
+    and of the detector's connected-components split (no tutor pass), all as the detection
+    server runs them."""
     results = {}
     flipping = child.with_test_time_flip()
-    for way, mosaic, segmenter in (("mosaic", True, child), ("mosaic_flip", True, flipping),
-                                   ("per_class_images", False, child)):
+    for way, mosaic, segmenter, split in (("mosaic", True, child, "tutor_boxes"),
+                                          ("mosaic_flip", True, flipping, "tutor_boxes"),
+                                          ("per_class_images", False, child, "tutor_boxes"),
+                                          ("connected_components", True, child, "connected_components")):
         if way not in ways:
             continue
         detector = InstanceDetector(segmenter.probabilities_at_input_size, tutor_box_finder(tutor), child.labels,
-                                    mosaic=mosaic)
+                                    mosaic=mosaic, split=split)
         detector.warm_up(scenes[0].image.shape[1::-1])  # as the detection server does when it loads a child
         detector.detect(scenes[0].image)
         latencies = []
@@ -336,9 +340,6 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
                 picture = overlay(scenes[k].image, detection.class_labels, child.labels,
                                   [(i.class_id, i.box) for i in detection.instances])
                 cv2.imwrite(str(RESULTS / f"child_detections_{name}_{k}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-    if "connected_components" in ways:
-        results["connected_components"] = average_precision_50(
-            scenes, lambda im: connected_component_instances(child.probabilities(im)), child.labels)
     out.setdefault("instances", {})[name] = results
 
 
@@ -499,15 +500,20 @@ def write_report(results: dict) -> None:
         lines += ["## Detection scale: the child's input enlarged for a camera that sees items smaller", "",
                   "The detection server's `detection_scale` enlarges the child's input (the training size x the "
                   "scale); each quick-learning child at its last mark, all 30 scenes, mIoU of the class labels, "
-                  "mask AP50 and latency of the whole detection (tutor mosaic), on 2 cores:", "",
-                  "| test set | scale | child input | mIoU | mask AP50 | detection ms p50 / p90 |",
-                  "|---|---|---|---|---|---|"]
+                  "mask AP50 and latency of the whole detection (tutor mosaic; and split by connected "
+                  "components, `instance_split: connected_components`, no tutor pass), on 2 cores:", "",
+                  "| test set | scale | child input | mIoU | mask AP50 | detection ms p50 / p90 | connected "
+                  "components: mask AP50, ms p50 / p90 |",
+                  "|---|---|---|---|---|---|---|"]
         for name, sweep in results["scales"].items():
             for row in sweep["rows"]:
                 chosen = " (chosen)" if row["scale"] == sweep["chosen"] else ""
+                c = row.get("components")
                 lines.append(f"| {name} | {row['scale']:g}{chosen} | {row['size'][0]}x{row['size'][1]} | "
                              f"{row['miou']:.1f} | {row['mask_ap50']:.1f} | {row['latency_ms_p50']:.0f} / "
-                             f"{row['latency_ms_p90']:.0f} |")
+                             f"{row['latency_ms_p90']:.0f} | "
+                             + (f"{c['mask_ap50']:.1f}, {c['latency_ms_p50']:.0f} / {c['latency_ms_p90']:.0f} |"
+                                if c else "not measured |"))
         lines.append("")
         children = [f"{name}: {sweep['child']}" for name, sweep in results["scales"].items() if "child" in sweep]
         if children:
@@ -532,6 +538,14 @@ def write_report(results: dict) -> None:
                                  f"{chosen['latency_ms_p90']:.0f} ms (p50 / p90), the best mIoU here is at "
                                  f"{best['scale']:g} ({best['miou']:.1f}, {best['latency_ms_p50']:.0f} ms p50). "
                                  f"The scale was chosen on {EARLIER_MACHINE}, where it is within 150 ms.")
+                    fast = [r for r in sweep["rows"] if r.get("components", {}).get("latency_ms_p50", 1e9) <= 150]
+                    if fast:
+                        pick = max(fast, key=lambda r: r["miou"])
+                        lines.append(f"  Split by connected components (no tutor pass) the budget holds up to scale "
+                                     f"{max(r['scale'] for r in fast):g} by p50; the best mIoU within it is at "
+                                     f"{pick['scale']:g}: {pick['miou']:.1f} mIoU, mask AP50 "
+                                     f"{pick['components']['mask_ap50']:.1f}, {pick['components']['latency_ms_p50']:.0f}"
+                                     f" / {pick['components']['latency_ms_p90']:.0f} ms (p50 / p90).")
                 elif chosen and chosen["latency_ms_p90"] > 150 and served:
                     lines.append(f"  In this sweep the chosen scale's detection took {chosen['latency_ms_p50']:.0f}"
                                  f" / {chosen['latency_ms_p90']:.0f} ms (p50 / p90); the same child at the same "
@@ -545,16 +559,19 @@ def write_report(results: dict) -> None:
     if "instances" in results:
         lines += ["## Instances (each test's child at its last quick-learning mark, at its detection scale)", "",
                   "| test set | mask AP50 tutor boxes | box AP50 tutor boxes | mask AP50 connected components | "
-                  "box AP50 connected components | detection ms p50 / p90, mosaic | the same with the child's "
+                  "box AP50 connected components | detection ms p50 / p90, mosaic | the same split by connected "
+                  "components, no tutor pass (ms p50 / p90) | the same with the child's "
                   "test-time flip (mask / box AP50, ms p50 / p90) | one masked image per class |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, r in results["instances"].items():
             m, c, b = r["mosaic"], r["connected_components"], r["per_class_images"]
             f = r.get("mosaic_flip")
             flip = (f"{f['mask_ap50']:.1f} / {f['box_ap50']:.1f}, {f['latency_ms_p50']:.0f} / "
                     f"{f['latency_ms_p90']:.0f}" if f else "-")
             lines.append(f"| {name} | {m['mask_ap50']:.1f} | {m['box_ap50']:.1f} | {c['mask_ap50']:.1f} | "
-                         f"{c['box_ap50']:.1f} | {m['latency_ms_p50']:.0f} / {m['latency_ms_p90']:.0f} | {flip} | "
+                         f"{c['box_ap50']:.1f} | {m['latency_ms_p50']:.0f} / {m['latency_ms_p90']:.0f} | "
+                         + (f"{c['latency_ms_p50']:.0f} / {c['latency_ms_p90']:.0f}" if "latency_ms_p50" in c
+                            else "not measured") + f" | {flip} | "
                          f"{b['latency_ms_p50']:.0f} / {b['latency_ms_p90']:.0f} (AP50 {b['mask_ap50']:.1f}) |")
         scales = ", ".join(f"{name} {r.get('detection_scale', 1.0):g}" for name, r in results["instances"].items())
         lines += ["", f"Detection scales: {scales}. "
@@ -570,7 +587,9 @@ def write_report(results: dict) -> None:
                   "128 and the detector warmed up on each height first, as the detection server does when it "
                   "loads a child (an input shape met for the first time costs the tutor about twice as much); "
                   "beside it, the paper's one whole masked image per class in one batch, measured in the same "
-                  "run.", "",
+                  "run. Connected components: the detection server's `instance_split: connected_components`, "
+                  "each connected piece of a class's mask one instance scored by its mean class probability, "
+                  "no tutor pass (touching items of one class stay one instance).", "",
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
     if "errors" in results:
@@ -915,14 +934,17 @@ def main(argv=None) -> int:
                 child = ChildModel.load(newest, size)
                 semantic = evaluate(child.model, child.labels, {name: scenes}, size)[name]
                 found = {}
-                instance_quality(child, tutor, name, scenes, found, pictures=False, ways=("mosaic",))
-                mosaic = found["instances"][name]["mosaic"]
+                instance_quality(child, tutor, name, scenes, found, pictures=False,
+                                 ways=("mosaic", "connected_components"))
+                mosaic, components = found["instances"][name]["mosaic"], found["instances"][name]["connected_components"]
                 rows.append({"scale": scale, "size": list(size), "miou": semantic["miou"],
                              "mask_ap50": mosaic["mask_ap50"], "latency_ms_p50": mosaic["latency_ms_p50"],
-                             "latency_ms_p90": mosaic["latency_ms_p90"]})
+                             "latency_ms_p90": mosaic["latency_ms_p90"],
+                             "components": {k: components[k] for k in ("mask_ap50", "latency_ms_p50", "latency_ms_p90")}})
                 print(f"  {name} scale {scale:g} ({size[0]}x{size[1]}): mIoU {semantic['miou']:.1f}, mask AP50 "
-                      f"{mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / {mosaic['latency_ms_p90']:.0f} ms",
-                      flush=True)
+                      f"{mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / {mosaic['latency_ms_p90']:.0f} ms; "
+                      f"connected components {components['mask_ap50']:.1f}, {components['latency_ms_p50']:.0f} / "
+                      f"{components['latency_ms_p90']:.0f} ms", flush=True)
             quick_rows = results.get("quick", {}).get(name) or [{}]
             results["scales"][name] = {"rows": rows, "chosen": DETECTION_SCALES[name],
                                        "child": f"the quick child of {results['date']}, "

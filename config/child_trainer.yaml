@@ -15,6 +15,7 @@ child_trainer:
     frozen_stages: 0          # stem + this many stages frozen (faster steps, lower mIoU here)
     precision: auto           # bf16 where the CPU computes it (AVX512-BF16, AMX), else fp32; or bf16 / fp32
     hard_pixel_fraction: 1.0   # loss over the hardest share of pixels (hard example mining); 1 = all
+    iou_loss_weight: 0.0       # Lovasz-softmax (per-class IoU) loss added to the cross entropy; 0 = none
     fit_new_classes: true     # a new class's classifier row fitted on the first batch it shows in
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5

@@ -10,6 +10,10 @@ detection_server:
     min_instance_pixels: 80
     box_threshold: 0.3
     tutor_mosaic: true         # one tutor pass over all classes' masked regions; false = one image per class
+    # tutor_boxes: the paper's instance split (the tutor's boxes split touching items of one class);
+    # connected_components: each connected piece of a class one instance, no tutor pass: on 2 AVX2
+    # cores it saves about a third of the detection at the same AP50 (bench/results/child.md, "Instances")
+    instance_split: tutor_boxes
     frame_stale_s: 2.0
     # items look this many times smaller to this camera than to the turntable cameras:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);

@@ -53,6 +53,13 @@ class ChildConfig:
     # at 10 minutes but none on the rendered tote, their curves dipped on the way, and with the
     # learning rate halved (the mined loss is larger) the gain was gone
     hard_pixel_fraction: float = 1.0
+    # the Lovasz-softmax loss (Berman et al. 2018, a convex surrogate of each class's IoU, the
+    # measure mIoU averages) added to the cross entropy with this weight; 0 = cross entropy
+    # alone. It weighs a small item's pixels as much as the background's many: the cross
+    # entropy, by pixel count, spends its gradient on the background. Computed on every
+    # ``iou_loss_stride``-th pixel of each axis (it sorts each present class's pixels)
+    iou_loss_weight: float = 0.0
+    iou_loss_stride: int = 2
     # a class's classifier row, until then untrained (a new child's every row, a new item's
     # when it arrives), fitted the first time the class shows in a batch (fit_classifier_rows:
     # the class's mean feature there, refined by a softmax regression on that batch's features
@@ -64,6 +71,10 @@ class ChildConfig:
     def __post_init__(self):
         if not 0.0 < self.hard_pixel_fraction <= 1.0:
             raise ValueError(f"hard_pixel_fraction must be in (0, 1], got {self.hard_pixel_fraction}")
+        if not (0.0 <= self.iou_loss_weight <= 100.0):  # also refuses NaN
+            raise ValueError(f"iou_loss_weight must be in [0, 100], got {self.iou_loss_weight}")
+        if not 1 <= self.iou_loss_stride <= 16:
+            raise ValueError(f"iou_loss_stride must be in 1..16, got {self.iou_loss_stride}")
         if self.fit_min_pixels < 1:
             raise ValueError(f"fit_min_pixels must be at least 1, got {self.fit_min_pixels}")
 
@@ -79,13 +90,42 @@ class TrainerState:
     fitted_classes: set[int] = field(default_factory=set)
 
 
-def pixel_loss(logits: torch.Tensor, labels: torch.Tensor, hard_fraction: float = 1.0) -> torch.Tensor:
+def pixel_loss(logits: torch.Tensor, labels: torch.Tensor, hard_fraction: float = 1.0,
+               iou_weight: float = 0.0, iou_stride: int = 2) -> torch.Tensor:
     """Cross entropy per pixel, averaged over all pixels or over the ``hard_fraction`` of them
-    with the highest loss (the rest are learnt already: their gradient is spent elsewhere)."""
+    with the highest loss (the rest are learnt already: their gradient is spent elsewhere),
+    plus ``iou_weight`` x the Lovasz-softmax loss on every ``iou_stride``-th pixel."""
     if hard_fraction >= 1.0:
-        return F.cross_entropy(logits, labels)
-    per_pixel = F.cross_entropy(logits, labels, reduction="none").flatten()
-    return per_pixel.topk(max(1, int(hard_fraction * per_pixel.numel())), sorted=False).values.mean()
+        loss = F.cross_entropy(logits, labels)
+    else:
+        per_pixel = F.cross_entropy(logits, labels, reduction="none").flatten()
+        loss = per_pixel.topk(max(1, int(hard_fraction * per_pixel.numel())), sorted=False).values.mean()
+    if iou_weight > 0:
+        loss = loss + iou_weight * lovasz_softmax(logits[:, :, ::iou_stride, ::iou_stride],
+                                                  labels[:, ::iou_stride, ::iou_stride])
+    return loss
+
+
+def lovasz_softmax(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """The Lovasz-softmax loss (Berman, Triki, Blaschko, CVPR 2018) of (N, K, H, W) logits
+    against (N, H, W) class ids, averaged over the classes present in ``labels``: for each, the
+    Lovasz extension of its Jaccard loss (1 - IoU) at the pixels' errors |[label = k] - p_k|.
+    0 when every pixel's own class has probability 1; with hard 0/1 probabilities it equals
+    1 - IoU of each class, averaged."""
+    probabilities = logits.float().softmax(dim=1).permute(0, 2, 3, 1).reshape(-1, logits.shape[1])
+    labels = labels.reshape(-1)
+    per_class = []
+    for k in torch.unique(labels).tolist():
+        truth = (labels == k).float()
+        errors, order = torch.sort((truth - probabilities[:, k]).abs(), descending=True)
+        truth = truth[order]
+        # the Jaccard loss of the k pixels with the largest errors taken as wrong, for k = 1..P;
+        # its increments weigh the sorted errors
+        total = truth.sum()
+        jaccard = 1.0 - (total - truth.cumsum(0)) / (total + (1.0 - truth).cumsum(0))
+        increments = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+        per_class.append(torch.dot(errors, increments))
+    return torch.stack(per_class).mean()
 
 
 def fit_classifier_rows(features: torch.Tensor, targets: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
@@ -220,7 +260,8 @@ class ChildTrainer:
             self._fit_new_classes(x, y)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             logits = self._forward(x)
-        loss = pixel_loss(logits.float(), y, self.config.hard_pixel_fraction)
+        loss = pixel_loss(logits.float(), y, self.config.hard_pixel_fraction,
+                          self.config.iou_loss_weight, self.config.iou_loss_stride)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

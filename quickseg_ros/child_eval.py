@@ -152,22 +152,6 @@ def _average_precision(scored: list[tuple[float, bool]], positives: int) -> floa
     return float(np.sum((recall - previous) * precision))
 
 
-def connected_component_instances(probabilities: np.ndarray, min_pixels: int = 80) -> list[PredictedInstance]:
-    """The obvious alternative to the tutor's boxes: every connected blob of one class is an
-    instance (touching items of one class merge), scored by its mean class probability."""
-    class_map = probabilities.argmax(axis=0)
-    instances = []
-    for class_id in np.unique(class_map):
-        if class_id == 0:
-            continue
-        count, components = cv2.connectedComponents((class_map == class_id).astype(np.uint8))
-        for c in range(1, count):
-            mask = components == c
-            if mask.sum() >= min_pixels:
-                instances.append(PredictedInstance(int(class_id), float(probabilities[class_id][mask].mean()), mask))
-    return instances
-
-
 def tutor_box_finder(tutor, box_threshold: float = 0.3) -> Callable:
     """The instance detector's ``find_boxes`` from a TutorModel: boxes at each image's own scale."""
     def find_boxes(images: list[np.ndarray]):

@@ -188,12 +188,15 @@ def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarr
     return instances
 
 
+INSTANCE_SPLITS = ("tutor_boxes", "connected_components")
+
+
 class InstanceDetector:
     """child (image -> class probabilities) + tutor (masked images -> boxes) = instances."""
 
-    def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Callable, labels: dict[int, str],
-                 min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True,
-                 mosaic_height_step: int = 128):
+    def __init__(self, segment: Callable[[np.ndarray], np.ndarray], find_boxes: Optional[Callable],
+                 labels: dict[int, str], min_pixels: int = 80, box_threshold: float = 0.3, mosaic: bool = True,
+                 mosaic_height_step: int = 128, split: str = "tutor_boxes"):
         """``segment``: RGB image -> (C, h, w) class probabilities (index = class id, 0 = background),
         at the image's size or smaller: then the detector works at (h, w) and brings the label
         images back to the image's size at the end (cheaper, and the boxes come out as fine).
@@ -203,7 +206,17 @@ class InstanceDetector:
         GPU, whose cost is not the input's area, may prefer that). The mosaic holds one tile per
         connected piece of a class's mask (an instance never spans two pieces: split_class_mask
         works piece by piece), so scattered pixels of a class do not widen its tile; its height
-        is padded to a multiple of ``mosaic_height_step`` (see warm_up)."""
+        is padded to a multiple of ``mosaic_height_step`` (see warm_up).
+        ``split``: "tutor_boxes" (the paper's, above) or "connected_components": every connected
+        piece of a class's mask is one instance, scored by its mean class probability, with no
+        tutor pass (``find_boxes`` may be None). Touching items of one class then stay one
+        instance; on a CPU it saves the tutor's pass, a third of the detection or more, and on
+        the benchmarks its AP50 was as good (bench/results/child.md, "Instances")."""
+        if split not in INSTANCE_SPLITS:
+            raise ValueError(f"split must be one of {', '.join(INSTANCE_SPLITS)}, got {split!r}")
+        if split == "tutor_boxes" and find_boxes is None:
+            raise ValueError("the tutor_boxes split needs find_boxes (the tutor)")
+        self.split = split
         self.segment, self.find_boxes, self.labels, self.mosaic = segment, find_boxes, labels, mosaic
         self.min_pixels, self.box_threshold, self.mosaic_height_step = min_pixels, box_threshold, mosaic_height_step
 
@@ -213,6 +226,8 @@ class InstanceDetector:
         networks for new input shapes (on a CPU it doubled the tutor's time for a new height)."""
         width, height = image_size
         probabilities = self.segment(np.zeros((height, width, 3), np.uint8))
+        if self.split != "tutor_boxes":
+            return
         mosaic_width = -(-probabilities.shape[2] // 32) * 32
         for k in range(1, max_mosaic_heights + 1):
             self.find_boxes([np.zeros((k * self.mosaic_height_step, mosaic_width, 3), np.uint8)])
@@ -235,7 +250,10 @@ class InstanceDetector:
         # each class mask's connected pieces, found once: for the mosaic and for the split
         pieces_of = [cv2.connectedComponentsWithStats(mask.view(np.uint8)) for mask in masks]
         box_sets = []
-        if masks and self.mosaic:
+        by_tutor = self.split == "tutor_boxes"
+        if not by_tutor:
+            box_sets = [(np.zeros((0, 4)), np.zeros(0)) for _ in masks]
+        elif masks and self.mosaic:
             pieces, owners = [], []  # each class's connected pieces (x, y, cut mask), the class index of each
             for k, (count, components, stats, _) in enumerate(pieces_of):
                 for c in range(1, count):
@@ -259,7 +277,8 @@ class InstanceDetector:
             confidence = probabilities[class_id]
             for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, min_pixels,
                                                       components_with_stats=pieces_with_stats):
-                score = box_score * float(confidence[pixels].mean())
+                # no tutor: the child's own confidence alone
+                score = (box_score if by_tutor else 1.0) * float(confidence[pixels].mean())
                 if score >= min_score:
                     instance_labels[pixels] = len(found)
                     found.append((class_id, score))

@@ -340,6 +340,34 @@ def test_hard_pixel_loss_averages_the_hardest_share_of_the_pixels():
     assert np.mean(losses[-5:]) < np.mean(losses[:5])  # it learns on its hardest pixels
 
 
+def test_lovasz_loss_is_each_present_class_s_jaccard_loss_and_trains():
+    from quickseg_ros.child import lovasz_softmax, pixel_loss
+    labels = torch.tensor([[[0, 0, 1, 1], [0, 0, 1, 2]]])  # 8 pixels, classes 0 / 1 / 2
+    predicted = torch.tensor([[[0, 1, 1, 1], [0, 0, 0, 0]]])  # hard predictions
+    logits = 60.0 * torch.nn.functional.one_hot(predicted, 3).permute(0, 3, 1, 2).float()
+    # class 0: truth 4 pixels, predicted 5, shared 3 -> IoU 3/6; class 1: truth 3, predicted 3,
+    # shared 2 -> 2/4; class 2: truth 1, predicted 0 -> 0: mean Jaccard loss (0.5 + 0.5 + 1) / 3
+    assert torch.allclose(lovasz_softmax(logits, labels), torch.tensor(2 / 3), atol=1e-5)
+    right = 60.0 * torch.nn.functional.one_hot(labels, 3).permute(0, 3, 1, 2).float()
+    assert float(lovasz_softmax(right, labels)) < 1e-5
+    # a class absent from the labels takes no part: only class 0 here, all predicted right
+    assert float(lovasz_softmax(right[:, :, :, :2], labels[:, :, :2])) < 1e-5
+    soft = torch.zeros(1, 3, 2, 4, requires_grad=True)  # uniform probabilities
+    value = lovasz_softmax(soft, labels)
+    value.backward()
+    assert 0 < float(value.detach()) < 1 and torch.isfinite(soft.grad).all() and soft.grad.abs().sum() > 0
+    cross_entropy = torch.nn.functional.cross_entropy(logits, labels)
+    assert torch.allclose(pixel_loss(logits, labels, 1.0, 0.5, 1), cross_entropy + 0.5 * 2 / 3, atol=1e-5)
+    assert torch.allclose(pixel_loss(logits, labels, 1.0, 0.0), cross_entropy)
+    for bad in ({"iou_loss_weight": -1.0}, {"iou_loss_weight": float("nan")}, {"iou_loss_stride": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ChildConfig(**bad)
+    trainer = ChildTrainer(replace(TINY, iou_loss_weight=1.0), {1: "red", 2: "blue"})
+    rng = np.random.default_rng(8)
+    losses = [trainer.train_step(*toy_batch(rng, [1, 2])) for _ in range(40)]
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])
+
+
 def test_fitted_rows_tell_new_classes_apart_and_leave_the_learnt_rows_alone():
     from quickseg_ros.child import fit_classifier_rows
     gen = torch.Generator().manual_seed(7)

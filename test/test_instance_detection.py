@@ -173,3 +173,27 @@ def test_warm_up_runs_the_child_once_and_the_tutor_on_every_mosaic_height():
     detector.warm_up((80, 48), max_mosaic_heights=3)
     assert seen == [(48, 80, 3)]
     assert calls == [[(64, 64, 3)], [(128, 64, 3)], [(192, 64, 3)]], "widths padded to the stride, heights by step"
+
+
+def test_connected_components_split_makes_each_piece_an_instance_without_the_tutor():
+    image = np.full((30, 60, 3), 200, np.uint8)
+    probabilities = np.zeros((3, 30, 60), np.float32)
+    probabilities[0] = 1.0
+    probabilities[1, 5:15, 5:25], probabilities[0, 5:15, 5:25] = 0.9, 0.1  # two touching class-1 items
+    probabilities[1, 20:25, 2:6], probabilities[0, 20:25, 2:6] = 0.6, 0.4  # a piece apart, 20 pixels
+    probabilities[2, 18:28, 35:50], probabilities[0, 18:28, 35:50] = 0.8, 0.2
+    probabilities[2, 0:2, 0:2], probabilities[0, 0:2, 0:2] = 0.7, 0.3  # 4 pixels: under min_pixels
+    detector = InstanceDetector(lambda _image: probabilities, None, {1: "windex", 2: "duct_tape"}, min_pixels=10,
+                                split="connected_components")
+    detector.warm_up((60, 30))  # the child only: there is no tutor to warm up
+    detection = detector.detect(image)
+    # the touching pair stays one instance (no tutor boxes to split it); scores = mean class probability
+    assert [(i.label, i.box, i.pixels) for i in detection.instances] == [
+        ("windex", (5, 5, 20, 10), 200), ("duct_tape", (35, 18, 15, 10), 150), ("windex", (2, 20, 4, 5), 20)]
+    assert np.allclose([i.score for i in detection.instances], [0.9, 0.8, 0.6], atol=1e-5)
+    assert int((detection.class_labels == 2).sum()) == 150  # the 4-pixel piece is no instance, and unlabelled
+    assert [i.label for i in detector.detect(image, target_labels=["duct_tape"]).instances] == ["duct_tape"]
+    with pytest.raises(ValueError, match="split must be one of"):
+        InstanceDetector(lambda _image: probabilities, None, {1: "windex"}, split="watershed")
+    with pytest.raises(ValueError, match="needs find_boxes"):
+        InstanceDetector(lambda _image: probabilities, None, {1: "windex"})

@@ -241,6 +241,32 @@ def test_a_test_time_flip_is_configured_at_start_and_the_flipped_child_serves(ro
     assert reply.success and (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)
 
 
+def test_connected_components_split_serves_without_a_tutor_and_a_bad_split_is_refused(ros, tmp_path):
+    import cv2
+    from quickseg_ros.image_conversion import image_msg_to_array
+
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("instance_split", value="connected_components"), Parameter("min_instance_pixels", value=1)]))
+    assert node.tutor is None and node.model.detector.split == "connected_components"
+    detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    image = np.random.default_rng(4).integers(0, 255, (48, 64, 3), np.uint8)
+    reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(image, "rgb8")))
+    assert reply.success and reply.result.instances, reply.message
+    classes = image_msg_to_array(reply.result.class_labels)
+    instances = image_msg_to_array(reply.result.instance_labels)
+    for found in reply.result.instances:  # each instance is one whole connected piece of its class
+        mask = (instances == found.instance_id).astype(np.uint8)
+        count, pieces = cv2.connectedComponents(((classes == found.class_id)).astype(np.uint8))
+        (piece,) = set(np.unique(pieces[mask > 0]))
+        assert count >= 2 and np.array_equal(pieces == piece, mask > 0)
+    with pytest.raises(ValueError, match="instance_split must be one of"):
+        DetectionServer(context=ros.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("instance_split", value="watershed")])
+
+
 def test_mask_refinement_is_configured_at_start_and_a_bad_band_is_refused(ros, tmp_path):
     store = Parameter("store_dir", value=str(tmp_path / "store"))
     node = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[

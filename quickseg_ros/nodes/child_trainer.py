@@ -88,6 +88,9 @@ class ChildTrainerNode(Node):
             bf16=precision_choice(self.precision),
             hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "
                                                                                 "hardest pixels; 1 = all")),
+            iou_loss_weight=float(declare(self, "iou_loss_weight", ChildConfig.iou_loss_weight,
+                                          "Weight of the Lovasz-softmax (per-class IoU) loss added to the "
+                                          "cross entropy; 0 = cross entropy alone")),
             fit_new_classes=bool(declare(self, "fit_new_classes", True, "Fit a class's classifier row the first "
                                          "time the class shows in a batch, instead of leaving it to SGD")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,

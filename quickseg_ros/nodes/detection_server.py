@@ -33,7 +33,7 @@ from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, check_detection_s
                      check_smoothing_sigma)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
-from ..instance_detection import InstanceDetector
+from ..instance_detection import INSTANCE_SPLITS, InstanceDetector
 from ..memory import return_freed_memory
 from ..networks import weight_precision
 from ..paths import data_home
@@ -69,6 +69,13 @@ class DetectionServer(Node):
         self.box_threshold = float(declare(self, "box_threshold", 0.3, "Tutor box score threshold"))
         self.mosaic = bool(declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked "
                                                                "regions (CPU); false: one masked image per class"))
+        self.instance_split = str(declare(self, "instance_split", "tutor_boxes", "How a class's mask becomes "
+                                          "instances: tutor_boxes (the paper's: the tutor's boxes on the masked "
+                                          "regions split touching items) or connected_components (each connected "
+                                          "piece one instance, no tutor pass: faster on a CPU)"))
+        if self.instance_split not in INSTANCE_SPLITS:  # refused at start, not at each model
+            raise ValueError(f"instance_split must be one of {', '.join(INSTANCE_SPLITS)}, "
+                             f"got {self.instance_split!r}")
         self.frame_stale_s = float(declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale"))
         self.detection_scale = float(declare(self, "detection_scale", 1.0,
                                              "How many times smaller items look to this camera than to the "
@@ -90,7 +97,9 @@ class DetectionServer(Node):
         if threads > 0:
             torch.set_num_threads(threads)
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
-        self.tutor = TutorModel.load(Path(tutor) if tutor else SHIPPED_TUTOR)
+        # the tutor only splits instances: without its split it is not loaded (memory, start time)
+        self.tutor = (TutorModel.load(Path(tutor) if tutor else SHIPPED_TUTOR)
+                      if self.instance_split == "tutor_boxes" else None)
         self.model: Optional[LoadedModel] = None
         self._lock = threading.Lock()
         self._latest_frame: Optional[tuple[float, Image]] = None
@@ -133,8 +142,9 @@ class DetectionServer(Node):
             return False
         # the detector works at the child's input size and brings labels back to the image's
         detector = InstanceDetector(child.probabilities_at_input_size,
-                                    tutor_box_finder(self.tutor, self.box_threshold), child.labels,
-                                    min_pixels=self.min_pixels, mosaic=self.mosaic)
+                                    tutor_box_finder(self.tutor, self.box_threshold) if self.tutor else None,
+                                    child.labels, min_pixels=self.min_pixels, mosaic=self.mosaic,
+                                    split=self.instance_split)
         if not self._warmed_up:
             # before serving, or the first requests would pay for preparing the networks' input
             # shapes; those preparations are the process's, so later children need none
