@@ -12,6 +12,7 @@ from array import array
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import HealthCheck, given, settings, strategies as st
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
@@ -245,23 +246,37 @@ def test_connected_components_split_serves_without_a_tutor_and_a_bad_split_is_re
     import cv2
     from quickseg_ros.image_conversion import image_msg_to_array
 
+    # a small child taught red squares (class 1) on grey, so that what it finds is known
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    trainer = ChildTrainer(ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48),
+                                       learning_rate=0.05, bf16=False), {1: "windex"})
+    for _ in range(60):
+        images, labels = np.full((4, 48, 64, 3), 128, np.uint8), np.zeros((4, 48, 64), np.int64)
+        for i in range(4):
+            x, y = rng.integers(0, 44), rng.integers(0, 28)
+            images[i, y:y + 20, x:x + 20], labels[i, y:y + 20, x:x + 20] = (220, 30, 30), 1
+        trainer.train_step(images, labels)
     checkpoints = tmp_path / "checkpoints"
-    tiny_child(checkpoints)
+    trainer.save(checkpoints)
     node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
         Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
-        Parameter("instance_split", value="connected_components"), Parameter("min_instance_pixels", value=1)]))
+        Parameter("instance_split", value="connected_components"), Parameter("min_instance_pixels", value=20)]))
     assert node.tutor is None and node.model.detector.split == "connected_components"
     detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
-    image = np.random.default_rng(4).integers(0, 255, (48, 64, 3), np.uint8)
+    image = np.full((48, 64, 3), 128, np.uint8)
+    image[4:20, 4:20] = image[26:44, 40:58] = (220, 30, 30)  # two items of one class, apart
     reply = call_service(detect, DetectInstances.Request(image=array_to_image_msg(image, "rgb8")))
-    assert reply.success and reply.result.instances, reply.message
+    assert reply.success, reply.message
     classes = image_msg_to_array(reply.result.class_labels)
     instances = image_msg_to_array(reply.result.instance_labels)
+    assert len(reply.result.instances) == 2 and instances[12, 12] != instances[35, 49]
     for found in reply.result.instances:  # each instance is one whole connected piece of its class
-        mask = (instances == found.instance_id).astype(np.uint8)
-        count, pieces = cv2.connectedComponents(((classes == found.class_id)).astype(np.uint8))
-        (piece,) = set(np.unique(pieces[mask > 0]))
-        assert count >= 2 and np.array_equal(pieces == piece, mask > 0)
+        assert found.label == "windex" and 0 < found.score <= 1
+        mask = instances == found.instance_id
+        _, pieces = cv2.connectedComponents((classes == found.class_id).astype(np.uint8))
+        (piece,) = set(np.unique(pieces[mask]))
+        assert piece > 0 and np.array_equal(pieces == piece, mask)
     with pytest.raises(ValueError, match="instance_split must be one of"):
         DetectionServer(context=ros.context, parameter_overrides=[
             Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("instance_split", value="watershed")])

@@ -157,7 +157,8 @@ class DetectionServer(Node):
             del previous
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
                                f"at {child.input_size[0]}x{child.input_size[1]} in {weight_precision(child.model)}"
-                               + (", with a test-time flip" if child.test_time_flip else ""))
+                               + (", with a test-time flip" if child.test_time_flip else "")
+                               + ("" if self.tutor else ", instances split by connected components (no tutor)"))
         return True
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
