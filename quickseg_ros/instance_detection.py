@@ -191,6 +191,13 @@ def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarr
 INSTANCE_SPLITS = ("tutor_boxes", "connected_components")
 
 
+def check_instance_split(split: str) -> str:
+    """``split`` if it names an instance split (InstanceDetector's), else a ValueError saying which do."""
+    if split not in INSTANCE_SPLITS:
+        raise ValueError(f"instance_split must be one of {', '.join(INSTANCE_SPLITS)}, got {split!r}")
+    return split
+
+
 class InstanceDetector:
     """child (image -> class probabilities) + tutor (masked images -> boxes) = instances."""
 
@@ -212,9 +219,7 @@ class InstanceDetector:
         tutor pass (``find_boxes`` may be None). Touching items of one class then stay one
         instance; on a CPU it saves the tutor's pass, a third of the detection or more, and on
         the benchmarks its AP50 was as good (bench/results/child.md, "Instances")."""
-        if split not in INSTANCE_SPLITS:
-            raise ValueError(f"split must be one of {', '.join(INSTANCE_SPLITS)}, got {split!r}")
-        if split == "tutor_boxes" and find_boxes is None:
+        if check_instance_split(split) == "tutor_boxes" and find_boxes is None:
             raise ValueError("the tutor_boxes split needs find_boxes (the tutor)")
         self.split = split
         self.segment, self.find_boxes, self.labels, self.mosaic = segment, find_boxes, labels, mosaic

@@ -33,7 +33,7 @@ from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, check_detection_s
                      check_smoothing_sigma)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
-from ..instance_detection import INSTANCE_SPLITS, InstanceDetector
+from ..instance_detection import InstanceDetector, check_instance_split
 from ..memory import return_freed_memory
 from ..networks import weight_precision
 from ..paths import data_home
@@ -69,13 +69,11 @@ class DetectionServer(Node):
         self.box_threshold = float(declare(self, "box_threshold", 0.3, "Tutor box score threshold"))
         self.mosaic = bool(declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked "
                                                                "regions (CPU); false: one masked image per class"))
-        self.instance_split = str(declare(self, "instance_split", "tutor_boxes", "How a class's mask becomes "
-                                          "instances: tutor_boxes (the paper's: the tutor's boxes on the masked "
-                                          "regions split touching items) or connected_components (each connected "
-                                          "piece one instance, no tutor pass: faster on a CPU)"))
-        if self.instance_split not in INSTANCE_SPLITS:  # refused at start, not at each model
-            raise ValueError(f"instance_split must be one of {', '.join(INSTANCE_SPLITS)}, "
-                             f"got {self.instance_split!r}")
+        split = declare(self, "instance_split", "tutor_boxes", "How a class's mask becomes "
+                        "instances: tutor_boxes (the paper's: the tutor's boxes on the masked "
+                        "regions split touching items) or connected_components (each connected "
+                        "piece one instance, no tutor pass: faster on a CPU)")
+        self.instance_split = check_instance_split(str(split))  # refused at start, not at each model
         self.frame_stale_s = float(declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale"))
         self.detection_scale = float(declare(self, "detection_scale", 1.0,
                                              "How many times smaller items look to this camera than to the "
