@@ -60,8 +60,8 @@ from quickseg_ros.progress import Progress  # noqa: E402
 from quickseg_ros.refinement import RefineConfig  # noqa: E402
 from quickseg_ros.training_stream import BatchMixer  # noqa: E402
 from quickseg_ros.tutor import SHIPPED_TUTOR, CheckpointError, TutorModel  # noqa: E402
-from quickseg_ros.tutor_data import (empty_platforms, load_photo_cutouts, load_split, load_views,  # noqa: E402
-                                     platform_composite)
+from quickseg_ros.tutor_data import (empty_platforms, item_longest_dimension_m, load_photo_cutouts,  # noqa: E402
+                                     load_split, load_views, platform_composite)
 
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "bench" / "results"
@@ -87,7 +87,9 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                + (f", the Lovasz-softmax loss (each class's IoU) added to the cross entropy, weight "
                   f"{ChildConfig().iou_loss_weight:g}" if ChildConfig().iou_loss_weight else "")
                + (f", the class probabilities following the image's colour edges (guided filter, {EDGE_RADIUS} cells)"
-                  if EDGE_RADIUS else ""))
+                  if EDGE_RADIUS else "")
+               + ", the photo items taught at their real size (a calibrated turntable camera), the tutor's second "
+                 "pass zoomed on the box around an item's parts")
 EARLIER_QUICK_SETUP = "child ResNet-18 from the tutor's backbone, all stages learning, lr 0.01, clutter 3+4+5"
 CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
@@ -122,6 +124,26 @@ CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fiel
 
 
 # ------------------------------------------------------------------ teaching
+# The photo items' turntable camera, simulated: it sees an item's longest dimension at this
+# many pixels per metre, times a per-view factor (the views' slant and turn), as a fixed,
+# calibrated camera sees items at their real size. Set to what the novel piles' camera sees
+# on average (bench/novel_clutter.py: 1100-1500 px/m x 0.6-0.9, 975; here 1150 x 0.85), so that their detection
+# scale is 1 by geometry. Until 2026-12-17 each composite drew the item's size at random
+# (0.18-0.4 of the frame), the same for a pencil box and a table cloth: the piles then show
+# items up to 2x larger or smaller than they were taught (bench/HISTORY.md).
+TEACH_PIXELS_PER_METRE = 1150.0
+TEACH_VIEW_FACTOR = (0.7, 1.0)
+
+
+def teaching_sizes(items) -> dict[str, tuple[float, float]]:
+    """item -> the range of its longer side in pixels in the simulated turntable camera."""
+    sizes = {}
+    for item in items:
+        longest = item_longest_dimension_m(DATA, item) * TEACH_PIXELS_PER_METRE
+        sizes[item] = tuple(float(np.clip(longest * f, 40, 400)) for f in TEACH_VIEW_FACTOR)
+    return sizes
+
+
 def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5, needed=None):
     """label -> accepted (image, fused mask) pairs, and the gate's counts. ``needed``: the items
     to annotate (default all); the composites are drawn for all, so each item's are the same."""
@@ -134,9 +156,10 @@ def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5
         images_by_item.setdefault(view.label, []).append(view.image)
     platforms = empty_platforms(views[::6])
     rng = np.random.default_rng(seed)
+    sizes = teaching_sizes(photo_items)
     for item, cutout in zip(photo_items, load_photo_cutouts(DATA, photo_items)):
         for _ in range(composites_per_item):
-            images_by_item.setdefault(item, []).append(platform_composite(platforms, cutout, rng)[0])
+            images_by_item.setdefault(item, []).append(platform_composite(platforms, cutout, rng, sizes[item])[0])
     taught, counts = {}, {"annotated": 0, "accepted": 0}
     for item, images in sorted(images_by_item.items()):
         if needed is not None and item not in needed:
@@ -208,7 +231,7 @@ def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
 
 # Each cell's detection_scale (the detection server's parameter: its child's input enlarged by it),
 # chosen by the scales phase on the quick-learning children: the best mIoU within the 150 ms
-# detection budget. The novel piles' generator has no camera to compare with the turntable's.
+# detection budget. The novel piles: 1 by geometry (TEACH_PIXELS_PER_METRE).
 DETECTION_SCALES = {"rendered_tote": 1.75, "novel_clutter": 1.0}
 SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75)
 
@@ -438,7 +461,8 @@ def write_report(results: dict) -> None:
              f"{'bf16 autocast' if results.get('bf16', True) else 'fp32'} + channels_last; the clock counts training and waits for synthesis, never evaluation.", "",
              f"Teaching: the shipped tutor annotated {results['teaching']['annotated']} single-item images "
              "(turntable views of the 8 rendered items, platform composites of the photos of the 16 other novel "
-             f"items), its gate accepted {results['teaching']['accepted']}; only those reach a child. As in a "
+             f"items at their real size as a camera of {TEACH_PIXELS_PER_METRE:g} px/m sees them, times "
+             f"{TEACH_VIEW_FACTOR[0]:g}-{TEACH_VIEW_FACTOR[1]:g} for the view), its gate accepted {results['teaching']['accepted']}; only those reach a child. As in a "
              "cell, each test has its own child, taught the items that test holds. mIoU is over those items "
              "(background excluded), from one confusion matrix per test set:", "",
              *[f"- **{name}**: {cell['description']}" for name, cell in cells.items()], ""]
@@ -553,8 +577,10 @@ def write_report(results: dict) -> None:
                                  "\"Instances\" below: latencies on this shared machine move by tens of ms between "
                                  "phases of one run, so the choice keeps its margin under 150 ms by p50.")
             else:
-                lines.append(f"- {name}: its generator has no camera to compare with the turntable's; the scale "
-                             "stays 1 (the table shows what other scales would do).")
+                lines.append(f"- {name}: the photo items' simulated turntable camera ({TEACH_PIXELS_PER_METRE:g} px/m "
+                             f"x {TEACH_VIEW_FACTOR[0]:g}-{TEACH_VIEW_FACTOR[1]:g}) is set to what the piles' camera "
+                             "sees on average, so by geometry the scale is 1 (the 4 rendered items among them keep "
+                             "the rig's sizes); the table shows what other scales would do.")
         lines.append("")
     if "instances" in results:
         lines += ["## Instances (each test's child at its last quick-learning mark, at its detection scale)", "",

@@ -7,7 +7,6 @@ gradient, on a background training never uses (cardboard / brown table).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -15,19 +14,8 @@ import numpy as np
 
 from quickseg_ros.child_eval import InstanceScene
 from quickseg_ros.child_pretraining import HELD_OUT_BACKGROUNDS as TEST_BACKGROUNDS  # training never uses them
-from quickseg_ros.tutor_data import crop_to_mask, load_photo_cutouts, load_split, load_views, read_rgb
-
-
-def _item_sizes(data_root: Path, items) -> dict[str, float]:
-    sizes = {}
-    for item in items:
-        info = data_root / "arc2017" / "items" / item / "info.json"
-        try:
-            dims = json.loads(info.read_text()).get("dimensions") or []
-            sizes[item] = float(max(dims)) if dims else 0.15
-        except (OSError, ValueError, TypeError):
-            sizes[item] = 0.15
-    return sizes
+from quickseg_ros.tutor_data import (crop_to_mask, item_longest_dimension_m, load_photo_cutouts, load_split,
+                                     load_views, read_rgb)
 
 
 def novel_cutouts(data_root: Path) -> dict[str, list]:
@@ -51,7 +39,7 @@ def make_scenes(data_root: Path, count: int = 30, seed: int = 2024, items_per_sc
     if labels is not None:
         cutouts = {k: v for k, v in cutouts.items() if k in labels}
     names = sorted(cutouts)
-    sizes = _item_sizes(data_root, names)
+    sizes = {item: item_longest_dimension_m(data_root, item) for item in names}
     backgrounds = [read_rgb(data_root / "arc2017" / "backgrounds" / f"{b}.jpg") for b in TEST_BACKGROUNDS]
     scenes = []
     pixels_per_metre = rng.uniform(1100, 1500)

@@ -2,7 +2,7 @@
 """The paper's Table III on novel items: tutor label quality per augmentation, beside the
 classic alternatives, and annotation speed. Writes bench/results/tutor.md.
 
-    python bench/tutor_table3.py [--minutes-per-row 4] [--samples 1500] [--rows all|none]
+    python bench/tutor_table3.py [--minutes-per-row 4] [--samples 1500] [--rows all|none|shipped]
 
 Each ablation row trains a tutor from scratch on `known` items only for the same short
 budget; the shipped tutor (full budget, all augmentations) is evaluated as its own row.
@@ -53,7 +53,9 @@ def main() -> None:
     parser.add_argument("--minutes-per-row", type=float, default=4.0)
     parser.add_argument("--samples", type=int, default=1500)
     parser.add_argument("--backbone", default="resnet18", help="of the ablation rows (the shipped tutor's)")
-    parser.add_argument("--rows", choices=["all", "none"], default="all", help="'none': shipped tutor and baselines only")
+    parser.add_argument("--rows", choices=["all", "none", "shipped"], default="all",
+                        help="'none': shipped tutor and baselines only; 'shipped': the baselines, the shipped "
+                             "tutor's two main rows and the speed, every other row kept from the last run")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "tutor.md")
     options = parser.parse_args()
     torch.manual_seed(0)
@@ -74,8 +76,9 @@ def main() -> None:
              "-")
     evaluate("Otsu threshold", lambda s: (m := otsu_threshold(s.image), mask_box(m)), "-")
     earlier = options.out.with_suffix(".json")
-    if options.rows == "none" and earlier.exists():  # the augmentation rows of the last full run stay
-        rows += [tuple(r) for r in json.loads(earlier.read_text())["rows"] if r[0].startswith("tutor, ")]
+    before = json.loads(earlier.read_text()) if earlier.exists() else {}
+    if options.rows in ("none", "shipped"):  # the augmentation rows of the last full run stay
+        rows += [tuple(r) for r in before.get("rows", []) if r[0].startswith("tutor, ")]
     if options.rows == "all":
         split = load_split(options.data)
         for name, augmentations in Augmentations.ablation_rows():
@@ -103,6 +106,13 @@ def main() -> None:
                  accepted, shipped_errors)
         evaluate(f"shipped tutor, its mask as it is (no refinement; threshold {MASK_THRESHOLD:g})",
                  annotation_segmenter(shipped, unrefined, refine=None), "same", unrefined)
+    if SHIPPED_TUTOR.exists() and options.rows == "shipped":  # the sweeps as the last run left them
+        measured = {r[0] for r in rows}
+        kept = f"kept from {before.get('date', 'the run before')}"
+        rows += [(r[0], f"{r[1]}, {kept}", *r[2:]) for r in before.get("rows", [])
+                 if r[0].startswith("shipped tutor, ") and r[0] not in measured]
+        known_rows = [tuple(r) for r in before.get("known_rows", [])]
+    elif SHIPPED_TUTOR.exists():
         evaluate("shipped tutor, its mask as it is, threshold 0.5",
                  annotation_segmenter(shipped, [], refine=None, mask_threshold=0.5), "same")
         for threshold in THRESHOLDS:
@@ -125,6 +135,7 @@ def main() -> None:
                      annotation_segmenter(shipped, [], refine=RefineConfig(min_agreement=agreement)), "same")
         for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
             evaluate(f"shipped tutor, fusion rule {rule}", annotation_segmenter(shipped, [], p_m, p_b), "same")
+    if SHIPPED_TUTOR.exists():
         speed_images = [s.image for s in rendered[::37]]
         speed_ms = annotation_speed(shipped, speed_images)
         unrefined_speed_ms = annotation_speed(shipped, speed_images, refine=None)
@@ -154,7 +165,8 @@ def main() -> None:
         lines += [f"The mask threshold (the tutor's probability above which a pixel is the item, before the "
                   f"refinement; the annotator's default {MASK_THRESHOLD:g}) on the {len(known_views)} rendered "
                   "views of the 4 *known* rendered items, which the tutor learnt from, refined as by default: "
-                  "the tutor is surer of them, and there the sweep goes the other way.", "",
+                  "the tutor is surer of them, and there the sweep goes the other way"
+                  + (f" ({before.get('date', 'the run before')})" if options.rows == "shipped" else "") + ".", "",
                   "| mask threshold | known items' views, mask mIoU | box mIoU |", "|---|---|---|"]
         lines += [f"| {t:g} | {m:.1f} | {b:.1f} |" for t, m, b in known_rows]
         lines += [""]
@@ -187,7 +199,9 @@ def main() -> None:
                   "GrabCut on a crop around each frame's item, one frame per core.", ""]
     options.out.write_text("\n".join(lines))
     (options.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "annotation_ms": speed_ms,
-                                                               "unrefined_annotation_ms": unrefined_speed_ms}, indent=1))
+                                                               "unrefined_annotation_ms": unrefined_speed_ms,
+                                                               "known_rows": known_rows,
+                                                               "date": time.strftime("%Y-%m-%d")}, indent=1))
     print(f"wrote {options.out}")
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .fusion import mask_box
+from .fusion import best_tutor_box, mask_box
 from .networks import Tutor, bf16_forward, decode_boxes, fold_batchnorm, normalise, use_bf16
 from .tutor_data import crop_region, zoom_region
 
@@ -177,7 +177,10 @@ class TutorModel:
         for image, prediction in zip(images, coarse):
             h, w = image.shape[:2]
             if len(prediction.boxes):
-                box = tuple(float(v) for v in prediction.boxes[0])
+                # the box around the item's parts where the box head sees it as several (a long
+                # toilet brush: its head alone); zoomed on one part, the fine pass saw only that
+                # part, and the gate threw the image out (bench/HISTORY.md, 2026-12-17, sixth)
+                box, _ = best_tutor_box(prediction.boxes, prediction.scores, prediction.mask_probability > 0.5)
             else:  # no box: zoom on the coarse mask, or on the whole frame
                 box = mask_box(prediction.mask_probability > 0.5) or (0, 0, w, h)
             region = zoom_region(box, zoom, W / H)

@@ -90,12 +90,26 @@ def load_views(data_root: Path, items: Sequence[str]) -> list[View]:
 
 
 def load_photo_cutouts(data_root: Path, items: Sequence[str]) -> list[Cutout]:
+    """The cut-out of each item's photo, in the order of ``items``; an item whose photo is
+    missing or cannot be cut out is an error (a skipped one would shift every label after it)."""
     cutouts = []
     for item in items:
         path = data_root / "arc2017" / "items" / item / "top.jpg"
-        if path.is_file() and (cutout := photo_cutout(path)) is not None:
-            cutouts.append(cutout)
+        cutout = photo_cutout(path) if path.is_file() else None
+        if cutout is None:
+            raise ValueError(f"item '{item}': no photo to cut out at '{path}'")
+        cutouts.append(cutout)
     return cutouts
+
+
+def item_longest_dimension_m(data_root: Path, item: str, default: float = 0.15) -> float:
+    """The item's longest dimension in metres from its info.json (``default`` where it has none)."""
+    info = data_root / "arc2017" / "items" / item / "info.json"
+    try:
+        dims = json.loads(info.read_text()).get("dimensions") or []
+        return float(max(dims)) if dims else default
+    except (OSError, ValueError, TypeError):
+        return default
 
 
 def platform_centre(view: View) -> tuple[int, int]:
@@ -202,13 +216,17 @@ def paste(canvas: np.ndarray, instance_masks: list[np.ndarray], cutout: Cutout, 
     instance_masks.append(full)
 
 
-def platform_composite(platforms: Sequence[np.ndarray], cutout: Cutout, rng: np.random.Generator):
+def platform_composite(platforms: Sequence[np.ndarray], cutout: Cutout, rng: np.random.Generator,
+                       longer_side_px: Optional[tuple[float, float]] = None):
     """A 640x480 single-item image for an item with no rendering: its photo cut out, placed near
-    the middle of a random empty platform at a random size and turn. Returns (image, mask),
-    mask None when the paste fell outside the frame."""
+    the middle of a random empty platform at a random turn, its longer side drawn from
+    ``longer_side_px`` (the item's real size as a calibrated camera sees it) or, by default,
+    at 0.18-0.4 of the frame's height whatever its size. Returns (image, mask), mask None when
+    the paste fell outside the frame."""
     canvas = platforms[rng.integers(len(platforms))].copy()
     masks: list[np.ndarray] = []
-    scale = rng.uniform(0.18, 0.4) * 480 / max(cutout.mask.shape)
+    low, high = longer_side_px if longer_side_px is not None else (0.18 * 480, 0.4 * 480)
+    scale = rng.uniform(low, high) / max(cutout.mask.shape)
     paste(canvas, masks, cutout, scale, int(rng.uniform(0.35, 0.65) * 640), int(rng.uniform(0.4, 0.7) * 480),
           rng.uniform(-180, 180))
     return canvas, (masks[0] if masks else None)

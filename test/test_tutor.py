@@ -12,7 +12,8 @@ from quickseg_ros.networks import Tutor, decode_boxes
 from quickseg_ros.recording import SAMPLE_RECORDING, load_recording
 from quickseg_ros.tutor import (CHECKPOINT_FORMAT, SHIPPED_TUTOR, CheckpointError, TutorModel,
                                 save_checkpoint_atomically)
-from quickseg_ros.tutor_data import Cutout, TutorSampler, centernet_targets, crop_region, paste, zoom_region
+from quickseg_ros.tutor_data import (Cutout, TutorSampler, centernet_targets, crop_region, item_longest_dimension_m,
+                                     load_photo_cutouts, paste, platform_composite, zoom_region)
 
 # The shipped tutor on the 8 novel views of test_shipped_tutor_..., with a margin for other CPUs.
 MIN_MASK_IOU, MIN_BOX_IOU = 0.65, 0.75  # measured: 0.80 and 0.91
@@ -41,6 +42,41 @@ def test_paste_updates_the_masks_of_what_it_covers():
     assert (canvas[masks[1] > 0] == (0, 0, 255)).all()
     assert (canvas[masks[0] > 0] == (255, 0, 0)).all()
     assert int(masks[0].sum()) + int(masks[1].sum()) == int((canvas.sum(axis=2) > 0).sum())
+
+
+def test_platform_composite_sizes_the_item_as_asked_or_by_the_frame():
+    import cv2
+    platform = np.zeros((480, 640, 3), np.uint8)
+    bar = Cutout(np.full((20, 100, 3), 200, np.uint8), np.ones((20, 100), np.uint8))
+    rng = np.random.default_rng(0)
+
+    def longer_side(mask):  # of the rotated rectangle around the pasted bar, whatever its turn
+        (_, _), (w, h), _ = cv2.minAreaRect(np.argwhere(mask > 0)[:, ::-1].astype(np.float32))
+        return max(w, h)
+    for _ in range(10):
+        image, mask = platform_composite([platform], bar, rng, longer_side_px=(150.0, 150.0))
+        assert 147 <= longer_side(mask) <= 153
+        inside = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # edges are interpolated
+        assert inside.sum() > 0.8 * 150 * 30 and (image[inside] == 200).all()
+    for _ in range(10):  # by default 0.18-0.4 of the frame's height, whatever the item
+        _, mask = platform_composite([platform], bar, rng)
+        assert 0.18 * 480 - 3 <= longer_side(mask) <= 0.4 * 480 + 3
+
+
+def test_item_photos_and_sizes_come_in_order_or_not_at_all(tmp_path):
+    items = tmp_path / "arc2017" / "items"
+    (items / "box").mkdir(parents=True)
+    photo = np.zeros((60, 80, 3), np.uint8)
+    photo[10:50, 20:60] = 180
+    import cv2
+    cv2.imwrite(str(items / "box" / "top.jpg"), photo)
+    (items / "box" / "info.json").write_text('{"dimensions": [0.1, 0.25, 0.05]}')
+    (cutout,) = load_photo_cutouts(tmp_path, ["box"])
+    assert cutout.mask.sum() > 0.9 * 40 * 40
+    assert item_longest_dimension_m(tmp_path, "box") == 0.25
+    assert item_longest_dimension_m(tmp_path, "nothing_known") == 0.15
+    with pytest.raises(ValueError, match="'missing'"):  # skipped, it would shift the labels after it
+        load_photo_cutouts(tmp_path, ["box", "missing"])
 
 
 def test_sampler_labels_match_the_pasted_items():
