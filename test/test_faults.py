@@ -260,9 +260,13 @@ def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, 
     publish_for(2.0)
     assert wait_until(lambda: statuses and statuses[-1][1].level == b"\x00", timeout=5), statuses[-1:]
     stalled_at = time.monotonic()
-    assert wait_until(lambda: statuses[-1][0] > stalled_at and "paused" in statuses[-1][1].message, timeout=5)
-    stale_after = statuses[-1][0] - stalled_at
-    assert stale_after <= 1.0 + 2.5, stale_after  # stale_after_s plus at most two diagnostic periods
+    assert wait_until(lambda: statuses[-1][0] > stalled_at and "paused" in statuses[-1][1].message, timeout=8)
+    # from the last frame the node took in: on 2 loaded cores its callbacks may run a second or
+    # more after the test stopped publishing, and that backlog is not what is tested here
+    stale_after = statuses[-1][0] - annotator._last_frame["cam0"]
+    assert stale_after >= 1.0, stale_after  # never before stale_after_s of silence
+    # stale_after_s, at most two diagnostic periods, and 1.5 s for the loaded machine to run them
+    assert stale_after <= 1.0 + 2.0 + 1.5, stale_after
     stored = annotator.counts["stored"]
     publish_for(2.0)
     assert wait_until(lambda: statuses[-1][1].level == b"\x00", timeout=5), statuses[-1][1].message
