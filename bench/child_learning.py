@@ -127,8 +127,8 @@ CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fiel
 # The photo items' turntable camera, simulated: it sees an item's longest dimension at this
 # many pixels per metre, times a per-view factor (the views' slant and turn), as a fixed,
 # calibrated camera sees items at their real size. Set to what the novel piles' camera sees
-# on average (bench/novel_clutter.py: 1100-1500 px/m x 0.6-0.9, 975; here 1150 x 0.85), so that their detection
-# scale is 1 by geometry. Until 2026-12-17 each composite drew the item's size at random
+# on average (bench/novel_clutter.py: 1100-1500 px/m x 0.6-0.9, 975; here 1150 x 0.85), so
+# that their detection scale is 1 by geometry. Until 2026-12-17 each composite drew the item's size at random
 # (0.18-0.4 of the frame), the same for a pencil box and a table cloth: the piles then show
 # items up to 2x larger or smaller than they were taught (bench/HISTORY.md).
 TEACH_PIXELS_PER_METRE = 1150.0
@@ -462,7 +462,8 @@ def write_report(results: dict) -> None:
              f"Teaching: the shipped tutor annotated {results['teaching']['annotated']} single-item images "
              "(turntable views of the 8 rendered items, platform composites of the photos of the 16 other novel "
              f"items at their real size as a camera of {TEACH_PIXELS_PER_METRE:g} px/m sees them, times "
-             f"{TEACH_VIEW_FACTOR[0]:g}-{TEACH_VIEW_FACTOR[1]:g} for the view), its gate accepted {results['teaching']['accepted']}; only those reach a child. As in a "
+             f"{TEACH_VIEW_FACTOR[0]:g}-{TEACH_VIEW_FACTOR[1]:g} for the view), its gate accepted "
+             f"{results['teaching']['accepted']}; only those reach a child. As in a "
              "cell, each test has its own child, taught the items that test holds. mIoU is over those items "
              "(background excluded), from one confusion matrix per test set:", "",
              *[f"- **{name}**: {cell['description']}" for name, cell in cells.items()], ""]
