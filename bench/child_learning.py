@@ -70,7 +70,9 @@ TRAIN_SIZE = (320, 240)
 BATCH = 4
 DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
 QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
-               f"all stages learning, lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
+               + ("all stages learning" if not ChildConfig().frozen_stages else
+                  f"stem + {ChildConfig().frozen_stages} backbone stage{'s' * (ChildConfig().frozen_stages > 1)} frozen")
+               + f", lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
                f"(band {RefineConfig().band} px"
                + (f", tutor probability above {MASK_THRESHOLD:g}" if MASK_THRESHOLD != 0.5 else "")
                + "), training's bilinear upsampling as matrix products"
@@ -99,7 +101,7 @@ CHOICE_BASELINE = {"frozen_stages": 1}
 CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fields])
     ("baseline", {}, SHIPPED_TUTOR),
     ("no tutor start (backbone from scratch)", {}, None),
-    ("frozen_stages 0 (all stages learn): the default now", {"frozen_stages": 0}, SHIPPED_TUTOR),
+    ("frozen_stages 0 (all stages learn): the default from 2026-12-15 to 2026-12-17", {"frozen_stages": 0}, SHIPPED_TUTOR),
     ("frozen_stages 2", {"frozen_stages": 2}, SHIPPED_TUTOR),
     ("frozen_stages 3", {"frozen_stages": 3}, SHIPPED_TUTOR),
     ("train_size 256x192", {"train_size": (256, 192)}, SHIPPED_TUTOR),

@@ -36,9 +36,11 @@ class ChildConfig:
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
     lr_gamma: float = 0.5
-    # stem + this many backbone stages frozen: cheaper steps, but on the rendered tote letting
-    # every stage learn beat one frozen stage by 4 mIoU at equal time (bench/results/child.md)
-    frozen_stages: int = 0
+    # stem + this many backbone stages frozen: cheaper steps (the backward skips the largest
+    # feature maps). From the child start on the fp32 AVX2 machine, stem + stage 1 frozen saw
+    # 1.2x the images and led both test sets at 5 minutes (+5.2 / +3.0 mIoU, paired); from the
+    # tutor's backbone (Intel, bf16) every stage learning had led (bench/HISTORY.md)
+    frozen_stages: int = 1
     # with a tutor as the start, take its head (FSB/FIB/CEB) too (same head_channels needed); a
     # child start always brings its head. Measured: the tutor's head is a worse start than a
     # fresh one (35.0 against 41.1 mIoU on the rendered tote, bench/results/child.md)

@@ -84,7 +84,7 @@ class ChildTrainerNode(Node):
             learning_rate=float(declare(self, "learning_rate", 0.01, "SGD learning rate (step policy)")),
             lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
-            frozen_stages=int(declare(self, "frozen_stages", 0, "Backbone stages frozen entirely")),
+            frozen_stages=int(declare(self, "frozen_stages", 1, "Stem + this many backbone stages frozen")),
             bf16=precision_choice(self.precision),
             hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "
                                                                                 "hardest pixels; 1 = all")),
