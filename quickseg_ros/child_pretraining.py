@@ -53,6 +53,13 @@ def known_item_images(data_root: Path, items: Sequence[str], composites_per_item
     return images
 
 
+def pretraining_config() -> ChildConfig:
+    """The child's defaults, but every backbone stage learning, as when the shipped start was
+    made: it starts from the tutor's backbone, which knows item from background only (a cell's
+    child, started from this start, freezes the stem and first stage: ChildConfig.frozen_stages)."""
+    return ChildConfig(frozen_stages=0)
+
+
 def training_bases(data_root: Path, size) -> list[np.ndarray]:
     paths = sorted((data_root / "arc2017" / "backgrounds").glob("*.jpg"))
     return [cv2.resize(b, tuple(size), interpolation=cv2.INTER_AREA) for b, path in
@@ -112,7 +119,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     options = parser.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    config = ChildConfig()
+    config = pretraining_config()
     known = load_split(options.data)["known"]
     images = known_item_images(options.data, known, seed=options.seed)
     print(f"child pretraining on {len(images)} known items, {sum(map(len, images.values()))} single-item images",

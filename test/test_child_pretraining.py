@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from quickseg_ros.child import SHIPPED_START, START_FORMAT, ChildConfig, ChildTrainer
-from quickseg_ros.child_pretraining import (HELD_OUT_BACKGROUNDS, known_item_images, pretrain, start_payload,
-                                            training_bases)
+from quickseg_ros.child_pretraining import (HELD_OUT_BACKGROUNDS, known_item_images, pretrain, pretraining_config,
+                                            start_payload, training_bases)
 from quickseg_ros.tutor import CheckpointError, load_checkpoint, save_checkpoint_atomically
 from quickseg_ros.tutor_data import load_split
 
@@ -15,6 +15,21 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
                    frozen_stages=0, bf16=False)
 needs_data = pytest.mark.skipif(not (DATA / "arc2017").is_dir(), reason="../shared/data is not here")
+
+
+def test_the_start_is_pretrained_with_every_backbone_stage_learning():
+    # the shipped start was made so; a cell's child freezes the stem and first stage of it
+    config = pretraining_config()
+    assert config.frozen_stages == 0 and ChildConfig().frozen_stages == 1
+    def convolutions(trainer, part):
+        return [m.weight for m in part(trainer.model.backbone).modules() if isinstance(m, torch.nn.Conv2d)]
+
+    learning = ChildTrainer(config, {1: "a"}, start_checkpoint=None)
+    assert all(w.requires_grad for w in convolutions(learning, lambda b: b))  # BN is frozen either way
+    frozen = ChildTrainer(ChildConfig(), {1: "a"}, start_checkpoint=None)
+    for early in (lambda b: b.stem, lambda b: b.stages[0]):
+        assert not any(w.requires_grad for w in convolutions(frozen, early))
+    assert all(w.requires_grad for w in convolutions(frozen, lambda b: b.stages[1]))
 
 
 @needs_data
