@@ -68,16 +68,17 @@ RESULTS = ROOT / "bench" / "results"
 CHILD_DIR = ROOT / "reports" / "bench_child"  # the quick-learning child's checkpoint (not committed)
 TRAIN_SIZE = (320, 240)
 BATCH = 4
-DEFAULT_LR = ChildConfig().learning_rate  # the product's; Table IV sets the paper's two
+CHILD_DEFAULTS = ChildConfig()  # the product's, as the quick curve trains and its setup line says
+DEFAULT_LR = CHILD_DEFAULTS.learning_rate  # Table IV sets the paper's two
 QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
-               + ("all stages learning" if not ChildConfig().frozen_stages else
-                  f"stem + {ChildConfig().frozen_stages} backbone stage{'s' * (ChildConfig().frozen_stages > 1)} frozen")
+               + ("all stages learning" if not CHILD_DEFAULTS.frozen_stages else f"stem + "
+                  f"{CHILD_DEFAULTS.frozen_stages} backbone stage{'s' * (CHILD_DEFAULTS.frozen_stages > 1)} frozen")
                + f", lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
                f"(band {RefineConfig().band} px"
                + (f", tutor probability above {MASK_THRESHOLD:g}" if MASK_THRESHOLD != 0.5 else "")
                + "), training's bilinear upsampling as matrix products"
-               + (f", the loss on the hardest {ChildConfig().hard_pixel_fraction:.0%} of the pixels"
-                  if ChildConfig().hard_pixel_fraction < 1 else "")
+               + (f", the loss on the hardest {CHILD_DEFAULTS.hard_pixel_fraction:.0%} of the pixels"
+                  if CHILD_DEFAULTS.hard_pixel_fraction < 1 else "")
                + (f", labels from probabilities smoothed by a {SMOOTHING_SIGMA:g} px Gaussian" if SMOOTHING_SIGMA else "")
                # until 2026-12-17 the bench's evaluations left the child in eval mode, so that from the
                # first mark on its head's batch norm trained on frozen statistics (the product's trainer
@@ -85,9 +86,9 @@ QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + h
                + ", the head's batch norm on batch statistics between evaluations"
                + ", the gate taking the box around an item's parts"
                + (", each class's classifier row fitted the first time the class shows in a batch"
-                  if ChildConfig().fit_new_classes else "")
+                  if CHILD_DEFAULTS.fit_new_classes else "")
                + (f", the Lovasz-softmax loss (each class's IoU) added to the cross entropy, weight "
-                  f"{ChildConfig().iou_loss_weight:g}" if ChildConfig().iou_loss_weight else "")
+                  f"{CHILD_DEFAULTS.iou_loss_weight:g}" if CHILD_DEFAULTS.iou_loss_weight else "")
                + (f", the class probabilities following the image's colour edges (guided filter, {EDGE_RADIUS} cells)"
                   if EDGE_RADIUS else "")
                + ", the photo items taught at their real size (a calibrated turntable camera), the tutor's second "

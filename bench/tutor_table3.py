@@ -106,36 +106,35 @@ def main() -> None:
                  accepted, shipped_errors)
         evaluate(f"shipped tutor, its mask as it is (no refinement; threshold {MASK_THRESHOLD:g})",
                  annotation_segmenter(shipped, unrefined, refine=None), "same", unrefined)
-    if SHIPPED_TUTOR.exists() and options.rows == "shipped":  # the sweeps as the last run left them
-        measured = {r[0] for r in rows}
-        kept = f"kept from {before.get('date', 'the run before')}"
-        rows += [(r[0], f"{r[1]}, {kept}", *r[2:]) for r in before.get("rows", [])
-                 if r[0].startswith("shipped tutor, ") and r[0] not in measured]
-        known_rows = [tuple(r) for r in before.get("known_rows", [])]
-    elif SHIPPED_TUTOR.exists():
-        evaluate("shipped tutor, its mask as it is, threshold 0.5",
-                 annotation_segmenter(shipped, [], refine=None, mask_threshold=0.5), "same")
-        for threshold in THRESHOLDS:
-            if threshold != MASK_THRESHOLD:
-                gated = []
-                evaluate(f"shipped tutor, refined, mask threshold {threshold:g}"
-                         + (" (the default before 2026-12-17)" if threshold == 0.5 else ""),
-                         annotation_segmenter(shipped, gated, mask_threshold=threshold), "same", gated)
-        # the same sweep on the known items' rendered views, which the tutor learnt from
-        for threshold in THRESHOLDS:
-            known_rows.append((threshold, *score_masks(known_views, annotation_segmenter(
-                shipped, [], mask_threshold=threshold))))
-            print(f"known items' views, threshold {threshold:g}: mask {known_rows[-1][1]:.1f} box "
-                  f"{known_rows[-1][2]:.1f}", flush=True)
-        for band in (10, 20):
-            evaluate(f"shipped tutor, refinement band {band} px", annotation_segmenter(shipped, [], refine=RefineConfig(
-                band=band)), "same")
-        for agreement in (0.3, 0.6):
-            evaluate(f"shipped tutor, refinement not taken where its IoU with the tutor's mask is under {agreement:g}",
-                     annotation_segmenter(shipped, [], refine=RefineConfig(min_agreement=agreement)), "same")
-        for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
-            evaluate(f"shipped tutor, fusion rule {rule}", annotation_segmenter(shipped, [], p_m, p_b), "same")
-    if SHIPPED_TUTOR.exists():
+        if options.rows == "shipped":  # the sweeps as the last run left them
+            measured = {r[0] for r in rows}
+            kept = f"kept from {before.get('date', 'the run before')}"
+            rows += [(r[0], f"{r[1]}, {kept}", *r[2:]) for r in before.get("rows", [])
+                     if r[0].startswith("shipped tutor, ") and r[0] not in measured]
+            known_rows = [tuple(r) for r in before.get("known_rows", [])]
+        else:
+            evaluate("shipped tutor, its mask as it is, threshold 0.5",
+                     annotation_segmenter(shipped, [], refine=None, mask_threshold=0.5), "same")
+            for threshold in THRESHOLDS:
+                if threshold != MASK_THRESHOLD:
+                    gated = []
+                    evaluate(f"shipped tutor, refined, mask threshold {threshold:g}"
+                             + (" (the default before 2026-12-17)" if threshold == 0.5 else ""),
+                             annotation_segmenter(shipped, gated, mask_threshold=threshold), "same", gated)
+            # the same sweep on the known items' rendered views, which the tutor learnt from
+            for threshold in THRESHOLDS:
+                known_rows.append((threshold, *score_masks(known_views, annotation_segmenter(
+                    shipped, [], mask_threshold=threshold))))
+                print(f"known items' views, threshold {threshold:g}: mask {known_rows[-1][1]:.1f} box "
+                      f"{known_rows[-1][2]:.1f}", flush=True)
+            for band in (10, 20):
+                evaluate(f"shipped tutor, refinement band {band} px",
+                         annotation_segmenter(shipped, [], refine=RefineConfig(band=band)), "same")
+            for agreement in (0.3, 0.6):
+                evaluate("shipped tutor, refinement not taken where its IoU with the tutor's mask is under "
+                         f"{agreement:g}", annotation_segmenter(shipped, [], refine=RefineConfig(min_agreement=agreement)), "same")
+            for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
+                evaluate(f"shipped tutor, fusion rule {rule}", annotation_segmenter(shipped, [], p_m, p_b), "same")
         speed_images = [s.image for s in rendered[::37]]
         speed_ms = annotation_speed(shipped, speed_images)
         unrefined_speed_ms = annotation_speed(shipped, speed_images, refine=None)

@@ -21,6 +21,7 @@ def test_the_start_is_pretrained_with_every_backbone_stage_learning():
     # the shipped start was made so; a cell's child freezes the stem and first stage of it
     config = pretraining_config()
     assert config.frozen_stages == 0 and ChildConfig().frozen_stages == 1
+
     def convolutions(trainer, part):
         return [m.weight for m in part(trainer.model.backbone).modules() if isinstance(m, torch.nn.Conv2d)]
 
