@@ -12,6 +12,7 @@ child_trainer:
     learning_rate: 0.01
     lr_step_iterations: 2000
     lr_gamma: 0.5
+    lr_warmup_iterations: 0    # the learning rate ramped up over these first steps; 0 = none
     frozen_stages: 1          # stem + this many stages frozen: cheaper steps (bench/HISTORY.md)
     precision: auto           # bf16 where the CPU computes it (AVX512-BF16, AMX), else fp32; or bf16 / fp32
     hard_pixel_fraction: 1.0   # loss over the hardest share of pixels (hard example mining); 1 = all

@@ -36,6 +36,10 @@ class ChildConfig:
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
     lr_gamma: float = 0.5
+    # the learning rate ramped up linearly over this many first iterations (0 = none): a large
+    # rate's first steps can knock a pretrained start off. Measured and not kept: lr 0.02 with
+    # 100 warmup steps was within the noise of lr 0.01 on the rendered tote (bench/HISTORY.md)
+    lr_warmup_iterations: int = 0
     # stem + this many backbone stages frozen: cheaper steps (the backward skips the largest
     # feature maps). From the child start on the fp32 AVX2 machine, stem + stage 1 frozen saw
     # 1.2x the images and led both test sets at 5 minutes (+5.2 / +3.0 mIoU, paired); from the
@@ -77,6 +81,8 @@ class ChildConfig:
             raise ValueError(f"iou_loss_weight must be in [0, 100], got {self.iou_loss_weight}")
         if not 1 <= self.iou_loss_stride <= 16:
             raise ValueError(f"iou_loss_stride must be in 1..16, got {self.iou_loss_stride}")
+        if self.lr_warmup_iterations < 0:
+            raise ValueError(f"lr_warmup_iterations must be >= 0, got {self.lr_warmup_iterations}")
         if self.fit_min_pixels < 1:
             raise ValueError(f"fit_min_pixels must be at least 1, got {self.fit_min_pixels}")
 
@@ -245,7 +251,9 @@ class ChildTrainer:
     # ---------------------------------------------------------------- training
     def learning_rate(self) -> float:
         steps = self.state.iteration // max(1, self.config.lr_step_iterations)
-        return self.config.learning_rate * self.config.lr_gamma ** steps
+        warmup = min(1.0, (self.state.iteration + 1) / self.config.lr_warmup_iterations) \
+            if self.config.lr_warmup_iterations else 1.0
+        return self.config.learning_rate * self.config.lr_gamma ** steps * warmup
 
     def train_step(self, images: np.ndarray, labels: np.ndarray) -> float:
         """One SGD step on (N, H, W, 3) uint8 RGB images and (N, H, W) class-id labels."""

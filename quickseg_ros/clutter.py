@@ -120,6 +120,12 @@ class ClutterConfig:
     # (1 +- half this): the cell's platform lighting is not the tote's.
     item_colour_jitter: float = 0.35
     rotation_deg: float = 180.0  # rotation jitter, +-
+    # Each pasted item squashed along the frame's vertical by a factor drawn from this range
+    # (after its rotation): the foreshortening of a camera that looks down into a tote at a
+    # slant, which the turntable's views do not show. (1, 1) = no squash, the scene stream
+    # unchanged. Measured and not kept: 0.6-1 was within the noise on both test sets at 2 and
+    # 5 minutes (the rendered tote's camera looks straight down; bench/HISTORY.md)
+    squash_range: tuple[float, float] = (1.0, 1.0)
     position_jitter: float = 0.25  # of a cell, +-
     min_visible_fraction: float = 0.3
     # Share of pasted items whose edge is blended (their mask softened by a Gaussian of 0.5-1.5
@@ -144,6 +150,8 @@ class ClutterConfig:
             raise ValueError("max_empty_cell_fraction and item_colour_jitter must be in [0, 1)")
         if len(self.scale_range) != 2 or not 0.0 < self.scale_range[0] <= self.scale_range[1]:
             raise ValueError(f"scale_range must be [low, high] with 0 < low <= high, got {list(self.scale_range)}")
+        if len(self.squash_range) != 2 or not 0.0 < self.squash_range[0] <= self.squash_range[1] <= 1.0:
+            raise ValueError(f"squash_range must be [low, high] with 0 < low <= high <= 1, got {list(self.squash_range)}")
 
 
 @dataclass
@@ -177,9 +185,10 @@ class Scene:
 
 
 def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_side: float,
-          angle: float, colour_matrix: Optional[np.ndarray] = None) -> Optional[PastedObject]:
-    """The view scaled so its longer side is ``longer_side`` pixels, rotated, centred at (cx, cy),
-    warped straight into its patch of a width x height frame; its RGB mapped by ``colour_matrix`` (3x3)."""
+          angle: float, colour_matrix: Optional[np.ndarray] = None, squash: float = 1.0) -> Optional[PastedObject]:
+    """The view scaled so its longer side is ``longer_side`` pixels, rotated, then its rows
+    squashed by ``squash`` (<= 1) about (cx, cy) where it is centred, warped straight into its
+    patch of a width x height frame; its RGB mapped by ``colour_matrix`` (3x3)."""
     ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
     h, w = view.mask.shape
     scale = longer_side / max(h, w)
@@ -187,19 +196,21 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     # a point q from the centre lands at scale x (q . (cos a, sin a), q . (-sin a, cos a))),
     # widened by how far bilinear sampling spreads an edge (a source pixel each way, turned and
     # scaled: at most 1.42 x scale) and a pixel for rounding. Outside it no warped alpha passes.
+    # The squash scales the rows' reach about the centre and leaves the columns'.
     k, reach = round(angle), view.reach
     margin = 1.5 * scale + 1
     x0 = max(0, int(cx - scale * reach[(k + 180) % 360] - margin))
     x1 = min(width, math.ceil(cx + scale * reach[k % 360] + margin))
-    y0 = max(0, int(cy - scale * reach[(k + 270) % 360] - margin))
-    y1 = min(height, math.ceil(cy + scale * reach[(k + 90) % 360] + margin))
+    y0 = max(0, int(cy - squash * scale * reach[(k + 270) % 360] - margin))
+    y1 = min(height, math.ceil(cy + squash * scale * reach[(k + 90) % 360] + margin))
     if x1 <= x0 or y1 <= y0:
         return None
     radians = math.radians(angle)  # math, not numpy: its scalar calls cost more than they compute
     a, b = scale * math.cos(radians), scale * math.sin(radians)
+    c, d = squash * a, squash * b  # the second row, squashed
     # the padded view's centre (pw / 2, ph / 2) to (cx, cy), in the patch's own coordinates
     matrix = np.array([[a, b, cx - x0 - a * pw / 2 - b * ph / 2],
-                       [-b, a, cy - y0 + b * pw / 2 - a * ph / 2]])
+                       [-d, c, cy - y0 + d * pw / 2 - c * ph / 2]])
     warped = cv2.warpAffine(view.rgba, matrix, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
     # OpenCV's own channel split and threshold: numpy's strided copies cost more than the warp
     _, mask = cv2.threshold(cv2.extractChannel(warped, 3), 127, 1, cv2.THRESH_BINARY)
@@ -300,6 +311,8 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     scales = rng.uniform(*config.scale_range, count).tolist()
     angles = rng.uniform(-config.rotation_deg, config.rotation_deg, count).tolist()
     blended = (rng.random(count) < config.edge_blend_fraction).tolist()
+    # drawn only when asked for: with no squash the scenes of a seed stay what they were
+    squashes = rng.uniform(*config.squash_range, count).tolist() if tuple(config.squash_range) != (1.0, 1.0) else [1.0] * count
     gains = [None] * count
     if config.item_colour_jitter:  # a brightness x a per-channel gain, as diagonal matrices
         jitter = config.item_colour_jitter
@@ -310,7 +323,7 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     objects = []
     for k, view in enumerate(views):
         longer = (max(view.mask.shape) if config.size_from == "view" else cell_longer) * scales[k]
-        obj = place(view, width, height, centres_x[k], centres_y[k], longer, angles[k], gains[k])
+        obj = place(view, width, height, centres_x[k], centres_y[k], longer, angles[k], gains[k], squashes[k])
         if obj is None:
             continue
         if blended[k]:

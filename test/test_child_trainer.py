@@ -122,6 +122,21 @@ def test_precision_follows_the_cpu_unless_told_and_a_resumed_trainer_decides_aga
     assert ChildTrainer.resume(path, bf16=True).bf16
 
 
+def test_the_learning_rate_ramps_up_over_the_warmup_then_drops_by_steps():
+    trainer = ChildTrainer(replace(TINY, learning_rate=0.1, lr_warmup_iterations=4, lr_step_iterations=6,
+                                   lr_gamma=0.5), {1: "red"})
+    expected = {0: 0.025, 1: 0.05, 2: 0.075, 3: 0.1, 5: 0.1, 6: 0.05, 12: 0.025}
+    for iteration, rate in expected.items():
+        trainer.state.iteration = iteration
+        assert trainer.learning_rate() == pytest.approx(rate), iteration
+    trainer.state.iteration = 1
+    trainer.train_step(*toy_batch(np.random.default_rng(0), [1]))
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(0.05)  # the step used its iteration's rate
+    assert ChildTrainer(TINY, {1: "red"}).learning_rate() == 0.05  # no warmup: the configured rate at once
+    with pytest.raises(ValueError, match="lr_warmup_iterations"):
+        replace(TINY, lr_warmup_iterations=-1)
+
+
 def test_resumed_trainer_continues_exactly(tmp_path):
     torch.manual_seed(1)
     rng = np.random.default_rng(1)

@@ -1,5 +1,6 @@
 """Occlusion-aware clutter synthesis: labels agree with pixels, the visibility rule, seeds."""
 import hashlib
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -28,10 +29,11 @@ CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=Fal
                        edge_blend_fraction=0.0)
 
 
-def test_every_pixel_label_matches_the_image():
+@pytest.mark.parametrize("squash_range", [(1.0, 1.0), (0.5, 1.0)])
+def test_every_pixel_label_matches_the_image(squash_range):
     rng = np.random.default_rng(0)
     for _ in range(10):
-        scene = synthesise(solid_bank(), BASES, rng, CONFIG)
+        scene = synthesise(solid_bank(), BASES, rng, replace(CONFIG, squash_range=squash_range))
         assert scene.grid_size in (3, 4, 5)
         for class_id, colour in COLOURS.items():
             labelled = scene.class_labels == class_id
@@ -91,6 +93,25 @@ def test_items_keep_the_size_the_cameras_saw_and_some_cells_stay_empty():
         ClutterConfig(item_colour_jitter=-0.1)
     with pytest.raises(ValueError, match="edge_blend_fraction"):
         ClutterConfig(edge_blend_fraction=1.5)
+
+
+def test_a_squash_shortens_each_items_rows_and_keeps_its_columns():
+    bank = solid_bank(classes=(1,))
+    extents = [(np.ptp(r) + 1, np.ptp(c) + 1) for r, c in (np.nonzero(v.mask) for v in bank._views[1])]
+    for squash in (1.0, 0.5):
+        config = ClutterConfig(size=(320, 240), grid_sizes=(3,), vary_bases=False, scale_range=(1.0, 1.0),
+                               rotation_deg=0.0, position_jitter=0.0, min_visible_fraction=0.0,
+                               max_empty_cell_fraction=0.0, squash_range=(squash, squash))
+        scene = synthesise(bank, BASES, np.random.default_rng(2), config)
+        assert len(scene.objects) == 9
+        for obj in scene.objects:
+            rows, cols = np.nonzero(obj.mask)
+            # the view it came from: the one of its width (the rows tell the squash)
+            height, width = min(extents, key=lambda e: abs(np.ptp(cols) + 1 - e[1]))
+            assert abs(np.ptp(cols) + 1 - width) <= 1 and abs(np.ptp(rows) + 1 - squash * height) <= 1.5
+    for bad in ((0.5, 1.2), (0.0, 1.0), (0.9, 0.8), (1.0,)):
+        with pytest.raises(ValueError, match="squash_range"):
+            ClutterConfig(squash_range=bad)
 
 
 def square(class_id, x, y, size, colour_class=None):
@@ -243,18 +264,21 @@ def test_more_than_255_objects_are_labelled_in_uint16_and_counted_right():
     assert class_labels[0, 0] == objects[0].class_id
 
 
-def whole_frame_placement(view, width, height, cx, cy, longer_side, angle):
+def whole_frame_placement(view, width, height, cx, cy, longer_side, angle, squash=1.0):
     """The reference ``place`` must agree with: the view warped into the whole frame."""
     ph, pw = view.rgba.shape[:2]
     matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, longer_side / max(view.mask.shape))
     matrix[:, 2] += (cx - pw / 2, cy - ph / 2)
+    matrix[1] *= squash  # rows pulled towards cy: y -> cy + squash (y - cy)
+    matrix[1, 2] += (1 - squash) * cy
     warped = cv2.warpAffine(view.rgba, matrix, (width, height), flags=cv2.INTER_LINEAR)
     return (warped[:, :, 3] > 127).astype(np.uint8), warped[:, :, :3]
 
 
 def test_a_placed_item_is_warped_into_a_patch_that_holds_all_of_it():
     # Items of awkward outlines (thin diagonal bars, a ring's arc, a blob at a crop corner), at
-    # every kind of angle (whole degrees and between), shrunk and enlarged, cut by the frame edge.
+    # every kind of angle (whole degrees and between), shrunk and enlarged, squashed or not, cut
+    # by the frame edge.
     rng = np.random.default_rng(7)
     shapes = []
     for thickness in (1, 3):
@@ -274,8 +298,9 @@ def test_a_placed_item_is_warped_into_a_patch_that_holds_all_of_it():
             angle = float(rng.choice([0.0, 45.0, -90.0, 179.5, rng.uniform(-180, 180)]))
             cx, cy = rng.uniform(-40, 200), rng.uniform(-40, 160)
             longer = max(mask.shape) * rng.uniform(0.3, 2.5)
-            expected_mask, expected_rgb = whole_frame_placement(view, 160, 120, cx, cy, longer, angle)
-            obj = place(view, 160, 120, cx, cy, longer, angle)
+            squash = float(rng.choice([1.0, rng.uniform(0.3, 1.0)]))
+            expected_mask, expected_rgb = whole_frame_placement(view, 160, 120, cx, cy, longer, angle, squash)
+            obj = place(view, 160, 120, cx, cy, longer, angle, squash=squash)
             got = np.zeros_like(expected_mask)
             if obj is None:
                 assert not expected_mask.any()

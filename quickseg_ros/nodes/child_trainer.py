@@ -84,6 +84,8 @@ class ChildTrainerNode(Node):
             learning_rate=float(declare(self, "learning_rate", 0.01, "SGD learning rate (step policy)")),
             lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
+            lr_warmup_iterations=int(declare(self, "lr_warmup_iterations", ChildConfig.lr_warmup_iterations,
+                                             "First steps over which the learning rate ramps up; 0 = none")),
             frozen_stages=int(declare(self, "frozen_stages", 1, "Stem + this many backbone stages frozen")),
             bf16=precision_choice(self.precision),
             hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "

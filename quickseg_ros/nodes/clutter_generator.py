@@ -71,7 +71,10 @@ class ClutterGenerator(Node):
             item_colour_jitter=float(declare(self, "item_colour_jitter", ClutterConfig.item_colour_jitter,
                                              "Per item brightness 1 +- this, per-channel gain 1 +- half")),
             edge_blend_fraction=float(declare(self, "edge_blend_fraction", ClutterConfig.edge_blend_fraction,
-                                              "Share of pasted items whose edge is blended, not cut hard")))
+                                              "Share of pasted items whose edge is blended, not cut hard")),
+            squash_range=tuple(float(v) for v in declare(self, "squash_range", list(ClutterConfig.squash_range),
+                                                         "Pasted items' rows squashed by a factor in [low, high] "
+                                                         "(foreshortening); [1, 1] = none")))
         self.rate_hz = float(declare(self, "rate_hz", 10.0, "Most scenes published per second"))
         workers = int(declare(self, "workers", 1, "Synthesis worker processes"))
         self.poll_s = float(declare(self, "store_poll_s", 1.0, "Seconds between looks for new store records"))
