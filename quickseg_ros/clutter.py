@@ -151,7 +151,8 @@ class ClutterConfig:
         if len(self.scale_range) != 2 or not 0.0 < self.scale_range[0] <= self.scale_range[1]:
             raise ValueError(f"scale_range must be [low, high] with 0 < low <= high, got {list(self.scale_range)}")
         if len(self.squash_range) != 2 or not 0.0 < self.squash_range[0] <= self.squash_range[1] <= 1.0:
-            raise ValueError(f"squash_range must be [low, high] with 0 < low <= high <= 1, got {list(self.squash_range)}")
+            raise ValueError(f"squash_range must be [low, high] with 0 < low <= high <= 1, "
+                             f"got {list(self.squash_range)}")
 
 
 @dataclass
@@ -312,7 +313,8 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     angles = rng.uniform(-config.rotation_deg, config.rotation_deg, count).tolist()
     blended = (rng.random(count) < config.edge_blend_fraction).tolist()
     # drawn only when asked for: with no squash the scenes of a seed stay what they were
-    squashes = rng.uniform(*config.squash_range, count).tolist() if tuple(config.squash_range) != (1.0, 1.0) else [1.0] * count
+    squashes = ([1.0] * count if tuple(config.squash_range) == (1.0, 1.0)
+                else rng.uniform(*config.squash_range, count).tolist())
     gains = [None] * count
     if config.item_colour_jitter:  # a brightness x a per-channel gain, as diagonal matrices
         jitter = config.item_colour_jitter
