@@ -132,7 +132,8 @@ def main() -> None:
                          annotation_segmenter(shipped, [], refine=RefineConfig(band=band)), "same")
             for agreement in (0.3, 0.6):
                 evaluate("shipped tutor, refinement not taken where its IoU with the tutor's mask is under "
-                         f"{agreement:g}", annotation_segmenter(shipped, [], refine=RefineConfig(min_agreement=agreement)), "same")
+                         f"{agreement:g}",
+                         annotation_segmenter(shipped, [], refine=RefineConfig(min_agreement=agreement)), "same")
             for rule, (p_m, p_b) in (("box_b", (0.5, 1.0)), ("intersection", (1.0, 1.0))):
                 evaluate(f"shipped tutor, fusion rule {rule}", annotation_segmenter(shipped, [], p_m, p_b), "same")
         speed_images = [s.image for s in rendered[::37]]

@@ -86,7 +86,8 @@ class ChildTrainerNode(Node):
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
             lr_warmup_iterations=int(declare(self, "lr_warmup_iterations", ChildConfig.lr_warmup_iterations,
                                              "First steps over which the learning rate ramps up; 0 = none")),
-            frozen_stages=int(declare(self, "frozen_stages", 1, "Stem + this many backbone stages frozen")),
+            frozen_stages=int(declare(self, "frozen_stages", ChildConfig.frozen_stages,
+                                      "Stem + this many backbone stages frozen")),
             bf16=precision_choice(self.precision),
             hard_pixel_fraction=float(declare(self, "hard_pixel_fraction", 1.0, "Loss over this share of the "
                                                                                 "hardest pixels; 1 = all")),
