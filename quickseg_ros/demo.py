@@ -22,6 +22,7 @@ finds them in cluttered totes.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import shutil
@@ -69,9 +70,13 @@ class Cell(Node):
         self.status: list[tuple[float, TrainerStatus]] = []
         self.checkpoint: TrainerStatus | None = None
         self.start = time.monotonic()
+        # frames are matched to their recorded views by arrival order, so a lost one would shift
+        # the rest: a revolution of depth, as the annotator keeps
+        frame_qos = copy.copy(qos_profile_sensor_data)
+        frame_qos.depth = 12
         for camera in cameras:
             self.create_subscription(Image, f"/{camera}/image_raw", lambda m, c=camera: self._on_frame(c, m),
-                                     qos_profile_sensor_data)
+                                     frame_qos)
         self.create_subscription(AnnotatedImage, "/annotated_images", self._on_annotated, reliable_qos(100))
         self.create_subscription(TrainerStatus, "/child_trainer/status", self._on_status, reliable_qos(10))
         self.create_subscription(TrainerStatus, "/child_trainer/checkpoint", self._on_checkpoint, latched_qos())
@@ -99,15 +104,6 @@ class Cell(Node):
             if status.name.startswith("tutor_annotator"):
                 with self.lock:
                     self.annotator_health = {kv.key: kv.value for kv in status.values}
-
-    def annotator_value(self, key: str) -> int:
-        """An integer of the annotator's diagnostics (queue depth, frames dropped), 0 before any."""
-        with self.lock:
-            text = self.annotator_health.get(key, "0")
-        try:
-            return int(float(text))
-        except ValueError:
-            return 0
 
     def frames_received(self) -> int:
         with self.lock:
@@ -143,15 +139,54 @@ def wait_for(predicate, timeout: float, what: str, graph: ProcessGraph | None = 
         time.sleep(0.1)
 
 
-# how long an item's turn waits at most for the tutor to label its frames
+# how long an item's turn waits at most for the tutor to receive and label its frames
 QUEUE_DRAIN_TIMEOUT_S = 120.0
+
+
+def annotator_counts(cell: Cell) -> dict[str, int]:
+    """The annotator's frame counters from one diagnostics message (so they agree)."""
+    with cell.lock:
+        health = dict(cell.annotator_health)
+    counts = {}
+    for key in ("received", "frames pending", "stored", "dropped (tutor busy)"):
+        try:
+            counts[key] = int(float(health.get(key, "0")))
+        except ValueError:
+            counts[key] = 0
+    counts["rejected"] = sum(int(float(v)) for k, v in health.items() if k.startswith("rejected: "))
+    return counts
+
+
+def drain(cell: Cell, before: dict[str, int], shown: int, graph) -> dict[str, int]:
+    """Wait until the annotator has received this turn's ``shown`` frames and given each its
+    outcome (no frame pending). On a loaded CPU frames reach it late and the tutor lags behind
+    the platform; stopping the teaching before that loses the views (received after the stop,
+    they are ignored). Returns the counters then; a frame never received shows as a shortfall
+    once QUEUE_DRAIN_TIMEOUT_S has passed, instead of waiting forever."""
+    deadline = time.monotonic() + QUEUE_DRAIN_TIMEOUT_S
+    while True:
+        counts = annotator_counts(cell)
+        if counts["received"] - before["received"] >= shown and counts["frames pending"] == 0:
+            return counts
+        if time.monotonic() > deadline:
+            print(f"[teach] after {QUEUE_DRAIN_TIMEOUT_S:g} s the tutor has received "
+                  f"{counts['received'] - before['received']} of {shown} frames, {counts['frames pending']} "
+                  "pending; going on", flush=True)
+            return counts
+        if graph.exited():
+            raise RuntimeError(f"{graph.exited()} exited while teaching")
+        time.sleep(0.2)
 
 
 def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: float) -> dict:
     """The paper's acquisition: each item's turn on the platform while it is being taught."""
-    taught, dropped_before = {}, cell.annotator_value("dropped (tutor busy)")
+    taught = {}
     steps = recording.steps_per_revolution
+    shown = steps * len(recording.cameras)
     progress = Progress("teach", len(recording.items) * steps, "steps")
+    # the annotator's first diagnostics, so that each turn's counts are differences
+    wait_for(lambda: "frames pending" in cell.annotator_health, 30, "annotator diagnostics", graph)
+    before = annotator_counts(cell)
     for turn, item in enumerate(recording.items):
         reply = cell.call(cell.teach, TeachItem.Request(label=item.label, start=True))
         if not reply.success:
@@ -164,25 +199,15 @@ def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: 
             progress.update(turn * steps + step + 1, f"item {turn + 1}/{len(recording.items)} '{item.label}': "
                                                      f"{cell.annotated_count(item.label)} labelled{rate}",
                             force=step == 0)
-        # The tutor may still be working on this item's frames: on a slow CPU (or with the
-        # platform faster than the paper's) they wait in its queue, and the next item's frames
-        # would push them out of it. So the next item waits until the queue is empty (its
-        # diagnostics, 1 Hz) and the count of labelled frames has settled.
-        last, settle, deadline = -1, time.monotonic(), time.monotonic() + QUEUE_DRAIN_TIMEOUT_S
-        while time.monotonic() < deadline and (time.monotonic() - settle < 3.0
-                                               or cell.annotator_value("queue depth") > 0):
-            count = cell.annotated_count(item.label)
-            if count != last:
-                last, settle = count, time.monotonic()
-            time.sleep(0.2)
+        # the next item's frames would be labelled as this one's if teaching moved on early
+        after = drain(cell, before, shown, graph)
         reply = cell.call(cell.teach, TeachItem.Request(label=item.label, start=False))
-        dropped = cell.annotator_value("dropped (tutor busy)")
         taught[item.label] = {"class_id": int(reply.class_id), "images_stored": int(reply.images_collected),
-                              "frames_shown": steps * len(recording.cameras),
-                              "frames_dropped": dropped - dropped_before}
-        dropped_before = dropped
-        if graph.exited():
-            raise RuntimeError(f"{graph.exited()} exited while teaching")
+                              "frames_shown": shown,
+                              **{f"frames_{name}": after[key] - before[key] for name, key in
+                                 (("received", "received"), ("dropped", "dropped (tutor busy)"),
+                                  ("rejected", "rejected"), ("stored", "stored"))}}
+        before = after
     return taught
 
 
@@ -392,12 +417,14 @@ def main(argv=None) -> None:
 
 def print_table(metrics: dict, recording, report: Path) -> None:
     detection = metrics["detection"]
-    lines = [f"{'item':<24} {'split':<6} {'stored':>6} {'dropped':>7} {'tutor IoU':>9} {'tote IoU':>9}"]
+    lines = [f"{'item':<24} {'split':<6} {'shown':>5} {'received':>8} {'stored':>6} {'rejected':>8} {'dropped':>7} "
+             f"{'tutor IoU':>9} {'tote IoU':>9}"]
     for item in recording.items:
         taught = metrics["taught"].get(item.label, {})
         tote = detection["per_item_iou"].get(item.label, float("nan"))
-        lines.append(f"{item.label:<24} {item.split:<6} {taught.get('images_stored', 0):>6} "
-                     f"{taught.get('frames_dropped', 0):>7} "
+        lines.append(f"{item.label:<24} {item.split:<6} {taught.get('frames_shown', 0):>5} "
+                     f"{taught.get('frames_received', 0):>8} {taught.get('images_stored', 0):>6} "
+                     f"{taught.get('frames_rejected', 0):>8} {taught.get('frames_dropped', 0):>7} "
                      f"{metrics['tutor_mask_iou'].get(item.label, float('nan')):>9.1f} {tote:>9.1f}")
     trainer = metrics["trainer"]
     lines += ["", f"tote scenes: mIoU {detection['miou']:.1f}, mask AP50 {detection['mask_ap50']:.1f}, box AP50 "

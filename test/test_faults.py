@@ -238,6 +238,25 @@ def test_a_full_disk_fails_writes_clearly_and_the_nodes_keep_serving(small_disk,
         graph.close()
 
 
+def test_a_save_requested_during_a_periodic_checkpoint_gets_a_write_of_its_own(ros, tmp_path):
+    # A checkpoint every step, so each request lands while one is being written; such a request
+    # used to be taken as served by that write (started before it) and answered "no checkpoint"
+    fill_store(tmp_path / "store", labels=("windex",))
+    trainer = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")),
+        Parameter("store_dir", value=str(tmp_path / "store")), Parameter("width", value=96),
+        Parameter("height", value=72), Parameter("checkpoint_interval_s", value=0.01),
+        Parameter("keep_checkpoints", value=2)]))
+    save = ros.node("cell").create_client(Trigger, "/child_trainer/save_checkpoint")
+    assert wait_until(lambda: trainer.trainer.state.version >= 1, timeout=60)
+    for _ in range(4):
+        before = trainer.trainer.state.version
+        reply = call_service(save, Trigger.Request(), timeout=90)
+        assert reply.success, reply.message
+        written = int(reply.message.split("wrote version ")[1].split(":")[0])
+        assert written > before, (before, reply.message)
+
+
 def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, tmp_path):
     annotator = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
         Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store")),

@@ -205,8 +205,13 @@ def test_five_cameras_at_10_hz_into_the_annotator_while_teaching(ros, tmp_path):
         return annotator.counts["annotated"] + annotator.counts["dropped (tutor busy)"] + sum(
             v for k, v in annotator.rejections.items() if k.startswith("bad image"))
     # the queue is empty as soon as the tutor takes its last batch; on a slow CPU that batch
-    # takes a second or more to come out
-    wait_until(lambda: accounted() == annotator.counts["received"], timeout=30)
+    # takes a second or more to come out, and "frames pending" (what a cell waits on) counts it
+    def outcomes() -> int:  # stored, dropped or rejected (by the gate or as a bad image), once
+        return annotator.counts["stored"] + annotator.counts["dropped (tutor busy)"] + sum(
+            annotator.rejections.values())
+    assert wait_until(lambda: annotator._health()[2]["frames pending"] == 0
+                      and outcomes() == annotator.counts["received"], timeout=30), (
+        annotator._health()[2], outcomes())
     counts = annotator.counts
     dropped = counts["dropped (tutor busy)"]
     lost_in_transport = sent[0] - counts["received"]

@@ -107,8 +107,9 @@ def test_fuzzed_frames_into_the_annotator_are_refused_and_counted(annotator, msg
         node._on_frame("cam0", msg)  # the subscription callback itself, without DDS in between
     assert node.counts["received"] == before + len(msgs)
     assert wait_until(lambda: not node._queue, timeout=30)
+    assert wait_until(lambda: node._health()[2]["frames pending"] == 0, timeout=30)  # each refusal settled
     time.sleep(0.1)
-    assert node._worker.is_alive()
+    assert node._worker.is_alive() and node._in_flight == 0
     assert "annotation failed" not in node.rejections, node.rejections
 
 

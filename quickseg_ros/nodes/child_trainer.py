@@ -42,6 +42,7 @@ from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_se
 
 
 PRECISIONS = {"auto": None, "bf16": True, "fp32": False}
+SAVE_TIMEOUT_S = 60.0  # how long save_checkpoint waits for the training loop's next write
 
 
 def precision_choice(text: str) -> Optional[bool]:
@@ -142,7 +143,11 @@ class ChildTrainerNode(Node):
         self.history: list[tuple[float, float, float]] = []  # (time, loss, validation mIoU)
         self.last_checkpoint: Optional[Path] = resumed
         self._iteration_saved = self.trainer.state.iteration
-        self._save_requested = threading.Event()
+        # Save requests are numbered; a write serves the requests made before it started. (A flag
+        # cleared by whichever write ended next swallowed a request made during a periodic write.)
+        self._save_requests = 0
+        self._save_served = 0
+        self._last_write_ok = True
         self._saved = threading.Condition(self._lock)
 
         inputs = ReentrantCallbackGroup()
@@ -286,7 +291,7 @@ class ChildTrainerNode(Node):
                 self._validate()
                 last_validation = now
                 self.history.append((now - started, float(np.mean(self._losses)), self.validation_miou))
-            if now - last_checkpoint >= self.checkpoint_interval_s or self._save_requested.is_set():
+            if now - last_checkpoint >= self.checkpoint_interval_s or self._save_pending():
                 self._write_checkpoint()
                 last_checkpoint = time.monotonic()
 
@@ -316,7 +321,13 @@ class ChildTrainerNode(Node):
         if present:
             self.validation_miou = confusion.mean_iou(sorted(present))
 
+    def _save_pending(self) -> bool:
+        with self._lock:
+            return self._save_requests > self._save_served
+
     def _write_checkpoint(self) -> None:
+        with self._lock:
+            serving = self._save_requests
         try:
             path = self.trainer.save(self.checkpoint_dir)
         except OSError as error:  # a full disk: keep training, keep the old checkpoints, say so
@@ -324,7 +335,7 @@ class ChildTrainerNode(Node):
             self.trainer.state.version -= 1
             with self._lock:
                 self.counts["checkpoint writes failed"] += 1
-                self._save_requested.clear()
+                self._save_served, self._last_write_ok = serving, False
                 self._saved.notify_all()
             return
         for old in sorted(self.checkpoint_dir.glob("child_*.pt"))[:-self.keep_checkpoints]:
@@ -332,7 +343,7 @@ class ChildTrainerNode(Node):
         with self._lock:
             self.last_checkpoint = path
             self._iteration_saved = self.trainer.state.iteration
-            self._save_requested.clear()
+            self._save_served, self._last_write_ok = serving, True
             self._saved.notify_all()
         self._announce(path)
 
@@ -341,16 +352,16 @@ class ChildTrainerNode(Node):
             response.success, response.message = False, "nothing to save: no item taught yet"
             return response
         with self._lock:
-            before = self.trainer.state.version
-            failed_before = self.counts["checkpoint writes failed"]
-            self._save_requested.set()
-            self._saved.wait_for(lambda: not self._save_requested.is_set(), timeout=60.0)
+            self._save_requests += 1
+            ticket = self._save_requests
+            served = self._saved.wait_for(lambda: self._save_served >= ticket, timeout=SAVE_TIMEOUT_S)
             version, path = self.trainer.state.version, self.last_checkpoint
-            failed = self.counts["checkpoint writes failed"] > failed_before
-        response.success = version > before and not failed
+            failed = served and not self._last_write_ok
+        response.success = served and not failed
         response.message = (f"wrote version {version}: {path}" if response.success else
                             "checkpoint write failed (see the log)" if failed else
-                            "no checkpoint written yet: nothing taught to train on")
+                            f"no checkpoint written within {SAVE_TIMEOUT_S:g} s: the training loop has not "
+                            "reached its next step (waiting for scenes, or nothing to train on yet)")
         return response
 
     # ------------------------------------------------------------------ outputs

@@ -12,6 +12,7 @@ worker thread runs the tutor, so a slow tutor never blocks the executor or the s
 from __future__ import annotations
 
 import collections
+import copy
 import json
 import os
 import threading
@@ -76,6 +77,8 @@ class TutorAnnotator(Node):
         self.store_dir = Path(store_dir) if store_dir else data_home() / "store"
         if self.batch_size < 1 or self.queue_size < 1 or self.max_pixels < 1:
             raise ValueError("batch_size, queue_size and max_pixels must be positive")
+        if not self.cameras:
+            raise ValueError("cameras must name at least one camera")
         if threads > 0:
             import torch
 
@@ -97,14 +100,20 @@ class TutorAnnotator(Node):
         self._last_frame: dict[str, float] = {}
         self._started = time.monotonic()  # a camera is not stale before stale_after_s have passed at all
         self._learnt: set[int] = set()
+        self._in_flight = 0  # frames taken from the queue whose record is not stored (or refused) yet
         self._paused_warned = False
         self.annotate_rate = RateMeter()
         self._restore_teaching()
 
         frames = ReentrantCallbackGroup()
+        # Sensor-data QoS, but each camera's reader keeps its share of a revolution: with the
+        # default depth of 5, a burst of steps while the executor waits on the GIL (training
+        # on the same cores) lost views silently, before any count saw them.
+        frame_qos = copy.copy(qos_profile_sensor_data)
+        frame_qos.depth = max(qos_profile_sensor_data.depth, self.queue_size // len(self.cameras))
         for camera in self.cameras:
             self.create_subscription(Image, f"{camera}/image_raw", lambda msg, c=camera: self._on_frame(c, msg),
-                                     qos_profile_sensor_data, callback_group=frames)
+                                     frame_qos, callback_group=frames)
         self.annotated_pub = self.create_publisher(AnnotatedImage, "annotated_images", reliable_qos(50))
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(TeachItem, "teach_item", self._teach_item, callback_group=services)
@@ -213,6 +222,7 @@ class TutorAnnotator(Node):
             batch = []
             while self._queue and len(batch) < self.batch_size:
                 batch.append(self._queue.popleft())
+            self._in_flight = len(batch)
             return batch
 
     def _run(self) -> None:
@@ -223,11 +233,22 @@ class TutorAnnotator(Node):
                     self._annotate(batch)
                 except Exception as error:  # the worker must outlive any one bad batch
                     self.get_logger().error(f"annotation failed: {type(error).__name__}: {error}")
-                    self._reject("annotation failed", len(batch))
+                    with self._lock:  # the frames of the batch that have no outcome yet
+                        unsettled = self._in_flight
+                    self._reject("annotation failed", unsettled)
+                finally:
+                    with self._lock:
+                        self._in_flight = 0
 
     def _reject(self, reason: str, count: int = 1) -> None:
         with self._lock:
             self.rejections[reason] += count
+            self._in_flight -= count
+
+    def _stored(self) -> None:
+        with self._lock:
+            self.counts["stored"] += 1
+            self._in_flight -= 1
 
     def _annotate(self, batch) -> None:
         frames = []
@@ -259,8 +280,7 @@ class TutorAnnotator(Node):
                 self.get_logger().error(f"cannot store a '{label}' image: {error}", throttle_duration_sec=5.0)
                 self._reject("store write failed")
                 continue
-            with self._lock:
-                self.counts["stored"] += 1
+            self._stored()
             self.annotated_pub.publish(annotated_image_msg(record, msg.header, self.mask_priority,
                                                            self.box_priority))
 
@@ -284,7 +304,10 @@ class TutorAnnotator(Node):
     def _health(self):
         stale = self.stale_cameras()
         with self._lock:
+            # frames pending = queued + being annotated: 0 means every frame received so far has its
+            # outcome (stored, rejected or dropped), which is what a cell waits for before the next item
             values = {"teaching": self.teaching[0] if self.teaching else "", "queue depth": len(self._queue),
+                      "frames pending": len(self._queue) + self._in_flight,
                       "annotated per s": self.annotate_rate.rate(), **self.counts,
                       **{f"rejected: {k}": v for k, v in self.rejections.items()},
                       "stale cameras": ",".join(stale)}
