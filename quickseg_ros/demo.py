@@ -22,7 +22,6 @@ finds them in cluttered totes.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
 import shutil
@@ -37,7 +36,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 from std_msgs.msg import UInt32
 from std_srvs.srv import Trigger
@@ -51,7 +49,7 @@ from .image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
 from .plots import save_panels
 from .progress import Progress
 from .recording import SAMPLE_RECORDING, load_recording
-from .ros_helpers import latched_qos, prepare_dds, reliable_qos
+from .ros_helpers import latched_qos, prepare_dds, reliable_qos, sensor_qos
 from .tutor_eval import iou
 
 
@@ -72,11 +70,9 @@ class Cell(Node):
         self.start = time.monotonic()
         # frames are matched to their recorded views by arrival order, so a lost one would shift
         # the rest: a revolution of depth, as the annotator keeps
-        frame_qos = copy.copy(qos_profile_sensor_data)
-        frame_qos.depth = 12
         for camera in cameras:
             self.create_subscription(Image, f"/{camera}/image_raw", lambda m, c=camera: self._on_frame(c, m),
-                                     frame_qos)
+                                     sensor_qos(12))
         self.create_subscription(AnnotatedImage, "/annotated_images", self._on_annotated, reliable_qos(100))
         self.create_subscription(TrainerStatus, "/child_trainer/status", self._on_status, reliable_qos(10))
         self.create_subscription(TrainerStatus, "/child_trainer/checkpoint", self._on_checkpoint, latched_qos())
@@ -178,7 +174,7 @@ def drain(cell: Cell, before: dict[str, int], shown: int, graph) -> dict[str, in
         time.sleep(0.2)
 
 
-def teach_items(cell: Cell, recording, rate_hz: float, graph, progress_total_s: float) -> dict:
+def teach_items(cell: Cell, recording, rate_hz: float, graph) -> dict:
     """The paper's acquisition: each item's turn on the platform while it is being taught."""
     taught = {}
     steps = recording.steps_per_revolution
@@ -375,7 +371,7 @@ def main(argv=None) -> None:
                  and all(cell.count_subscribers(f"/{c}/image_raw") >= 2 for c in recording.cameras),
                  60, "camera drivers and annotator subscriptions", graph)
         time.sleep(1.0)  # discovery is two-way: let the drivers match the annotator too
-        metrics["taught"] = teach_items(cell, recording, rate_hz, graph, 60 * options.minutes)
+        metrics["taught"] = teach_items(cell, recording, rate_hz, graph)
         metrics["teaching_s"] = time.monotonic() - started
         train_until(cell, deadline, graph)
         reply = cell.call(cell.save, Trigger.Request(), timeout=120)

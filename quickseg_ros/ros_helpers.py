@@ -30,6 +30,13 @@ def reliable_qos(depth: int = 100) -> QoSProfile:
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
+def sensor_qos(depth: int = 5) -> QoSProfile:
+    """Sensor-data QoS (best effort, volatile) keeping ``depth`` samples: a reader deeper than
+    its default 5 loses no frame of a burst while its executor is busy."""
+    return QoSProfile(depth=max(5, depth), reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+
+
 def latched_qos(depth: int = 1) -> QoSProfile:
     """Transient-local: late subscribers get the last message (like ROS 1 latching)."""
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,

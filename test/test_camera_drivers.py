@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import UInt32
 
@@ -14,7 +14,7 @@ from quickseg_ros.bag_io import BagWriter
 from quickseg_ros.image_conversion import array_to_image_msg, image_msg_to_array
 from quickseg_ros.nodes.camera_driver import CameraDriver
 from quickseg_ros.recording import SAMPLE_RECORDING
-from quickseg_ros.ros_helpers import reliable_qos
+from quickseg_ros.ros_helpers import reliable_qos, sensor_qos
 
 CAMERAS = [f"cam{k}" for k in range(5)]
 # Best effort like the drivers' sensor-data QoS, but a deep history: a listener that keeps
@@ -168,3 +168,12 @@ def test_sample_source_publishes_the_shipped_recording_with_calibration(ros):
     expected = cv2.imread(str(SAMPLE_RECORDING / "cam2" / "00_composition_book" / "00.jpg"))[:, :, ::-1]
     np.testing.assert_array_equal(first, expected)
     assert list(infos[0].k) == [570.0, 0.0, 319.5, 0.0, 570.0, 239.5, 0.0, 0.0, 1.0]
+
+
+def test_a_deeper_frame_reader_is_sensor_data_qos_in_all_but_its_depth():
+    # so it matches every best-effort camera, as qos_profile_sensor_data does; never shallower
+    for depth, kept in ((12, 12), (2, 5)):
+        qos = sensor_qos(depth)
+        assert qos.depth == kept
+        for policy in ("history", "reliability", "durability", "lifespan", "deadline", "liveliness"):
+            assert getattr(qos, policy) == getattr(qos_profile_sensor_data, policy), policy

@@ -12,7 +12,6 @@ worker thread runs the tutor, so a slow tutor never blocks the executor or the s
 from __future__ import annotations
 
 import collections
-import copy
 import json
 import os
 import threading
@@ -22,7 +21,6 @@ from typing import Optional
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
@@ -35,7 +33,8 @@ from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, nor
 from ..networks import weight_precision
 from ..paths import data_home
 from ..refinement import RefineConfig
-from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
+from ..ros_helpers import (Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node,
+                           sensor_qos)
 from ..tutor import SHIPPED_TUTOR, TutorModel
 from .messages import annotated_image_msg, rgb_from_msg, stamp_seconds
 
@@ -109,8 +108,7 @@ class TutorAnnotator(Node):
         # Sensor-data QoS, but each camera's reader keeps its share of a revolution: with the
         # default depth of 5, a burst of steps while the executor waits on the GIL (training
         # on the same cores) lost views silently, before any count saw them.
-        frame_qos = copy.copy(qos_profile_sensor_data)
-        frame_qos.depth = max(qos_profile_sensor_data.depth, self.queue_size // len(self.cameras))
+        frame_qos = sensor_qos(self.queue_size // len(self.cameras))
         for camera in self.cameras:
             self.create_subscription(Image, f"{camera}/image_raw", lambda msg, c=camera: self._on_frame(c, msg),
                                      frame_qos, callback_group=frames)
