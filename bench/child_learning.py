@@ -400,11 +400,30 @@ def error_analysis(child: ChildModel, scenes) -> dict:
         counts["pixels"] += truth.size
     wrong = counts["missed"] + counts["false"] + counts["confused"]
     return {"miou": plain.mean_iou(sorted(present)), "miou_flip": flipped.mean_iou(sorted(present)),
+            "per_item": item_errors(plain, sorted(present), child.labels),
             "second_pass_ms_p50": float(np.median(flip_ms) - np.median(plain_ms)),
             "edge_radius": child.edge_radius, "miou_without_edges": without_edges.mean_iou(sorted(present)),
             "edges_ms_p50": float(np.median(plain_ms) - np.median(edgeless_ms)),
             "wrong_fraction": wrong / counts["pixels"],
             **{f"{k}_share": counts[k] / max(1, wrong) for k in ("missed", "false", "confused")}}
+
+
+def item_errors(confusion: Confusion, present: list[int], labels: dict[int, str]) -> dict:
+    """Per item, from one confusion matrix (rows truth, columns predicted): its IoU, the share of
+    its pixels labelled right (recall), taken for background, and taken for the item it is most
+    often confused with (which), and the background pixels labelled as it, as a multiple of its
+    own pixels."""
+    matrix, ious = confusion.matrix, confusion.iou()
+    out = {}
+    for c in present:
+        row, pixels = matrix[c], max(1, int(matrix[c].sum()))
+        others = [(int(row[k]), k) for k in present if k != c]
+        count, other = max(others) if others else (0, c)
+        out[labels[c]] = {"iou": 100.0 * float(ious[c]), "recall": 100.0 * float(row[c]) / pixels,
+                          "as_background": 100.0 * float(row[0]) / pixels,
+                          "as_other": 100.0 * count / pixels, "other": labels.get(other, ""),
+                          "background_as_it": float(matrix[0, c]) / pixels}
+    return out
 
 
 def side_by_side(quick: dict, others: dict, mine, theirs) -> list[str]:
@@ -460,7 +479,9 @@ def write_report(results: dict) -> None:
     cells = results["cells"]
     lines = ["# The child on this machine: quick learning, Table IV, forgetting, instances, speed", "",
              f"Measured by `bench/child_learning.py` on {results['machine']} ({results['threads']} torch threads), "
-             f"{results['date']}. Training at {TRAIN_SIZE[0]}x{TRAIN_SIZE[1]}, batch {BATCH}, "
+             f"{results['date']}" + (f" (the newest phase run; quick learning run {results['quick_date']})"
+                                      if str(results.get("quick_date", results["date"]))[:10] != results["date"]
+                                      else "") + f". Training at {TRAIN_SIZE[0]}x{TRAIN_SIZE[1]}, batch {BATCH}, "
              f"{'bf16 autocast' if results.get('bf16', True) else 'fp32'} + channels_last; the clock counts training and waits for synthesis, never evaluation.", "",
              f"Teaching: the shipped tutor annotated {results['teaching']['annotated']} single-item images "
              "(turntable views of the 8 rendered items, platform composites of the photos of the 16 other novel "
@@ -658,6 +679,19 @@ def write_report(results: dict) -> None:
                   + ". It is off by default (`config/detection_server.yaml`): a cell whose detection has the "
                   "time turns it on. Measured on "
                   + "; ".join(f"{name}: {e['child']}" for name, e in results["errors"].items()) + ".", ""]
+        for name, e in results["errors"].items():
+            if "per_item" not in e:
+                continue
+            lines += [f"Per item, {name} (the same child, without the flip), worst IoU first: the share of the "
+                      "item's pixels labelled right, taken for background, and taken for the item it is most "
+                      "often confused with; and the background pixels labelled as the item, as a multiple of the "
+                      "item's own pixels.", "",
+                      "| item | IoU | labelled right | taken for background | taken for another item (the most) "
+                      "| background labelled as it |", "|---|---|---|---|---|---|"]
+            for item, v in sorted(e["per_item"].items(), key=lambda kv: kv[1]["iou"]):
+                lines.append(f"| {item} | {v['iou']:.1f} | {v['recall']:.0f}% | {v['as_background']:.0f}% | "
+                             f"{v['as_other']:.0f}% ({v['other']}) | {v['background_as_it']:.2f}x |")
+            lines.append("")
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
@@ -794,6 +828,14 @@ def cell_row(row: dict, name: str, novel: set[str]) -> dict:
             if key in scaled:
                 out["at_detection_size"][key] = scaled[key]
     return out
+
+
+def quick_child_description(results: dict, name: str) -> str:
+    """Which child a phase that loads the saved quick child measured: the day it was trained
+    (not today's, when only that phase runs again) and the images it saw."""
+    quick_rows = results.get("quick", {}).get(name) or [{}]
+    day = str(results.get("quick_date", results["date"])).split(" ")[0]
+    return f"the quick child of {day}, {quick_rows[-1].get('images', '?')} images"
 
 
 def main(argv=None) -> int:
@@ -975,10 +1017,8 @@ def main(argv=None) -> int:
                       f"{mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / {mosaic['latency_ms_p90']:.0f} ms; "
                       f"connected components {components['mask_ap50']:.1f}, {components['latency_ms_p50']:.0f} / "
                       f"{components['latency_ms_p90']:.0f} ms", flush=True)
-            quick_rows = results.get("quick", {}).get(name) or [{}]
             results["scales"][name] = {"rows": rows, "chosen": DETECTION_SCALES[name],
-                                       "child": f"the quick child of {results['date']}, "
-                                                f"{quick_rows[-1].get('images', '?')} images",
+                                       "child": quick_child_description(results, name),
                                        "camera_ratios": None if ratios is None else
                                        {"min": min(ratios), "median": float(np.median(ratios)), "max": max(ratios)}}
             write_report(results)
@@ -987,10 +1027,8 @@ def main(argv=None) -> int:
         for name, (_, scenes, _) in cells.items():
             size = detection_input_size(TRAIN_SIZE, DETECTION_SCALES[name])
             child = ChildModel.load(quick_child(name, "errors"), size)
-            quick_rows = results.get("quick", {}).get(name) or [{}]
             results["errors"][name] = {**error_analysis(child, scenes), "size": list(size),
-                                       "child": f"the quick child of {results['date']}, "
-                                                f"{quick_rows[-1].get('images', '?')} images"}
+                                       "child": quick_child_description(results, name)}
             print(f"  {name}: {results['errors'][name]}", flush=True)
             write_report(results)
     if "forget" in phases:

@@ -20,6 +20,7 @@ child_trainer:
     fit_new_classes: true     # a new class's classifier row fitted on the first batch it shows in
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5
+    save_timeout_s: 60.0       # how long save_checkpoint waits for the loop's next write
     scene_queue_size: 16
     validation_every: 10
     validation_scenes: 24

@@ -33,3 +33,19 @@ def test_a_corrupt_start_checkpoint_is_refused_with_the_reason(tmp_path, capsys)
 def test_a_bad_variant_is_refused_with_the_reason(variant, reason, capsys):
     message = refused(["--variant", variant], capsys)
     assert "--variant" in message and reason in message
+
+
+def test_item_errors_reads_each_items_row_and_its_worst_confusion():
+    confusion = child_learning.Confusion(4)
+    # truth row by row: background 0, items 1..3 (class 3 never present in the scenes)
+    confusion.matrix[:] = [[90, 4, 6, 0],
+                           [10, 30, 60, 0],
+                           [0, 5, 95, 0],
+                           [0, 0, 0, 0]]
+    errors = child_learning.item_errors(confusion, [1, 2], {1: "book", 2: "tape", 3: "cup"})
+    assert set(errors) == {"book", "tape"}
+    book, tape = errors["book"], errors["tape"]
+    assert (book["recall"], book["as_background"], book["as_other"], book["other"]) == (30.0, 10.0, 60.0, "tape")
+    assert book["background_as_it"] == 0.04 and book["iou"] == 100.0 * 30 / (100 + 39 - 30)
+    assert (tape["recall"], tape["as_background"], tape["as_other"], tape["other"]) == (95.0, 0.0, 5.0, "book")
+    assert tape["background_as_it"] == 0.06

@@ -21,7 +21,7 @@ from sensor_msgs.msg import Image
 from std_srvs.srv import Trigger
 
 from conftest import RosGraph, call_service, wait_until
-from quickseg_msgs.msg import AnnotatedImage
+from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
 from quickseg_msgs.srv import ListItems, TeachItem
 from quickseg_ros.child import ChildTrainer
 from quickseg_ros.image_conversion import array_to_image_msg
@@ -29,7 +29,7 @@ from quickseg_ros.item_store import AnnotatedRecord, ItemStore
 from quickseg_ros.nodes.child_trainer import ChildTrainerNode
 from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
 from quickseg_ros.recording import SAMPLE_RECORDING, load_recording
-from quickseg_ros.ros_helpers import reliable_qos
+from quickseg_ros.ros_helpers import latched_qos, reliable_qos
 from quickseg_ros.tutor import CheckpointError
 
 BIN = Path(sys.executable).parent
@@ -361,3 +361,33 @@ def test_a_killed_nodes_shared_memory_segments_are_freed_and_a_live_ones_kept():
         for child in (doomed, alive):
             child.kill()
             child.wait()
+
+
+def test_a_save_that_times_out_says_so_and_the_write_still_comes(ros, tmp_path):
+    # no step and write of a child can end within a millisecond: the request times out, and the
+    # loop's next write still serves it (the request stays counted)
+    fill_store(tmp_path / "store", labels=("windex",))
+    trainer = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")),
+        Parameter("store_dir", value=str(tmp_path / "store")), Parameter("width", value=96),
+        Parameter("height", value=72), Parameter("checkpoint_interval_s", value=3600.0),
+        Parameter("save_timeout_s", value=0.001)]))
+    checkpoints = []
+    ros.node("cell").create_subscription(TrainerStatus, "/child_trainer/checkpoint", checkpoints.append,
+                                         latched_qos())
+    save = ros.node("cell").create_client(Trigger, "/child_trainer/save_checkpoint")
+    assert wait_until(lambda: trainer.trainer.state.iteration >= 1, timeout=60)
+    reply = call_service(save, Trigger.Request(), timeout=30)
+    assert not reply.success
+    assert "no checkpoint written within 0.001 s (save_timeout_s)" in reply.message, reply.message
+    assert wait_until(lambda: checkpoints and checkpoints[-1].model_version >= 1, timeout=60), \
+        "the timed-out request was never written"
+    assert list((tmp_path / "checkpoints").glob("child_*.pt"))
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), 7200.0])
+def test_a_bad_save_timeout_is_refused_at_start(ros, tmp_path, value):
+    with pytest.raises(ValueError, match="save_timeout_s must be in"):
+        ChildTrainerNode(context=ros.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")),
+            Parameter("store_dir", value="none"), Parameter("save_timeout_s", value=value)])

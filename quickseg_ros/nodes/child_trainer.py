@@ -42,7 +42,6 @@ from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_se
 
 
 PRECISIONS = {"auto": None, "bf16": True, "fp32": False}
-SAVE_TIMEOUT_S = 60.0  # how long save_checkpoint waits for the training loop's next write
 
 
 def precision_choice(text: str) -> Optional[bool]:
@@ -100,6 +99,8 @@ class ChildTrainerNode(Node):
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
+        self.save_timeout_s = float(declare(self, "save_timeout_s", 60.0, "How long save_checkpoint waits for "
+                                                                          "the training loop's next write"))
         self.scene_queue_size = int(declare(self, "scene_queue_size", 16, "Scenes waiting to be trained on"))
         self.validation_every = int(declare(self, "validation_every", 10, "Every n-th scene is kept for validation"))
         self.validation_scenes = int(declare(self, "validation_scenes", 24, "Scenes in the validation pool"))
@@ -110,6 +111,8 @@ class ChildTrainerNode(Node):
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
         if self.config.batch_size < 1 or self.checkpoint_interval_s <= 0 or self.keep_checkpoints < 1:
             raise ValueError("batch_size >= 1, checkpoint_interval_s > 0 and keep_checkpoints >= 1 are required")
+        if not 0 < self.save_timeout_s <= 3600:  # also refuses NaN
+            raise ValueError(f"save_timeout_s must be in (0, 3600], got {self.save_timeout_s}")
         if threads > 0:
             torch.set_num_threads(threads)
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -354,14 +357,15 @@ class ChildTrainerNode(Node):
         with self._lock:
             self._save_requests += 1
             ticket = self._save_requests
-            served = self._saved.wait_for(lambda: self._save_served >= ticket, timeout=SAVE_TIMEOUT_S)
+            served = self._saved.wait_for(lambda: self._save_served >= ticket, timeout=self.save_timeout_s)
             version, path = self.trainer.state.version, self.last_checkpoint
             failed = served and not self._last_write_ok
         response.success = served and not failed
         response.message = (f"wrote version {version}: {path}" if response.success else
                             "checkpoint write failed (see the log)" if failed else
-                            f"no checkpoint written within {SAVE_TIMEOUT_S:g} s: the training loop has not "
-                            "reached its next step (waiting for scenes, or nothing to train on yet)")
+                            f"no checkpoint written within {self.save_timeout_s:g} s (save_timeout_s): the "
+                            "training step under way and the write take longer; the write still comes, "
+                            "announced on child_trainer/checkpoint")
         return response
 
     # ------------------------------------------------------------------ outputs
