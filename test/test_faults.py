@@ -58,6 +58,15 @@ def fill_store(store_dir: Path, labels=("windex", "crayons")) -> None:
                                           label, "cam0", 1000.0 + k, 0.9, 0.9))
 
 
+def small_trainer(context, checkpoints: Path, store: Path, **parameters) -> ChildTrainerNode:
+    """An in-process child trainer at 96x72 on ``store``, writing to ``checkpoints``; any other
+    trainer parameters as keywords."""
+    return ChildTrainerNode(context=context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("store_dir", value=str(store)),
+        Parameter("width", value=96), Parameter("height", value=72),
+        *(Parameter(name, value=value) for name, value in parameters.items())])
+
+
 def read_log(path: Path) -> str:
     return path.read_text(errors="replace") if path.exists() else ""
 
@@ -222,9 +231,7 @@ def test_a_full_disk_fails_writes_clearly_and_the_nodes_keep_serving(small_disk,
         # the trainer on a full disk: checkpoint writes fail, training and the older checkpoint stay
         fill_store(tmp_path / "store", labels=("windex",))
         checkpoints = small_disk / "checkpoints"
-        trainer = graph.add(ChildTrainerNode(context=graph.context, parameter_overrides=[
-            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("store_dir", value=str(tmp_path / "store")),
-            Parameter("width", value=96), Parameter("height", value=72), Parameter("checkpoint_interval_s", value=3600.0)]))
+        trainer = graph.add(small_trainer(graph.context, checkpoints, tmp_path / "store", checkpoint_interval_s=3600.0))
         save = node.create_client(Trigger, "/child_trainer/save_checkpoint")
         assert wait_until(lambda: trainer.trainer.state.iteration > 2, timeout=60)
         reply = call_service(save, Trigger.Request(), timeout=90)
@@ -242,11 +249,8 @@ def test_a_save_requested_during_a_periodic_checkpoint_gets_a_write_of_its_own(r
     # A checkpoint every step, so each request lands while one is being written; such a request
     # used to be taken as served by that write (started before it) and answered "no checkpoint"
     fill_store(tmp_path / "store", labels=("windex",))
-    trainer = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
-        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")),
-        Parameter("store_dir", value=str(tmp_path / "store")), Parameter("width", value=96),
-        Parameter("height", value=72), Parameter("checkpoint_interval_s", value=0.01),
-        Parameter("keep_checkpoints", value=2)]))
+    trainer = ros.add(small_trainer(ros.context, tmp_path / "checkpoints", tmp_path / "store",
+                                    checkpoint_interval_s=0.01, keep_checkpoints=2))
     save = ros.node("cell").create_client(Trigger, "/child_trainer/save_checkpoint")
     assert wait_until(lambda: trainer.trainer.state.version >= 1, timeout=60)
     for _ in range(4):
@@ -367,11 +371,8 @@ def test_a_save_that_times_out_says_so_and_the_write_still_comes(ros, tmp_path):
     # no step and write of a child can end within a millisecond: the request times out, and the
     # loop's next write still serves it (the request stays counted)
     fill_store(tmp_path / "store", labels=("windex",))
-    trainer = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
-        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")),
-        Parameter("store_dir", value=str(tmp_path / "store")), Parameter("width", value=96),
-        Parameter("height", value=72), Parameter("checkpoint_interval_s", value=3600.0),
-        Parameter("save_timeout_s", value=0.001)]))
+    trainer = ros.add(small_trainer(ros.context, tmp_path / "checkpoints", tmp_path / "store",
+                                    checkpoint_interval_s=3600.0, save_timeout_s=0.001))
     checkpoints = []
     ros.node("cell").create_subscription(TrainerStatus, "/child_trainer/checkpoint", checkpoints.append,
                                          latched_qos())
