@@ -4,11 +4,12 @@ paper's Table IV (child vs PSPNet, two learning rates, four clutter levels, equa
 no forgetting when an item arrives late, instance AP50 against connected components, training
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
-    python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick]
+    python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick,paired]
                                    [--quick-minutes 2,5,10,20]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
                                    [--cells rendered_tote,novel_clutter] [--variant FIELD=YAML] [--start CHECKPOINT]
+                                   [--paired-images 1700,3500] [--seed 0]
 
 Teaching is the product's: the shipped tutor labels single-item images, its gate decides, and
 only accepted (image, fused mask) pairs reach a child. The 8 rendered items are taught from
@@ -23,7 +24,10 @@ The `choices` phase (not run by default: about 45 minutes) measures the child's 
 on the rendered tote at equal time, one change from a baseline per row (start, frozen stages,
 training size, bf16), the baseline three times to show the run-to-run noise. The
 `pspnet_quick` phase (not run by default: about 25 minutes) trains Table IV's PSPNet for the
-quick phase's minutes on the same stream, beside the child's curve.
+quick phase's minutes on the same stream, beside the child's curve. The `paired` phase trains
+the defaults and one change (--variant or --start) on the same stream and seed to the same
+numbers of images (--paired-images): their difference repeats bit for bit, whatever the
+machine's speed.
 """
 from __future__ import annotations
 
@@ -265,13 +269,16 @@ def camera_size_ratios(cell: str) -> list[float] | None:
 def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], taught, labels: dict[int, str],
         bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False,
         child_options: dict | None = None, start: Path | None = SHIPPED_START, clutter_options: dict | None = None,
-        detection_sizes: dict[str, tuple[int, int]] | None = None):
+        detection_sizes: dict[str, tuple[int, int]] | None = None, marks_images: list[int] | None = None):
     """Train one network on the 1:3 stream for max(marks_s) seconds of its own clock, evaluate
     at every mark (and again at ``detection_sizes``: test set -> the child's input size there,
-    under "at_detection_size"). ``arrivals``: second -> label taught only then (classes grow in place).
+    under "at_detection_size"). ``marks_images``: the marks in images seen instead of seconds
+    (``marks_s`` ignored): the run is then the same in every repetition, whatever the machine's
+    speed. ``arrivals``: second -> label taught only then (classes grow in place).
     ``child_options``: ChildConfig fields that differ from the bench's (backbone, train_size, ...);
     ``start``: the checkpoint a new child starts from (the product's default, a tutor, or none);
     ``clutter_options``: ClutterConfig fields that differ from the defaults."""
+    torch.manual_seed(seed)  # a new classifier's rows: each run draws the same, whatever ran before it
     arrivals = dict(arrivals or {})
     late = set(arrivals.values())
     class_of = {label: class_id for class_id, label in labels.items()}
@@ -285,39 +292,50 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
         trainer = PSPNetTrainer(max(labels) + 1, learning_rate)
     grids = CLUTTER_LEVELS[clutter]
     mixer = BatchMixer(size, (1, 3) if grids else (1, 0), seed=seed)
-    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=size, **(clutter_options or {})), workers=1,
-                             seed=seed) if grids else None
     view_scale = size[0] / 640  # taught images are the cameras' 640x480
 
-    def teach(label: str) -> None:
+    def teach(label: str) -> list[ItemView]:
+        """The label's images to the single-item stream; returns its views for synthesis."""
+        views = []
         for image, mask in taught[label]:
             mixer.add_single(image, mask, class_of[label])
-            if workers is not None and (view := ItemView.from_annotation(class_of[label], image, mask)) is not None:
+            if (view := ItemView.from_annotation(class_of[label], image, mask)) is not None:
                 small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
-                workers.add_view(ItemView(view.class_id, small,
-                                          cv2.resize(view.mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)))
-    for label in start_labels.values():
-        teach(label)
+                views.append(ItemView(view.class_id, small,
+                                      cv2.resize(view.mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)))
+        return views
+    # the start's items are the workers' first bank, so the scene stream repeats under the seed
+    # (only a late item's views arrive while synthesis runs)
+    first_views = [view for label in start_labels.values() for view in teach(label)]
+    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=size, **(clutter_options or {})), workers=1,
+                             seed=seed, views=first_views) if grids else None
     rows, losses, clock = [], [], 0.0
-    progress = Progress(f"{network} lr={learning_rate} clutter={clutter}", max(marks_s), "s", show_rate=False)
-    pending = sorted(marks_s)
+    by_images = marks_images is not None
+    pending = sorted(marks_images) if by_images else sorted(marks_s)
+    progress = Progress(f"{network} lr={learning_rate} clutter={clutter}", max(pending), "images" if by_images else "s",
+                        show_rate=False)
     try:
         while pending:
             for second in sorted(arrivals):
                 if clock >= second:
                     label = arrivals.pop(second)
-                    teach(label)
+                    for view in teach(label):
+                        if workers is not None:
+                            workers.add_view(view)
                     if network == "child":
                         trainer.set_labels({c: l for c, l in labels.items() if l not in arrivals.values()})
             tick = time.perf_counter()
             images, targets, _ = mixer.batch(options["batch_size"], lambda: workers.get(timeout=60))
             losses.append((clock, trainer.train_step(images, targets)))
             clock += time.perf_counter() - tick
-            progress.update(min(clock, max(marks_s)), f"loss {np.mean([l for _, l in losses[-20:]]):.3f}")
-            if clock >= pending[0]:
-                seen = trainer.state.images_seen if network == "child" else trainer.images_seen
+            seen = trainer.state.images_seen if network == "child" else trainer.images_seen
+            progress.update(min(seen if by_images else clock, max(pending)),
+                            f"loss {np.mean([l for _, l in losses[-20:]]):.3f}")
+            if (seen if by_images else clock) >= pending[0]:
                 scores = evaluate(trainer.model, labels, test_sets, size)
-                rows.append({"seconds": pending.pop(0), "images": seen, "images_per_s": seen / clock, **scores})
+                mark = pending.pop(0)
+                rows.append({"seconds": clock if by_images else mark, "images": seen, "images_per_s": seen / clock,
+                             **scores})
                 if detection_sizes:
                     rows[-1]["at_detection_size"] = {
                         name: {**evaluate(trainer.model, labels, {name: test_sets[name]}, sized)[name],
@@ -453,6 +471,34 @@ def same_child_without(row: dict, scaled: dict | None, key: str) -> str:
     if not scaled:
         return at_training + ("same | " if key in row else "not measured | ")
     return at_training + (f"{scaled[key]:.1f} | " if key in scaled else "not measured | ")
+
+
+def paired_section(pairs: list[dict]) -> list[str]:
+    """The report's section of the `paired` phase: each change beside the defaults at equal
+    images seen, the same stream and seed (no machine noise in the difference)."""
+    if not pairs:
+        return []
+    lines = ["## Paired at equal images seen (the `paired` phase)", "",
+             "One change from the defaults, trained on the same stream and seed for the same number of images "
+             "and measured at the same marks, so that the difference is the change's alone: a rerun of either "
+             "gives the same mIoU to the last digit, whatever the machine's speed (a timed mark moved the "
+             "5-minute mIoU by up to 4 points on this machine, bench/HISTORY.md). A change that makes steps "
+             "dearer or cheaper must still be judged by time (the quick phase's --variant); the seconds "
+             "column says what each run took. After the slash, at the cell's detection scale; in brackets the "
+             "novel items only.", "",
+             "| change | seed | test set | images | defaults mIoU | changed mIoU | difference (at the detection "
+             "scale) | seconds, defaults / changed |", "|---|---|---|---|---|---|---|---|"]
+    for pair in pairs:
+        for name, rows in pair["rows"].items():
+            for mine, theirs in zip(rows["defaults"], rows["tried"]):
+                scaled = [r.get("at_detection_size", {}).get("miou") for r in (mine, theirs)]
+                difference = theirs["miou"] - mine["miou"]
+                change = f"{difference:+.1f}" + (f" ({scaled[1] - scaled[0]:+.1f})" if None not in scaled else "")
+                lines.append(f"| {pair['setup']} | {pair['seed']} | {name} | {mine['images']} | {both_sizes(mine)} | "
+                             f"{both_sizes(theirs)} | {change} | {mine['seconds']:.0f} / {theirs['seconds']:.0f} |")
+    machines = sorted({p["machine"] for p in pairs})
+    lines += ["", f"Defaults: {pairs[-1]['defaults_setup']}. Machine: {'; '.join(machines)}.", ""]
+    return lines
 
 
 def with_images(row: dict) -> str:
@@ -692,6 +738,7 @@ def write_report(results: dict) -> None:
                 lines.append(f"| {item} | {v['iou']:.1f} | {v['recall']:.0f}% | {v['as_background']:.0f}% | "
                              f"{v['as_other']:.0f}% ({v['other']}) | {v['background_as_it']:.2f}x |")
             lines.append("")
+    lines += paired_section(results.get("paired", []))
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
@@ -841,8 +888,8 @@ def quick_child_description(results: dict, name: str) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
-                        help="any of quick, instances, scales, errors, forget, table4, choices, pspnet_quick; "
-                             "'report' rewrites child.md from child.json")
+                        help="any of quick, instances, scales, errors, forget, table4, choices, pspnet_quick, "
+                             "paired; 'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10,20")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
     parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
@@ -859,6 +906,12 @@ def main(argv=None) -> int:
                              "defaults, e.g. 'scale_range=[0.5, 1.3]' or 'hard_pixel_fraction=0.25'; the curve "
                              "goes to the report's 'Tried' section and the quick children and curve of the "
                              "defaults stay")
+    parser.add_argument("--paired-images", default="1700,3500",
+                        help="with --phases paired: the marks, in images seen (1700 and 3500 are about 5 and "
+                             "10 minutes on this 2-core AVX2 machine)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="with --phases paired: the stream's seed (the defaults' run of a seed is kept and "
+                             "reused)")
     parser.add_argument("--start", type=Path, metavar="CHECKPOINT",
                         help="with --phases quick: another start for the child (a child start or a tutor), run "
                              "as a variant like --variant; its file name and metadata name it in the report")
@@ -881,6 +934,14 @@ def main(argv=None) -> int:
             ChildConfig(**child_variant)
     except (TypeError, ValueError) as error:
         parser.error(f"--variant: {error}")
+    try:
+        paired_marks = sorted({int(m) for m in args.paired_images.split(",")})
+    except ValueError:
+        parser.error(f"--paired-images {args.paired_images!r}: not a comma-separated list of image counts")
+    if "paired" in args.phases.split(",") and not (variant or child_variant or args.start):
+        parser.error("--phases paired: name what to pair with the defaults (--variant or --start)")
+    if paired_marks[0] < 1:
+        parser.error(f"--paired-images {args.paired_images!r}: marks must be positive")
     if args.start is not None:
         if not args.start.is_file():
             parser.error(f"--start {args.start}: no such checkpoint")
@@ -936,6 +997,31 @@ def main(argv=None) -> int:
     if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
         # the report's teaching figures: those of the newest children, counting every item where they can
         results["teaching"] = counts
+    if "paired" in phases:  # the variant and the defaults at equal images seen, the same stream and seed
+        changes = [f"{k} {v}" for k, v in {**variant, **child_variant}.items()]
+        if args.start:
+            changes.insert(0, f"start {args.start.name} ({start_description(args.start)})")
+        setup = ", ".join(changes)
+        defaults = results.setdefault("paired_defaults", {})
+        results["paired"] = [p for p in results.get("paired", [])
+                             if (p["setup"], p["seed"], p["marks"]) != (setup, args.seed, paired_marks)]
+        pair = {"setup": setup, "seed": args.seed, "marks": paired_marks, "defaults_setup": QUICK_SETUP,
+                "machine": results["machine"], "date": time.strftime("%Y-%m-%d %H:%M"), "rows": {}}
+        results["paired"].append(pair)
+        for name, (items, scenes, _) in cells.items():
+            # the defaults' run of this stream, seed and machine repeats bit for bit: run it once
+            key = f"{QUICK_SETUP} | {name} | seed {args.seed} | {paired_marks} | {results['machine']}"
+            if key not in defaults:
+                rows, _, _ = run("child", DEFAULT_LR, "3+4+5", [], taught, class_table(items), bases, {name: scenes},
+                                 seed=args.seed, detection_sizes=detection_sizes_of(name), marks_images=paired_marks)
+                defaults[key] = [cell_row(r, name, novel_items) for r in rows]
+            rows, _, _ = run("child", DEFAULT_LR, "3+4+5", [], taught, class_table(items), bases, {name: scenes},
+                             seed=args.seed, clutter_options=variant, child_options=child_variant,
+                             detection_sizes=detection_sizes_of(name), start=args.start or SHIPPED_START,
+                             marks_images=paired_marks)
+            pair["rows"][name] = {"defaults": defaults[key], "tried": [cell_row(r, name, novel_items) for r in rows]}
+            write_report(results)
+        phases = [p for p in phases if p != "paired"]
     if "quick" in phases and (variant or child_variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         changes = [f"{k} {v}" for k, v in {**variant, **child_variant}.items()]

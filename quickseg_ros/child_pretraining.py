@@ -75,15 +75,17 @@ def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequ
     mixer = BatchMixer(config.train_size, (1, 3), seed=seed)
     view_scale = config.train_size[0] / 640
     history: list[tuple[float, float]] = []
-    with ClutterWorkers(bases, ClutterConfig(size=config.train_size), workers=1, seed=seed) as workers:
-        for class_id, label in labels.items():
-            for image, mask in images[label]:
-                mixer.add_single(image, mask, class_id)
-                view = ItemView.from_annotation(class_id, image, mask)
-                if view is not None:
-                    small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
-                    workers.add_view(ItemView(class_id, small, cv2.resize(view.mask, small.shape[1::-1],
-                                                                          interpolation=cv2.INTER_NEAREST)))
+    views = []
+    for class_id, label in labels.items():
+        for image, mask in images[label]:
+            mixer.add_single(image, mask, class_id)
+            view = ItemView.from_annotation(class_id, image, mask)
+            if view is not None:
+                small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
+                views.append(ItemView(class_id, small, cv2.resize(view.mask, small.shape[1::-1],
+                                                                  interpolation=cv2.INTER_NEAREST)))
+    # every item in the workers' first bank: the scene stream repeats under the seed
+    with ClutterWorkers(bases, ClutterConfig(size=config.train_size), workers=1, seed=seed, views=views) as workers:
         progress = Progress(f"pretraining the child on {len(labels)} known items", 60 * minutes, "s",
                             show_rate=False)
         start = time.perf_counter()

@@ -396,12 +396,15 @@ def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible
     return Scene(image, class_labels, instance_labels, grid_size, kept, len(objects) - len(kept))
 
 
-def _worker_main(inbox, scenes, stop, bases, config, seed_sequence) -> None:
-    """A synthesis process: grows its own bank from ``inbox`` and fills ``scenes`` until ``stop``."""
+def _worker_main(inbox, scenes, stop, bases, config, seed_sequence, views=()) -> None:
+    """A synthesis process: starts from ``views``, grows its own bank from ``inbox`` and fills
+    ``scenes`` until ``stop``."""
     import queue as queue_module
 
     cv2.setNumThreads(1)  # one core per worker; the trainer has the others
     bank, rng = ItemBank(), np.random.default_rng(seed_sequence)
+    for view in views:
+        bank.add(view)
     while not stop.is_set():
         try:
             while True:  # take every view that arrived since the last scene
@@ -424,10 +427,13 @@ class ClutterWorkers:
     """Clutter synthesis in worker processes for as long as training runs.
 
     Views added with ``add_view`` reach every worker's bank before its next scene. Each worker
-    draws from its own spawned seed stream, so no two scenes are the same."""
+    draws from its own spawned seed stream, so no two scenes are the same. ``views`` is the bank
+    every worker starts with: with one worker and a seed, the scenes from it are the same in
+    every run (views sent with ``add_view`` land between scenes as they arrive, which no seed
+    fixes: a benchmark's paired arms start from ``views``)."""
 
     def __init__(self, bases: Sequence[np.ndarray], config: ClutterConfig = ClutterConfig(), workers: int = 1,
-                 queue_size: int = 8, seed: int = 0):
+                 queue_size: int = 8, seed: int = 0, views: Sequence[ItemView] = ()):
         import multiprocessing
 
         context = multiprocessing.get_context("spawn")  # never fork a process that runs ROS or torch threads
@@ -436,7 +442,8 @@ class ClutterWorkers:
         self._inboxes = [context.Queue() for _ in range(workers)]
         seeds = np.random.SeedSequence(seed).spawn(workers)
         self._processes = [context.Process(target=_worker_main, name=f"clutter-{k}", daemon=True,
-                                           args=(inbox, self._scenes, self._stop, list(bases), config, seeds[k]))
+                                           args=(inbox, self._scenes, self._stop, list(bases), config, seeds[k],
+                                                 list(views)))
                            for k, inbox in enumerate(self._inboxes)]
         for process in self._processes:
             process.start()

@@ -49,3 +49,58 @@ def test_item_errors_reads_each_items_row_and_its_worst_confusion():
     assert book["background_as_it"] == 0.04 and book["iou"] == 100.0 * 30 / (100 + 39 - 30)
     assert (tape["recall"], tape["as_background"], tape["as_other"], tape["other"]) == (95.0, 0.0, 5.0, "book")
     assert tape["background_as_it"] == 0.06
+
+
+def test_the_paired_phase_needs_a_change_to_pair(capsys):
+    assert "name what to pair with the defaults" in refused(["--phases", "paired"], capsys)
+    assert "--paired-images" in refused(["--phases", "paired", "--variant", "rotation_deg=90",
+                                         "--paired-images", "ten"], capsys)
+
+
+def test_a_run_marked_in_images_repeats_bit_for_bit():
+    # what makes the paired phase's differences the change's alone: the same stream and seed,
+    # the same images seen, the same mIoU, however fast the machine ran
+    import numpy as np
+
+    from quickseg_ros.child_eval import InstanceScene
+
+    rng = np.random.default_rng(0)
+    taught = {}
+    for k, label in enumerate(("red_box", "blue_box")):
+        pairs = []
+        for _ in range(3):
+            image = rng.integers(0, 60, (480, 640, 3), dtype=np.uint8)
+            mask = np.zeros((480, 640), np.uint8)
+            x, y = rng.integers(100, 400), rng.integers(100, 250)
+            mask[y:y + 120, x:x + 160] = 1
+            image[mask > 0] = (200, 30, 30) if k == 0 else (30, 30, 200)
+            pairs.append((image, mask))
+        taught[label] = pairs
+    bases = [rng.integers(0, 255, (240, 320, 3), dtype=np.uint8) for _ in range(2)]
+    scene_image, instances = bases[0].copy(), np.zeros((240, 320), np.uint16)
+    scene_image[40:100, 40:120], instances[40:100, 40:120] = (200, 30, 30), 1
+    scene_image[120:200, 160:260], instances[120:200, 160:260] = (30, 30, 200), 2
+    scenes = {"toy": [InstanceScene(scene_image, instances, {1: "red_box", 2: "blue_box"})]}
+    labels = {1: "red_box", 2: "blue_box"}
+
+    def rows():
+        out, _, _ = child_learning.run("child", 0.01, "3", [], taught, labels, bases, scenes, marks_images=[8, 16])
+        return [(r["images"], r["toy"]["miou"], r["toy"]["per_item"]) for r in out]
+    first = rows()
+    assert [images for images, _, _ in first] == [8, 16]
+    assert rows() == first
+
+
+def test_the_paired_section_gives_each_marks_difference():
+    def row(images, miou, scaled):
+        return {"images": images, "seconds": images / 5.0, "miou": miou, "novel_miou": miou - 5,
+                "at_detection_size": {"miou": scaled, "novel_miou": scaled - 5}}
+    pair = {"setup": "learning_rate 0.02", "seed": 0, "marks": [100, 200], "defaults_setup": "the defaults",
+            "machine": "test machine",
+            "rows": {"toy": {"defaults": [row(100, 40.0, 45.0), row(200, 50.0, 55.0)],
+                             "tried": [row(100, 42.5, 44.0), row(200, 49.0, 57.0)]}}}
+    lines = child_learning.paired_section([pair])
+    table = [line for line in lines if line.startswith("| learning_rate 0.02")]
+    assert len(table) == 2
+    assert "| +2.5 (-1.0) |" in table[0] and "| -1.0 (+2.0) |" in table[1]
+    assert "| 20 / 20 |" in table[0] and "Machine: test machine." in lines[-2]

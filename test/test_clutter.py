@@ -191,6 +191,21 @@ def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running
     assert len(set(fingerprints)) == len(fingerprints)
 
 
+def test_workers_started_with_their_bank_give_the_same_scenes_under_the_same_seed():
+    # views sent with add_view land between scenes as they arrive (a timing no seed fixes); a
+    # bank given at the start is in every scene, so one worker's stream repeats under its seed
+    from quickseg_ros.clutter import ClutterWorkers
+
+    views = [v for class_id in (1, 2, 3) for v in solid_bank()._views[class_id]]
+
+    def stream(seed):
+        with ClutterWorkers(BASES, CONFIG, workers=1, queue_size=2, seed=seed, views=views) as workers:
+            return [fingerprint(workers.get(timeout=60)) for _ in range(12)]
+    first = stream(7)
+    assert stream(7) == first
+    assert not set(stream(8)) & set(first)
+
+
 def test_varied_bases_change_the_background_and_never_the_labels():
     rng = np.random.default_rng(2)
     config = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, item_colour_jitter=0.0,
