@@ -299,10 +299,8 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
         views = []
         for image, mask in taught[label]:
             mixer.add_single(image, mask, class_of[label])
-            if (view := ItemView.from_annotation(class_of[label], image, mask)) is not None:
-                small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
-                views.append(ItemView(view.class_id, small,
-                                      cv2.resize(view.mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)))
+            if (view := ItemView.from_annotation(class_of[label], image, mask, scale=view_scale)) is not None:
+                views.append(view)
         return views
     # the start's items are the workers' first bank, so the scene stream repeats under the seed
     # (only a late item's views arrive while synthesis runs)
@@ -319,8 +317,9 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
             for second in sorted(arrivals):
                 if clock >= second:
                     label = arrivals.pop(second)
-                    for view in teach(label):
-                        if workers is not None:
+                    views = teach(label)
+                    if workers is not None:
+                        for view in views:
                             workers.add_view(view)
                     if network == "child":
                         trainer.set_labels({c: l for c, l in labels.items() if l not in arrivals.values()})
@@ -851,6 +850,14 @@ def start_description(path: Path) -> str:
            f"{meta.get('images_seen', '?')} images"
 
 
+def change_description(clutter_variant: dict, child_variant: dict, start: Path | None) -> str:
+    """A run's changes from the defaults, as the report names them: the start first."""
+    changes = [f"{k} {v}" for k, v in {**clutter_variant, **child_variant}.items()]
+    if start:
+        changes.insert(0, f"start {start.name} ({start_description(start)})")
+    return ", ".join(changes)
+
+
 def class_table(items: list[str]) -> dict[int, str]:
     """Class ids 1.. in the order given (0 is background), as the item store hands them out."""
     return {k + 1: label for k, label in enumerate(items)}
@@ -998,10 +1005,7 @@ def main(argv=None) -> int:
         # the report's teaching figures: those of the newest children, counting every item where they can
         results["teaching"] = counts
     if "paired" in phases:  # the variant and the defaults at equal images seen, the same stream and seed
-        changes = [f"{k} {v}" for k, v in {**variant, **child_variant}.items()]
-        if args.start:
-            changes.insert(0, f"start {args.start.name} ({start_description(args.start)})")
-        setup = ", ".join(changes)
+        setup = change_description(variant, child_variant, args.start)
         defaults = results.setdefault("paired_defaults", {})
         results["paired"] = [p for p in results.get("paired", [])
                              if (p["setup"], p["seed"], p["marks"]) != (setup, args.seed, paired_marks)]
@@ -1024,10 +1028,7 @@ def main(argv=None) -> int:
         phases = [p for p in phases if p != "paired"]
     if "quick" in phases and (variant or child_variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
-        changes = [f"{k} {v}" for k, v in {**variant, **child_variant}.items()]
-        if args.start:
-            changes.insert(0, f"start {args.start.name} ({start_description(args.start)})")
-        setup = f"{QUICK_SETUP}, " + ", ".join(changes)
+        setup = f"{QUICK_SETUP}, {change_description(variant, child_variant, args.start)}"
         results["quick_variants"] = [v for v in results.get("quick_variants", []) if v["setup"] != setup]
         tried = {"setup": setup, "rows": {}}
         results["quick_variants"].append(tried)

@@ -57,11 +57,7 @@ def make_bank(views, items: list[str], scale: float) -> ItemBank:
     cameras' 640x480 crops to the scene's resolution)."""
     bank = ItemBank()
     for view in views:
-        item = ItemView.from_annotation(items.index(view.label) + 1, view.image, view.mask)
-        if item is not None and scale != 1:
-            image = cv2.resize(item.image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            item = ItemView(item.class_id, image, cv2.resize(item.mask, image.shape[1::-1],
-                                                             interpolation=cv2.INTER_NEAREST))
+        item = ItemView.from_annotation(items.index(view.label) + 1, view.image, view.mask, scale=scale)
         if item is not None:
             bank.add(item)
     return bank

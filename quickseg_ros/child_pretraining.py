@@ -79,11 +79,9 @@ def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequ
     for class_id, label in labels.items():
         for image, mask in images[label]:
             mixer.add_single(image, mask, class_id)
-            view = ItemView.from_annotation(class_id, image, mask)
+            view = ItemView.from_annotation(class_id, image, mask, scale=view_scale)
             if view is not None:
-                small = cv2.resize(view.image, None, fx=view_scale, fy=view_scale, interpolation=cv2.INTER_AREA)
-                views.append(ItemView(class_id, small, cv2.resize(view.mask, small.shape[1::-1],
-                                                                  interpolation=cv2.INTER_NEAREST)))
+                views.append(view)
     # every item in the workers' first bank: the scene stream repeats under the seed
     with ClutterWorkers(bases, ClutterConfig(size=config.train_size), workers=1, seed=seed, views=views) as workers:
         progress = Progress(f"pretraining the child on {len(labels)} known items", 60 * minutes, "s",

@@ -43,13 +43,19 @@ class ItemView:
         self.reach = support_function(alpha)
 
     @classmethod
-    def from_annotation(cls, class_id: int, image: np.ndarray, mask: np.ndarray) -> Optional["ItemView"]:
+    def from_annotation(cls, class_id: int, image: np.ndarray, mask: np.ndarray,
+                        scale: float = 1.0) -> Optional["ItemView"]:
+        """The item cut out along its mask, resized by ``scale`` (a camera's crop brought to the
+        scenes' resolution); None for an empty mask."""
         box = mask_box(mask > 0)
         if box is None:
             return None
         x, y, w, h = box
-        return cls(class_id, np.ascontiguousarray(image[y:y + h, x:x + w]),
-                   (mask[y:y + h, x:x + w] > 0).astype(np.uint8))
+        crop, crop_mask = image[y:y + h, x:x + w], (mask[y:y + h, x:x + w] > 0).astype(np.uint8)
+        if scale != 1.0:
+            crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            crop_mask = cv2.resize(crop_mask, crop.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+        return cls(class_id, np.ascontiguousarray(crop), crop_mask)
 
 
 def support_function(alpha: np.ndarray) -> list:

@@ -172,6 +172,8 @@ def test_item_view_from_an_annotation_is_cropped_to_its_mask():
     view = ItemView.from_annotation(2, image, mask)
     assert view.mask.shape == (4, 10) and view.mask.max() == 1 and view.image.shape == (4, 10, 3)
     assert ItemView.from_annotation(2, image, np.zeros_like(mask)) is None
+    half = ItemView.from_annotation(2, image, mask, scale=0.5)  # a camera's crop at the scenes' resolution
+    assert half.mask.shape == (2, 5) and half.image.shape == (2, 5, 3) and half.mask.max() == 1
 
 
 def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running():

@@ -113,13 +113,10 @@ class ClutterGenerator(Node):
             if key in self._seen:
                 return
             self._seen.add(key)
-        view = ItemView.from_annotation(class_id, image, mask)
+        # the crop at the scene's resolution
+        view = ItemView.from_annotation(class_id, image, mask, scale=min(1.0, self.config.size[0] / image.shape[1]))
         if view is None:
             return
-        scale = min(1.0, self.config.size[0] / image.shape[1])  # the crop at the scene's resolution
-        if scale < 1.0:
-            small = cv2.resize(view.image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            view = ItemView(class_id, small, cv2.resize(view.mask, small.shape[1::-1], interpolation=cv2.INTER_NEAREST))
         self.workers.add_view(view)
         with self._lock:
             self.views_by_class[class_id] = self.views_by_class.get(class_id, 0) + 1
