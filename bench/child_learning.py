@@ -4,7 +4,8 @@ paper's Table IV (child vs PSPNet, two learning rates, four clutter levels, equa
 no forgetting when an item arrives late, instance AP50 against connected components, training
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
-    python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick,paired]
+    python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick,paired,
+                                             scene_scales]
                                    [--quick-minutes 2,5,10,20]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
@@ -27,7 +28,9 @@ training size, bf16), the baseline three times to show the run-to-run noise. The
 quick phase's minutes on the same stream, beside the child's curve. The `paired` phase trains
 the defaults and one change (--variant or --start) on the same stream and seed to the same
 numbers of images (--paired-images): their difference repeats bit for bit, whatever the
-machine's speed.
+machine's speed. The `scene_scales` phase trains the defaults to the last of --paired-images and
+runs that child on the rendered tote at one detection scale for all its scenes, and at each
+scene's from its camera's distance (the detection request's camera_distance_m).
 """
 from __future__ import annotations
 
@@ -52,7 +55,8 @@ from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
 from quickseg_ros.child import (EDGE_RADIUS, SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel,  # noqa: E402
                                 ChildTrainer,
-                                apparent_size_ratio, class_probabilities, detection_input_size, network_logits)
+                                apparent_size_ratio, class_probabilities, detection_input_size, network_logits,
+                                scale_at_distance)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
 from quickseg_ros.child_eval import (Confusion, PredictedInstance, average_precision_50,  # noqa: E402
                                      load_rendered_clutter, overlay, semantic_scores, tutor_box_finder)
@@ -472,6 +476,102 @@ def same_child_without(row: dict, scaled: dict | None, key: str) -> str:
     return at_training + (f"{scaled[key]:.1f} | " if key in scaled else "not measured | ")
 
 
+def scene_distances() -> list[float]:
+    """Each rendered tote scene's camera distance (its calibration metadata, never its labels),
+    in load_rendered_clutter's order."""
+    return [float(json.loads(path.read_text())["camera_distance_m"])
+            for path in sorted((DATA / "rendered_dev" / "clutter").glob("[0-9][0-9][0-9][0-9].json"))]
+
+
+class ScaledDetectors:
+    """One child checkpoint's detectors, one per input size (the tutor's boxes on the mosaic),
+    as the detection server keeps them for requests that give their camera_distance_m; each
+    prepared (warmed up, run once) before it is timed."""
+
+    def __init__(self, path: Path, tutor: TutorModel):
+        self.child, self.tutor = ChildModel.load(path), tutor
+        self.prepared: dict[tuple[int, int], tuple[ChildModel, InstanceDetector]] = {}
+
+    def at(self, scale: float, image: np.ndarray) -> tuple[ChildModel, InstanceDetector]:
+        scaled = self.child.at_scale(scale)
+        if scaled.input_size not in self.prepared:
+            detector = InstanceDetector(scaled.probabilities_at_input_size, tutor_box_finder(self.tutor),
+                                        scaled.labels)
+            detector.warm_up(image.shape[1::-1])
+            detector.detect(image)
+            self.prepared[scaled.input_size] = (scaled, detector)
+        return self.prepared[scaled.input_size]
+
+
+def quality_at_scales(detectors: ScaledDetectors, scenes, scales: list[float]) -> dict:
+    """The child at one detection scale per scene: mIoU and mask AP50, and the child input sizes used."""
+    scale_of = {id(scene.image): scale for scene, scale in zip(scenes, scales)}
+    semantic = semantic_scores(scenes, lambda image: detectors.at(scale_of[id(image)], image)[0]
+                               .probabilities(image).argmax(axis=0).astype(np.uint16), detectors.child.labels)
+
+    def detect(image):
+        detection = detectors.at(scale_of[id(image)], image)[1].detect(image)
+        return [PredictedInstance(i.class_id, i.score, detection.instance_labels == i.instance_id)
+                for i in detection.instances]
+    instances = average_precision_50(scenes, detect, detectors.child.labels)
+    sizes = sorted({detectors.child.at_scale(scale).input_size for scale in scales})
+    return {"miou": semantic["miou"], "per_item": semantic["per_item"], "mask_ap50": instances["mask_ap50"],
+            "sizes": [list(size) for size in sizes]}
+
+
+def paired_latency(detectors: ScaledDetectors, scenes, scale_sets: list[list[float]], rounds: int = 3) -> list[dict]:
+    """The whole detection's ms for each set of per-scene scales, timed in pairs: each scene at
+    every set one right after the other, the order alternating, all sizes prepared first, so
+    the machine's drift falls on every set alike. Per set p50 / p90 over all detections, and
+    the median over scenes of its time / the first set's."""
+    for scales in scale_sets:
+        for scene, scale in zip(scenes, scales):
+            detectors.at(scale, scene.image)
+    times = [[[] for _ in scenes] for _ in scale_sets]
+    for round_ in range(rounds):
+        for k, scene in enumerate(scenes):
+            order = list(range(len(scale_sets)))
+            for j in (order if (round_ + k) % 2 == 0 else order[::-1]):
+                detector = detectors.at(scale_sets[j][k], scene.image)[1]
+                start = time.perf_counter()
+                detector.detect(scene.image)
+                times[j][k].append(1000 * (time.perf_counter() - start))
+    first = [float(np.median(t)) for t in times[0]]
+    return [{"latency_ms_p50": float(np.median(np.concatenate(set_times))),
+             "latency_ms_p90": float(np.percentile(np.concatenate(set_times), 90)),
+             "latency_ratio": float(np.median([np.median(t) / f for t, f in zip(set_times, first)]))}
+            for set_times in times]
+
+
+def scene_scales_section(runs: list[dict]) -> list[str]:
+    """The report's section of the `scene_scales` phase."""
+    if not runs:
+        return []
+    lines = ["## Scale from each scene's camera distance (the `scene_scales` phase)", "",
+             "The rendered tote's camera stands 0.6-1.0 m above the floor, scene by scene, so its items look up to "
+             "1.6x larger in one scene than in another. One child per seed (the defaults, trained to the images "
+             "below on the stream of that seed), all 30 scenes, at one detection scale for all (the cell's, "
+             "chosen at the scenes' median distance) and at each scene's own: that scale x the scene camera's "
+             "distance / the median distance, from the scenes' calibration alone, as the detection server "
+             "computes it for a request's `camera_distance_m` (with `reference_distance_m` the median). Detection "
+             "ms: the whole detection, the tutor's boxes on the mosaic, on 2 cores, each scene at both scales one "
+             "right after the other (3 rounds, the order alternating); the ratio is the median over scenes of "
+             "its time / the time at one scale.", "",
+             "| seed | images | scale | child inputs | mIoU | mask AP50 | detection ms p50 / p90 | time ratio |",
+             "|---|---|---|---|---|---|---|---|"]
+    for run in runs:
+        for row in run["rows"]:
+            sizes = row["sizes"]
+            inputs = (f"{sizes[0][0]}x{sizes[0][1]}" if len(sizes) == 1 else
+                      f"{len(sizes)} sizes, {sizes[0][0]}x{sizes[0][1]} to {sizes[-1][0]}x{sizes[-1][1]}")
+            lines.append(f"| {run['seed']} | {run['images']} | {row['scale']} | {inputs} | {row['miou']:.1f} | "
+                         f"{row['mask_ap50']:.1f} | {row['latency_ms_p50']:.0f} / {row['latency_ms_p90']:.0f} | "
+                         f"{row['latency_ratio']:.2f}x |")
+    lines += ["", f"Reference distance (the scenes' median): {runs[-1]['reference_distance_m']:.3f} m. Machine: "
+              f"{'; '.join(sorted({r['machine'] for r in runs}))}.", ""]
+    return lines
+
+
 def paired_section(pairs: list[dict]) -> list[str]:
     """The report's section of the `paired` phase: each change beside the defaults at equal
     images seen, the same stream and seed (no machine noise in the difference)."""
@@ -738,6 +838,7 @@ def write_report(results: dict) -> None:
                              f"{v['as_other']:.0f}% ({v['other']}) | {v['background_as_it']:.2f}x |")
             lines.append("")
     lines += paired_section(results.get("paired", []))
+    lines += scene_scales_section(results.get("scene_scales", []))
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
@@ -896,7 +997,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
                         help="any of quick, instances, scales, errors, forget, table4, choices, pspnet_quick, "
-                             "paired; 'report' rewrites child.md from child.json")
+                             "paired, scene_scales; 'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10,20")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
     parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
@@ -915,10 +1016,10 @@ def main(argv=None) -> int:
                              "defaults stay")
     parser.add_argument("--paired-images", default="1700,3500",
                         help="with --phases paired: the marks, in images seen (1700 and 3500 are about 5 and "
-                             "10 minutes on this 2-core AVX2 machine)")
+                             "10 minutes on this 2-core AVX2 machine); scene_scales trains to the last")
     parser.add_argument("--seed", type=int, default=0,
-                        help="with --phases paired: the stream's seed (the defaults' run of a seed is kept and "
-                             "reused)")
+                        help="with --phases paired or scene_scales: the stream's seed (the paired defaults' run "
+                             "of a seed is kept and reused)")
     parser.add_argument("--start", type=Path, metavar="CHECKPOINT",
                         help="with --phases quick: another start for the child (a child start or a tutor), run "
                              "as a variant like --variant; its file name and metadata name it in the report")
@@ -947,6 +1048,9 @@ def main(argv=None) -> int:
         parser.error(f"--paired-images {args.paired_images!r}: not a comma-separated list of image counts")
     if "paired" in args.phases.split(",") and not (variant or child_variant or args.start):
         parser.error("--phases paired: name what to pair with the defaults (--variant or --start)")
+    if "scene_scales" in args.phases.split(",") and "rendered_tote" not in args.cells.split(","):
+        parser.error("--phases scene_scales measures the rendered tote (its scenes' camera distances): "
+                     "include rendered_tote in --cells")
     if paired_marks[0] < 1:
         parser.error(f"--paired-images {args.paired_images!r}: marks must be positive")
     if args.start is not None:
@@ -1026,6 +1130,36 @@ def main(argv=None) -> int:
             pair["rows"][name] = {"defaults": defaults[key], "tried": [cell_row(r, name, novel_items) for r in rows]}
             write_report(results)
         phases = [p for p in phases if p != "paired"]
+    if "scene_scales" in phases:  # one scale for all the tote's scenes, or each scene's from its camera distance
+        name = "rendered_tote"
+        items, scenes, _ = cells[name]
+        images = paired_marks[-1]
+        _, _, trainer = run("child", DEFAULT_LR, "3+4+5", [], taught, class_table(items), bases, {name: scenes},
+                            seed=args.seed, keep_model=True, marks_images=[images])
+        folder = CHILD_DIR / "scene_scales"
+        for old in folder.glob("child_*.pt"):
+            old.unlink()
+        path = trainer.save(folder)
+        distances = scene_distances()
+        reference = float(np.median(distances))
+        one = DETECTION_SCALES[name]
+        sets = {f"{one:g} for all": [one] * len(scenes),
+                f"each scene's: {one:g} x distance / {reference:.3f} m":
+                    [scale_at_distance(one, reference, d) for d in distances]}
+        detectors = ScaledDetectors(path, tutor)
+        rows = [{"scale": label, **quality_at_scales(detectors, scenes, scales)} for label, scales in sets.items()]
+        for row, timing in zip(rows, paired_latency(detectors, scenes, list(sets.values()))):
+            row.update(timing)
+            print(f"  {name}, scale {row['scale']}: mIoU {row['miou']:.1f}, mask AP50 {row['mask_ap50']:.1f}, "
+                  f"{row['latency_ms_p50']:.0f} / {row['latency_ms_p90']:.0f} ms ({row['latency_ratio']:.2f}x)",
+                  flush=True)
+        results["scene_scales"] = [r for r in results.get("scene_scales", [])
+                                   if (r["seed"], r["images"]) != (args.seed, images)]
+        results["scene_scales"].append({"seed": args.seed, "images": images, "reference_distance_m": reference,
+                                        "machine": results["machine"], "date": time.strftime("%Y-%m-%d %H:%M"),
+                                        "rows": rows})
+        write_report(results)
+        phases = [p for p in phases if p != "scene_scales"]
     if "quick" in phases and (variant or child_variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         setup = f"{QUICK_SETUP}, {change_description(variant, child_variant, args.start)}"

@@ -19,6 +19,10 @@ detection_server:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);
     # the child's input is enlarged by it (the rendered tote: 1.75, bench/results/child.md)
     detection_scale: 1.0
+    # the distance from the camera to the items at which detection_scale holds: a request's
+    # camera_distance_m (a camera on the arm, totes at several heights) scales it in proportion;
+    # 0 = requests must not give one (bench/results/child.md, "Scale from each scene's camera distance")
+    reference_distance_m: 0.0
     smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
     # the class probabilities follow the image's colour edges over this many cells of the child's
     # stride 4 (a guided filter) on their way to its input size: +1.9 / +3.4 mIoU for 39 / 26 ms on

@@ -385,6 +385,19 @@ def apparent_size_ratio(teach_focal_px: float, teach_distance_m: float, focal_px
     return (teach_focal_px / teach_distance_m) / (focal_px / distance_m)
 
 
+def scale_at_distance(detection_scale: float, reference_distance_m: float, distance_m: float) -> float:
+    """The detection scale for items ``distance_m`` from the camera, given ``detection_scale``,
+    the one that fits items ``reference_distance_m`` away: an item's image shrinks in
+    proportion to its distance (a camera on the arm, or totes at several heights). On the
+    rendered tote, whose camera stands 0.6-1.0 m above the floor, each scene's scale from its
+    camera's distance gave the 10-minute child +2.3 / +2.4 mIoU over one scale for all (two
+    seeds, bench/results/child.md)."""
+    for name, value in (("distance", distance_m), ("reference distance", reference_distance_m)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number of metres, got {value:g}")
+    return check_detection_scale(detection_scale * distance_m / reference_distance_m)
+
+
 def check_detection_scale(scale: float) -> float:
     """``scale`` if it is a usable detection scale; else ValueError with the reason."""
     if not np.isfinite(scale) or not 0.25 <= scale <= 4.0:
@@ -551,16 +564,18 @@ class ChildModel:
 
     def __init__(self, model: Segmenter, labels: dict[int, str], input_size: tuple[int, int], version: int = 0,
                  smoothing_sigma: float = SMOOTHING_SIGMA, test_time_flip: bool = False,
-                 edge_radius: int = EDGE_RADIUS):
+                 edge_radius: int = EDGE_RADIUS, train_size: Optional[tuple[int, int]] = None):
         """``model``: run as it is given (a live trainer's network is evaluated in place);
         ``load`` gives a network of its own, folded, in bf16 where the CPU has it.
         ``test_time_flip``: every image also passes mirrored, in the same batch, and the two
         passes' probabilities are averaged (bench/results/child.md, "Where the child errs, and
         the test-time flip": a little more mIoU for a second pass). ``edge_radius``: the
         probabilities follow the image's colour edges on their way from the network's stride to
-        the image (follow_edges; 0: plain bilinear)."""
+        the image (follow_edges; 0: plain bilinear). ``train_size``: what it learnt at (default
+        ``input_size``), which ``at_scale`` enlarges."""
         self.model = model.eval().to(memory_format=torch.channels_last)
         self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
+        self.train_size = tuple(train_size or input_size)
         self.smoothing_sigma = check_smoothing_sigma(smoothing_sigma)
         self.test_time_flip = bool(test_time_flip)
         self.edge_radius = check_edge_radius(edge_radius)
@@ -584,19 +599,24 @@ class ChildModel:
             model = fold_batchnorm(model.eval())
             if use_bf16():
                 model = model.to(torch.bfloat16)
-            size = tuple(input_size or detection_input_size(tuple(payload["config"]["train_size"]),
-                                                            detection_scale))
+            train_size = tuple(int(v) for v in payload["config"]["train_size"])
+            size = tuple(input_size or detection_input_size(train_size, detection_scale))
             labels = {int(k): str(v) for k, v in payload["labels"].items()}
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
                                   f"{str(error).splitlines()[0]}") from None
-        return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip, edge_radius)
+        return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip, edge_radius,
+                   train_size=train_size)
 
-    def _with(self, **changes) -> "ChildModel":
+    def _with(self, input_size: Optional[tuple[int, int]] = None, **changes) -> "ChildModel":
         """The same network and settings but ``changes`` (ChildModel's keyword arguments)."""
         settings = {"smoothing_sigma": self.smoothing_sigma, "test_time_flip": self.test_time_flip,
-                    "edge_radius": self.edge_radius, **changes}
-        return ChildModel(self.model, self.labels, self.input_size, self.version, **settings)
+                    "edge_radius": self.edge_radius, "train_size": self.train_size, **changes}
+        return ChildModel(self.model, self.labels, input_size or self.input_size, self.version, **settings)
+
+    def at_scale(self, detection_scale: float) -> "ChildModel":
+        """The same network and settings, its input the training size enlarged by ``detection_scale``."""
+        return self._with(input_size=detection_input_size(self.train_size, detection_scale))
 
     def with_test_time_flip(self) -> "ChildModel":
         """The same network and settings, with the test-time flip on."""

@@ -2,6 +2,7 @@
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -104,3 +105,37 @@ def test_the_paired_section_gives_each_marks_difference():
     assert len(table) == 2
     assert "| +2.5 (-1.0) |" in table[0] and "| -1.0 (+2.0) |" in table[1]
     assert "| 20 / 20 |" in table[0] and "Machine: test machine." in lines[-2]
+
+
+def test_the_scene_scales_phase_needs_the_rendered_tote(capsys):
+    assert "include rendered_tote in --cells" in refused(["--phases", "scene_scales", "--cells", "novel_clutter"],
+                                                         capsys)
+
+
+def test_scaled_detectors_measure_each_scene_at_its_own_scale(tmp_path):
+    from quickseg_ros.child import ChildConfig, ChildTrainer
+    from quickseg_ros.child_eval import InstanceScene
+    from quickseg_ros.tutor import TutorModel
+
+    path = ChildTrainer(ChildConfig(train_size=(64, 48)), {1: "windex"}).save(tmp_path)
+    rng = np.random.default_rng(0)
+    scenes = []
+    for _ in range(2):
+        instances = np.zeros((48, 64), np.uint16)
+        instances[10:30, 20:40] = 1
+        scenes.append(InstanceScene(rng.integers(0, 255, (48, 64, 3), np.uint8), instances, {1: "windex"}))
+    detectors = child_learning.ScaledDetectors(path, TutorModel.load())
+    one, each = [1.0, 1.0], [1.0, 2.0]
+    assert child_learning.quality_at_scales(detectors, scenes, one)["sizes"] == [[64, 48]]
+    quality = child_learning.quality_at_scales(detectors, scenes, each)
+    assert quality["sizes"] == [[64, 48], [128, 96]] and 0.0 <= quality["miou"] <= 100.0
+    assert set(detectors.prepared) == {(64, 48), (128, 96)}  # one detector per input size
+    timings = child_learning.paired_latency(detectors, scenes, [one, each], rounds=2)
+    assert len(timings) == 2 and timings[0]["latency_ratio"] == 1.0
+    assert all(t["latency_ms_p50"] > 0 and t["latency_ms_p90"] >= t["latency_ms_p50"] for t in timings)
+    lines = child_learning.scene_scales_section([{"seed": 3, "images": 40, "reference_distance_m": 0.8,
+                                                  "machine": "test machine",
+                                                  "rows": [{"scale": "1 for all", **quality, **timings[1]}]}])
+    (row,) = [line for line in lines if line.startswith("| 3 | 40 |")]
+    assert "| 2 sizes, 64x48 to 128x96 |" in row and f"| {timings[1]['latency_ratio']:.2f}x |" in row
+    assert "0.800 m" in lines[-2] and "test machine" in lines[-2]

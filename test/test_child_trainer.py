@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from quickseg_ros.child import (EDGE_RADIUS, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
-                                detection_input_size, follow_edges)
+                                detection_input_size, follow_edges, scale_at_distance)
 from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
@@ -209,6 +209,26 @@ def test_detection_scale_enlarges_the_input_by_the_cameras_size_ratio(tmp_path):
     assert child.probabilities_at_input_size(np.zeros((48, 64, 3), np.uint8)).shape == (2, 72, 96)
     with pytest.raises(ValueError, match="detection scale"):
         ChildModel.load(path, detection_scale=10.0)
+
+
+def test_a_camera_farther_from_the_items_scales_the_childs_input_in_proportion(tmp_path):
+    assert scale_at_distance(1.5, 0.8, 1.2) == pytest.approx(2.25)  # 1.5x farther: items 1.5x smaller
+    assert scale_at_distance(1.5, 0.8, 0.4) == pytest.approx(0.75)
+    assert scale_at_distance(1.0, 0.5, 0.5) == 1.0
+    for distance in (0.0, -0.3, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="distance must be a positive number of metres"):
+            scale_at_distance(1.5, 0.8, distance)
+    with pytest.raises(ValueError, match="reference distance must be a positive"):
+        scale_at_distance(1.5, 0.0, 0.8)
+    with pytest.raises(ValueError, match="detection scale must be within"):
+        scale_at_distance(1.5, 0.8, 3.0)  # 5.6x: beyond what the child's input may grow to
+    child = ChildModel.load(ChildTrainer(TINY, {1: "red"}).save(tmp_path), detection_scale=1.5)
+    assert child.train_size == (64, 48) and child.input_size == (96, 72)
+    farther = child.at_scale(2.0)  # from the training size, not from the scaled input
+    assert farther.input_size == (128, 96) and farther.model is child.model and farther.train_size == (64, 48)
+    image = np.random.default_rng(0).integers(0, 255, (48, 64, 3), np.uint8)
+    assert farther.probabilities_at_input_size(image).shape == (2, 96, 128)
+    assert child.at_scale(1.5).input_size == child.input_size
 
 
 class FixedLogits(torch.nn.Module):

@@ -230,6 +230,37 @@ def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_ref
         plain.destroy_node()
 
 
+def test_a_requests_camera_distance_scales_the_childs_input_and_bad_distances_are_refused(ros, tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)  # trained at 64x48
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("detection_scale", value=1.5), Parameter("reference_distance_m", value=0.8)]))
+    detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    image = array_to_image_msg(np.random.default_rng(4).integers(0, 255, (48, 64, 3), np.uint8), "rgb8")
+    reply = call_service(detect, DetectInstances.Request(image=image))
+    assert reply.success and reply.message.endswith("its input 96x72"), reply.message
+    reply = call_service(detect, DetectInstances.Request(image=image, camera_distance_m=1.2))  # items 1.5x smaller
+    assert reply.success and reply.message.endswith("its input 144x112"), reply.message  # 64x48 x 2.25, to 8 px
+    assert (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)  # labels at the image's
+    # the same distance again reuses its detector; the served child's own is untouched
+    scaled = node.model.detector_at(2.25)[0]
+    assert call_service(detect, DetectInstances.Request(image=image, camera_distance_m=1.2)).success
+    assert node.model.detector_at(2.25)[0] is scaled and node.model.detector is not scaled
+    for distance, reason in ((-1.0, "distance must be a positive number"), (float("nan"), "distance must be"),
+                             (5.0, "detection scale must be within")):
+        reply = call_service(detect, DetectInstances.Request(image=image, camera_distance_m=distance))
+        assert not reply.success and reason in reply.message, reply.message
+    assert call_service(detect, DetectInstances.Request(image=image)).success  # still serving
+    fixed = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value="")]))
+    with pytest.raises(ValueError, match="no reference_distance_m"):
+        fixed.detect(image, [], 0.0, fixed.model, camera_distance_m=1.0)
+    with pytest.raises(ValueError, match="reference_distance_m must be 0 or a positive"):
+        DetectionServer(context=ros.context, parameter_overrides=[
+            Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("reference_distance_m", value=-0.5)])
+
+
 def test_a_test_time_flip_is_configured_at_start_and_the_flipped_child_serves(ros, tmp_path):
     checkpoints = tmp_path / "checkpoints"
     tiny_child(checkpoints)

@@ -17,9 +17,11 @@ from __future__ import annotations
 import threading
 import time
 import weakref
+from collections import OrderedDict
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
+import numpy as np
 import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
@@ -30,7 +32,7 @@ from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
 from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, check_detection_scale, check_edge_radius,
-                     check_smoothing_sigma)
+                     check_smoothing_sigma, scale_at_distance)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector, check_instance_split
@@ -43,14 +45,34 @@ from .messages import instance_array_msg, rgb_from_msg
 
 
 class LoadedModel:
-    """One child checkpoint with the detector built on it: swapped in whole."""
+    """One child checkpoint with the detector built on it: swapped in whole. Requests at
+    another camera distance get detectors of their own on the same network, one per input size
+    (the few most recent kept)."""
 
-    def __init__(self, child: ChildModel, detector: InstanceDetector, path: Path):
-        self.child, self.detector, self.path = child, detector, path
+    MAX_SCALED = 8
+
+    def __init__(self, child: ChildModel, build_detector: Callable[[ChildModel], InstanceDetector], path: Path):
+        self.child, self.path = child, path
+        self._build = build_detector
+        self.detector = build_detector(child)
+        self._scaled: OrderedDict[tuple[int, int], InstanceDetector] = OrderedDict()
+        self._lock = threading.Lock()
 
     @property
     def version(self) -> int:
         return self.child.version
+
+    def detector_at(self, detection_scale: float) -> tuple[InstanceDetector, tuple[int, int]]:
+        """The detector whose child input is the training size x ``detection_scale``, and that size."""
+        child = self.child.at_scale(detection_scale)
+        if child.input_size == self.child.input_size:
+            return self.detector, child.input_size
+        with self._lock:
+            detector = self._scaled.pop(child.input_size, None) or self._build(child)
+            self._scaled[child.input_size] = detector
+            while len(self._scaled) > self.MAX_SCALED:
+                self._scaled.popitem(last=False)
+        return detector, child.input_size
 
 
 class DetectionServer(Node):
@@ -80,6 +102,12 @@ class DetectionServer(Node):
                                              "turntable cameras (focal length / distance ratio): the child's "
                                              "input is enlarged by it"))
         check_detection_scale(self.detection_scale)  # refused at start (ValueError), not at each model
+        self.reference_distance_m = float(declare(
+            self, "reference_distance_m", 0.0, "Distance from the camera to the items at which detection_scale "
+            "holds; a request's camera_distance_m scales it in proportion. 0 = requests must not give one"))
+        if not (np.isfinite(self.reference_distance_m) and self.reference_distance_m >= 0):
+            raise ValueError(f"reference_distance_m must be 0 or a positive number of metres, "
+                             f"got {self.reference_distance_m:g}")
         smoothing = declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input "
                             "pixels, smoothing its class probabilities before the labels are taken; 0 = none")
         self.smoothing_sigma = check_smoothing_sigma(float(smoothing))
@@ -138,18 +166,14 @@ class DetectionServer(Node):
         except CheckpointError as error:
             self.get_logger().error(f"not using checkpoint: {error}")
             return False
-        # the detector works at the child's input size and brings labels back to the image's
-        detector = InstanceDetector(child.probabilities_at_input_size,
-                                    tutor_box_finder(self.tutor, self.box_threshold) if self.tutor else None,
-                                    child.labels, min_pixels=self.min_pixels, mosaic=self.mosaic,
-                                    split=self.instance_split)
+        loaded = LoadedModel(child, self._detector_for, path)
         if not self._warmed_up:
             # before serving, or the first requests would pay for preparing the networks' input
             # shapes; those preparations are the process's, so later children need none
-            detector.warm_up((640, 480))
+            loaded.detector.warm_up((640, 480))
             self._warmed_up = True
         previous = self.model
-        self.model = LoadedModel(child, detector, path)  # one assignment: requests see old or new, whole
+        self.model = loaded  # one assignment: requests see old or new, whole
         if previous is not None:  # freed when its last request finishes; then its memory goes back
             weakref.finalize(previous, self._old_model_freed.set)
             del previous
@@ -158,6 +182,13 @@ class DetectionServer(Node):
                                + (", with a test-time flip" if child.test_time_flip else "")
                                + ("" if self.tutor else ", instances split by connected components (no tutor)"))
         return True
+
+    def _detector_for(self, child: ChildModel) -> InstanceDetector:
+        # the detector works at the child's input size and brings labels back to the image's
+        return InstanceDetector(child.probabilities_at_input_size,
+                                tutor_box_finder(self.tutor, self.box_threshold) if self.tutor else None,
+                                child.labels, min_pixels=self.min_pixels, mosaic=self.mosaic,
+                                split=self.instance_split)
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
         if not msg.checkpoint_path:
@@ -191,10 +222,12 @@ class DetectionServer(Node):
         start = time.perf_counter()
         model = self.model  # this request's model, whatever is swapped in meanwhile
         try:
-            response.result = self.detect(request.image, list(request.target_labels), float(request.min_score), model)
+            response.result, size = self.detect(request.image, list(request.target_labels),
+                                                float(request.min_score), model, float(request.camera_distance_m))
             response.success = True
             found = len(response.result.instances)
-            response.message = f"{found} instance(s) by child version {response.result.model_version}"
+            response.message = (f"{found} instance(s) by child version {response.result.model_version}, "
+                                f"its input {size[0]}x{size[1]}")
             unknown = sorted(set(request.target_labels) - set(model.child.labels.values()))
             if unknown:
                 response.message += f"; not learnt: {', '.join(unknown)}"
@@ -214,11 +247,19 @@ class DetectionServer(Node):
         return response
 
     def detect(self, image_msg: Image, target_labels: list[str], min_score: float,
-               model: Optional[LoadedModel]) -> InstanceArray:
+               model: Optional[LoadedModel], camera_distance_m: float = 0.0) -> tuple[InstanceArray, tuple[int, int]]:
+        """The detections, and the child's input size they were made at."""
         if model is None:
             raise ValueError("no child model yet: teach an item and let the trainer write a checkpoint")
         if not 0.0 <= min_score <= 1.0:
             raise ValueError(f"min_score must be in [0, 1], got {min_score:g}")
+        detector, size = model.detector, model.child.input_size
+        if camera_distance_m != 0.0:
+            if not self.reference_distance_m:
+                raise ValueError("the request gives camera_distance_m but this server has no reference_distance_m "
+                                 "(the distance at which its detection_scale holds): set it, or send 0")
+            scale = scale_at_distance(self.detection_scale, self.reference_distance_m, camera_distance_m)
+            detector, size = model.detector_at(scale)
         if image_msg.width == 0 and image_msg.height == 0 and len(image_msg.data) == 0:
             with self._lock:
                 latest = self._latest_frame
@@ -232,8 +273,8 @@ class DetectionServer(Node):
                                  f"{age:.1f} s old (stale)")
             image_msg = latest[1]
         image = rgb_from_msg(image_msg, self.max_pixels)
-        detection = model.detector.detect(image, target_labels or None, min_score)
-        return instance_array_msg(detection, image_msg.header, model.version)
+        detection = detector.detect(image, target_labels or None, min_score)
+        return instance_array_msg(detection, image_msg.header, model.version), size
 
     def _stream_loop(self) -> None:
         last_stamp = None
@@ -246,7 +287,7 @@ class DetectionServer(Node):
                 continue
             last_stamp = latest[1].header.stamp
             try:
-                result = self.detect(latest[1], [], 0.0, model)
+                result, _ = self.detect(latest[1], [], 0.0, model)
             except Exception as error:
                 self.get_logger().warning(f"streaming detection failed: {error}", throttle_duration_sec=5.0)
                 continue
