@@ -102,9 +102,10 @@ class DetectionServer(Node):
                                              "turntable cameras (focal length / distance ratio): the child's "
                                              "input is enlarged by it"))
         check_detection_scale(self.detection_scale)  # refused at start (ValueError), not at each model
-        self.reference_distance_m = float(declare(
-            self, "reference_distance_m", 0.0, "Distance from the camera to the items at which detection_scale "
-            "holds; a request's camera_distance_m scales it in proportion. 0 = requests must not give one"))
+        self.reference_distance_m = float(declare(self, "reference_distance_m", 0.0,
+                                                  "Distance from the camera to the items at which detection_scale "
+                                                  "holds; a request's camera_distance_m scales it in proportion. "
+                                                  "0 = requests must not give one"))
         if not (np.isfinite(self.reference_distance_m) and self.reference_distance_m >= 0):
             raise ValueError(f"reference_distance_m must be 0 or a positive number of metres, "
                              f"got {self.reference_distance_m:g}")
