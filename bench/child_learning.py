@@ -493,14 +493,15 @@ class ScaledDetectors:
         self.prepared: dict[tuple[int, int], tuple[ChildModel, InstanceDetector]] = {}
 
     def at(self, scale: float, image: np.ndarray) -> tuple[ChildModel, InstanceDetector]:
-        scaled = self.child.at_scale(scale)
-        if scaled.input_size not in self.prepared:
+        size = detection_input_size(self.child.train_size, scale)
+        if size not in self.prepared:
+            scaled = self.child.at_scale(scale)
             detector = InstanceDetector(scaled.probabilities_at_input_size, tutor_box_finder(self.tutor),
                                         scaled.labels)
             detector.warm_up(image.shape[1::-1])
             detector.detect(image)
-            self.prepared[scaled.input_size] = (scaled, detector)
-        return self.prepared[scaled.input_size]
+            self.prepared[size] = (scaled, detector)
+        return self.prepared[size]
 
 
 def quality_at_scales(detectors: ScaledDetectors, scenes, scales: list[float]) -> dict:
@@ -514,7 +515,7 @@ def quality_at_scales(detectors: ScaledDetectors, scenes, scales: list[float]) -
         return [PredictedInstance(i.class_id, i.score, detection.instance_labels == i.instance_id)
                 for i in detection.instances]
     instances = average_precision_50(scenes, detect, detectors.child.labels)
-    sizes = sorted({detectors.child.at_scale(scale).input_size for scale in scales})
+    sizes = sorted({detection_input_size(detectors.child.train_size, scale) for scale in scales})
     return {"miou": semantic["miou"], "per_item": semantic["per_item"], "mask_ap50": instances["mask_ap50"],
             "sizes": [list(size) for size in sizes]}
 
@@ -550,8 +551,8 @@ def scene_scales_section(runs: list[dict]) -> list[str]:
     lines = ["## Scale from each scene's camera distance (the `scene_scales` phase)", "",
              "The rendered tote's camera stands 0.6-1.0 m above the floor, scene by scene, so its items look up to "
              "1.6x larger in one scene than in another. One child per seed (the defaults, trained to the images "
-             "below on the stream of that seed), all 30 scenes, at one detection scale for all (the cell's, "
-             "chosen at the scenes' median distance) and at each scene's own: that scale x the scene camera's "
+             "below on the stream of that seed), all 30 scenes, at one detection scale for all (the cell's: the "
+             "scales phase's choice, also the geometry's median) and at each scene's own: that scale x the scene camera's "
              "distance / the median distance, from the scenes' calibration alone, as the detection server "
              "computes it for a request's `camera_distance_m` (with `reference_distance_m` the median). Detection "
              "ms: the whole detection, the tutor's boxes on the mosaic, on 2 cores, each scene at both scales one "

@@ -32,7 +32,7 @@ from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
 from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, check_detection_scale, check_edge_radius,
-                     check_smoothing_sigma, scale_at_distance)
+                     check_smoothing_sigma, detection_input_size, scale_at_distance)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector, check_instance_split
@@ -64,15 +64,15 @@ class LoadedModel:
 
     def detector_at(self, detection_scale: float) -> tuple[InstanceDetector, tuple[int, int]]:
         """The detector whose child input is the training size x ``detection_scale``, and that size."""
-        child = self.child.at_scale(detection_scale)
-        if child.input_size == self.child.input_size:
-            return self.detector, child.input_size
-        with self._lock:
-            detector = self._scaled.pop(child.input_size, None) or self._build(child)
-            self._scaled[child.input_size] = detector
+        size = detection_input_size(self.child.train_size, detection_scale)
+        if size == self.child.input_size:
+            return self.detector, size
+        with self._lock:  # a scaled child only where a detector is built: not on every request
+            detector = self._scaled.pop(size, None) or self._build(self.child.at_scale(detection_scale))
+            self._scaled[size] = detector
             while len(self._scaled) > self.MAX_SCALED:
                 self._scaled.popitem(last=False)
-        return detector, child.input_size
+        return detector, size
 
 
 class DetectionServer(Node):
