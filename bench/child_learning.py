@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
 from quickseg_ros.child import (EDGE_RADIUS, SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel,  # noqa: E402
-                                ChildTrainer,
+                                ChildTrainer, ScaledDetectors,
                                 apparent_size_ratio, class_probabilities, detection_input_size, network_logits,
                                 scale_at_distance)
 from quickseg_ros.child_pretraining import training_bases as pretraining_bases  # noqa: E402
@@ -483,28 +483,28 @@ def scene_distances() -> list[float]:
             for path in sorted((DATA / "rendered_dev" / "clutter").glob("[0-9][0-9][0-9][0-9].json"))]
 
 
-class ScaledDetectors:
+class PreparedDetectors:
     """One child checkpoint's detectors, one per input size (the tutor's boxes on the mosaic),
-    as the detection server keeps them for requests that give their camera_distance_m; each
-    prepared (warmed up, run once) before it is timed."""
+    kept as the detection server keeps them for requests that give their camera_distance_m
+    (child.ScaledDetectors, all sizes kept here); each prepared (warmed up, run once) before
+    it is timed."""
 
     def __init__(self, path: Path, tutor: TutorModel):
-        self.child, self.tutor = ChildModel.load(path), tutor
-        self.prepared: dict[tuple[int, int], tuple[ChildModel, InstanceDetector]] = {}
+        self.child = ChildModel.load(path)
+        self.sizes = ScaledDetectors(self.child, lambda scaled: InstanceDetector(
+            scaled.probabilities_at_input_size, tutor_box_finder(tutor), scaled.labels), keep=None)
+        self.prepared: set[tuple[int, int]] = set()
 
     def at(self, scale: float, image: np.ndarray) -> tuple[ChildModel, InstanceDetector]:
-        size = detection_input_size(self.child.train_size, scale)
+        scaled, detector, size = self.sizes.at(scale)
         if size not in self.prepared:
-            scaled = self.child.at_scale(scale)
-            detector = InstanceDetector(scaled.probabilities_at_input_size, tutor_box_finder(self.tutor),
-                                        scaled.labels)
             detector.warm_up(image.shape[1::-1])
             detector.detect(image)
-            self.prepared[size] = (scaled, detector)
-        return self.prepared[size]
+            self.prepared.add(size)
+        return scaled, detector
 
 
-def quality_at_scales(detectors: ScaledDetectors, scenes, scales: list[float]) -> dict:
+def quality_at_scales(detectors: PreparedDetectors, scenes, scales: list[float]) -> dict:
     """The child at one detection scale per scene: mIoU and mask AP50, and the child input sizes used."""
     scale_of = {id(scene.image): scale for scene, scale in zip(scenes, scales)}
     semantic = semantic_scores(scenes, lambda image: detectors.at(scale_of[id(image)], image)[0]
@@ -520,7 +520,7 @@ def quality_at_scales(detectors: ScaledDetectors, scenes, scales: list[float]) -
             "sizes": [list(size) for size in sizes]}
 
 
-def paired_latency(detectors: ScaledDetectors, scenes, scale_sets: list[list[float]], rounds: int = 3) -> list[dict]:
+def paired_latency(detectors: PreparedDetectors, scenes, scale_sets: list[list[float]], rounds: int = 3) -> list[dict]:
     """The whole detection's ms for each set of per-scene scales, timed in pairs: each scene at
     every set one right after the other, the order alternating, all sizes prepared first, so
     the machine's drift falls on every set alike. Per set p50 / p90 over all detections, and
@@ -1147,7 +1147,7 @@ def main(argv=None) -> int:
         sets = {f"{one:g} for all": [one] * len(scenes),
                 f"each scene's: {one:g} x distance / {reference:.3f} m":
                     [scale_at_distance(one, reference, d) for d in distances]}
-        detectors = ScaledDetectors(path, tutor)
+        detectors = PreparedDetectors(path, tutor)
         rows = [{"scale": label, **quality_at_scales(detectors, scenes, scales)} for label, scales in sets.items()]
         for row, timing in zip(rows, paired_latency(detectors, scenes, list(sets.values()))):
             row.update(timing)

@@ -7,10 +7,12 @@ optimiser state and the counters, so a trainer restarted from one goes on where 
 """
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Generic, Optional, TypeVar
 
 import cv2
 import numpy as np
@@ -639,3 +641,44 @@ class ChildModel:
 
     def probabilities_at_input_size(self, image: np.ndarray) -> np.ndarray:
         return self.probabilities(image, at_input_size=True)
+
+
+Detector = TypeVar("Detector")
+
+
+class ScaledDetectors(Generic[Detector]):
+    """One child's detectors, one per child input size, all on the same network: the one at the
+    child's own input size built at once and always kept, another built when a scale first asks
+    for its size (a request's camera distance, the benchmark's per-scene scales), the ``keep``
+    most recently used of those kept (None: all). Safe to call from several threads."""
+
+    def __init__(self, child: ChildModel, build_detector: Callable[[ChildModel], Detector],
+                 keep: Optional[int] = 8):
+        if keep is not None and keep < 1:
+            raise ValueError(f"keep must be at least 1 (or None for all), got {keep}")
+        self.child, self.keep = child, keep
+        self._build = build_detector
+        self.detector = build_detector(child)
+        self._scaled: OrderedDict[tuple[int, int], tuple[ChildModel, Detector]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def at(self, detection_scale: float) -> tuple[ChildModel, Detector, tuple[int, int]]:
+        """The child whose input is the training size x ``detection_scale``, its detector, and that size."""
+        size = detection_input_size(self.child.train_size, detection_scale)
+        if size == self.child.input_size:
+            return self.child, self.detector, size
+        with self._lock:  # a scaled child only where a detector is built: not on every request
+            entry = self._scaled.pop(size, None)
+            if entry is None:
+                scaled = self.child.at_scale(detection_scale)
+                entry = (scaled, self._build(scaled))
+            self._scaled[size] = entry
+            while self.keep is not None and len(self._scaled) > self.keep:
+                self._scaled.popitem(last=False)
+        return entry[0], entry[1], size
+
+    @property
+    def sizes(self) -> list[tuple[int, int]]:
+        """The other sizes kept, least recently used first."""
+        with self._lock:
+            return list(self._scaled)

@@ -124,7 +124,7 @@ def test_scaled_detectors_measure_each_scene_at_its_own_scale(tmp_path):
         instances = np.zeros((48, 64), np.uint16)
         instances[10:30, 20:40] = 1
         scenes.append(InstanceScene(rng.integers(0, 255, (48, 64, 3), np.uint8), instances, {1: "windex"}))
-    detectors = child_learning.ScaledDetectors(path, TutorModel.load())
+    detectors = child_learning.PreparedDetectors(path, TutorModel.load())
     one, each = [1.0, 1.0], [1.0, 2.0]
     assert child_learning.quality_at_scales(detectors, scenes, one)["sizes"] == [[64, 48]]
     quality = child_learning.quality_at_scales(detectors, scenes, each)

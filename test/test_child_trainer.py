@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from quickseg_ros.child import (EDGE_RADIUS, ChildConfig, ChildModel, ChildTrainer, apparent_size_ratio, class_probabilities,
-                                detection_input_size, follow_edges, scale_at_distance)
+from quickseg_ros.child import (EDGE_RADIUS, ChildConfig, ChildModel, ChildTrainer, ScaledDetectors, apparent_size_ratio,
+                                class_probabilities, detection_input_size, follow_edges, scale_at_distance)
 from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
@@ -229,6 +229,41 @@ def test_a_camera_farther_from_the_items_scales_the_childs_input_in_proportion(t
     image = np.random.default_rng(0).integers(0, 255, (48, 64, 3), np.uint8)
     assert farther.probabilities_at_input_size(image).shape == (2, 96, 128)
     assert child.at_scale(1.5).input_size == child.input_size
+
+
+def test_scaled_detectors_build_one_detector_per_input_size_and_keep_the_most_recent(tmp_path):
+    child = ChildModel.load(ChildTrainer(TINY, {1: "red"}).save(tmp_path), detection_scale=1.5)
+    built = []
+
+    def build(scaled):  # a stand-in detector: which child it was built on
+        built.append(scaled.input_size)
+        return ("detector", scaled.input_size)
+
+    detectors = ScaledDetectors(child, build, keep=2)
+    assert built == [(96, 72)] and detectors.detector == ("detector", (96, 72))
+    own = detectors.at(1.5)  # the child's own size: its detector, nothing built
+    assert own[0] is child and own[1] is detectors.detector and own[2] == (96, 72) and len(built) == 1
+    scaled, detector, size = detectors.at(2.0)
+    assert size == (128, 96) and scaled.input_size == size and scaled.model is child.model
+    assert detector == ("detector", (128, 96))
+    assert detectors.at(2.0)[1] is detector and built == [(96, 72), (128, 96)], "a size's detector is reused"
+    detectors.at(1.0)
+    detectors.at(2.0)  # used again: now the most recent
+    detectors.at(3.0)  # a third other size: the least recently used (64x48) goes
+    assert detectors.sizes == [(128, 96), (192, 144)]
+    assert detectors.at(2.0)[1] is detector
+    detectors.at(1.0)
+    assert built[-1] == (64, 48) and built.count((64, 48)) == 2, "an evicted size is built again"
+    assert detectors.at(1.5)[1] is detectors.detector, "the child's own size is never evicted"
+    every = ScaledDetectors(child, build, keep=None)
+    for scale in (0.5, 1.0, 2.0, 2.5, 3.0):
+        every.at(scale)
+    assert len(every.sizes) == 5
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match="keep must be at least 1"):
+            ScaledDetectors(child, build, keep=bad)
+    with pytest.raises(ValueError, match="detection scale"):
+        detectors.at(10.0)
 
 
 class FixedLogits(torch.nn.Module):

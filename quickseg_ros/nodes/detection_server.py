@@ -17,7 +17,6 @@ from __future__ import annotations
 import threading
 import time
 import weakref
-from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -31,8 +30,8 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
-from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, check_detection_scale, check_edge_radius,
-                     check_smoothing_sigma, detection_input_size, scale_at_distance)
+from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors, check_detection_scale,
+                     check_edge_radius, check_smoothing_sigma, scale_at_distance)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector, check_instance_split
@@ -45,7 +44,7 @@ from .messages import instance_array_msg, rgb_from_msg
 
 
 class LoadedModel:
-    """One child checkpoint with the detector built on it: swapped in whole. Requests at
+    """One child checkpoint with the detectors built on it: swapped in whole. Requests at
     another camera distance get detectors of their own on the same network, one per input size
     (the few most recent kept)."""
 
@@ -53,10 +52,8 @@ class LoadedModel:
 
     def __init__(self, child: ChildModel, build_detector: Callable[[ChildModel], InstanceDetector], path: Path):
         self.child, self.path = child, path
-        self._build = build_detector
-        self.detector = build_detector(child)
-        self._scaled: OrderedDict[tuple[int, int], InstanceDetector] = OrderedDict()
-        self._lock = threading.Lock()
+        self.detectors = ScaledDetectors(child, build_detector, keep=self.MAX_SCALED)
+        self.detector = self.detectors.detector
 
     @property
     def version(self) -> int:
@@ -64,14 +61,7 @@ class LoadedModel:
 
     def detector_at(self, detection_scale: float) -> tuple[InstanceDetector, tuple[int, int]]:
         """The detector whose child input is the training size x ``detection_scale``, and that size."""
-        size = detection_input_size(self.child.train_size, detection_scale)
-        if size == self.child.input_size:
-            return self.detector, size
-        with self._lock:  # a scaled child only where a detector is built: not on every request
-            detector = self._scaled.pop(size, None) or self._build(self.child.at_scale(detection_scale))
-            self._scaled[size] = detector
-            while len(self._scaled) > self.MAX_SCALED:
-                self._scaled.popitem(last=False)
+        _, detector, size = self.detectors.at(detection_scale)
         return detector, size
 
 
