@@ -132,6 +132,16 @@ class ClutterConfig:
     # unchanged. Measured and not kept: 0.6-1 was within the noise on both test sets at 2 and
     # 5 minutes (the rendered tote's camera looks straight down; bench/HISTORY.md)
     squash_range: tuple[float, float] = (1.0, 1.0)
+    # Each pasted item casts a soft shadow on what lies beneath it (the base and the items under
+    # it), darkening it by a factor drawn from this range at the shadow's core: a tote's items
+    # lie in each other's shadows, the turntable's cut-outs carry none. (0, 0) = no shadows, the
+    # scene stream unchanged. The shadow is the item's mask blurred by ``shadow_softness`` x its
+    # longer side, shifted up to ``shadow_offset`` x its longer side away from one light per scene.
+    # Measured and not kept: (0.4, 0.7) on the rendered tote, three seeds paired at 3500 images,
+    # +2.3 / -1.4 / -0.6 mIoU at the detection scale (bench/results/child.md); ~5 ms more a scene.
+    shadow_opacity: tuple[float, float] = (0.0, 0.0)
+    shadow_softness: float = 0.04
+    shadow_offset: float = 0.08
     position_jitter: float = 0.25  # of a cell, +-
     min_visible_fraction: float = 0.3
     # Share of pasted items whose edge is blended (their mask softened by a Gaussian of 0.5-1.5
@@ -159,6 +169,12 @@ class ClutterConfig:
         if len(self.squash_range) != 2 or not 0.0 < self.squash_range[0] <= self.squash_range[1] <= 1.0:
             raise ValueError(f"squash_range must be [low, high] with 0 < low <= high <= 1, "
                              f"got {list(self.squash_range)}")
+        if len(self.shadow_opacity) != 2 or not 0.0 <= self.shadow_opacity[0] <= self.shadow_opacity[1] <= 1.0:
+            raise ValueError(f"shadow_opacity must be [low, high] with 0 <= low <= high <= 1, "
+                             f"got {list(self.shadow_opacity)}")
+        if not 0.0 < self.shadow_softness <= 1.0 or not 0.0 <= self.shadow_offset <= 1.0:
+            raise ValueError(f"shadow_softness must be in (0, 1] and shadow_offset in [0, 1], "
+                             f"got {self.shadow_softness} and {self.shadow_offset}")
 
 
 @dataclass
@@ -171,6 +187,8 @@ class PastedObject:
     image: np.ndarray  # RGB, valid where mask
     pasted_pixels: int
     alpha: Optional[np.ndarray] = None  # float32 0..1 to blend the patch with what lies beneath, or a hard paste
+    # (dx, dy, sigma, opacity): the soft shadow it casts on what lies beneath, in pixels; or none
+    shadow: Optional[tuple[float, float, float, float]] = None
 
     def region(self):
         h, w = self.mask.shape
@@ -256,6 +274,8 @@ def compose(base: np.ndarray, objects: Sequence[PastedObject], instance_labels: 
     own, already painted; ``in_place``: paint on ``base`` itself (a base made for this scene)."""
     image = base if in_place else base.copy()
     for obj in objects:
+        if obj.shadow is not None:
+            cast_shadow(image, obj)
         rows, cols = obj.region()
         if obj.alpha is None:
             cv2.copyTo(obj.image, obj.mask, image[rows, cols])
@@ -269,6 +289,27 @@ def compose(base: np.ndarray, objects: Sequence[PastedObject], instance_labels: 
     class_of_instance[1:len(objects) + 1] = [obj.class_id for obj in objects]
     class_labels = cv2.LUT(instance_labels, class_of_instance) if small else class_of_instance[instance_labels]
     return image, class_labels, instance_labels
+
+
+def cast_shadow(image: np.ndarray, obj: PastedObject) -> None:
+    """Darken ``image`` in place by the soft shadow of ``obj`` (painted before the object itself,
+    so it falls on what lies beneath): the object's mask shifted by (dx, dy), blurred by sigma,
+    the image scaled by 1 - opacity x that. Labels are not touched: a shadow is no item."""
+    dx, dy, sigma, opacity = obj.shadow
+    h, w = obj.mask.shape
+    pad = math.ceil(3 * sigma + max(abs(dx), abs(dy))) + 1
+    frame_h, frame_w = image.shape[:2]
+    x0, y0 = max(0, obj.x - pad), max(0, obj.y - pad)
+    x1, y1 = min(frame_w, obj.x + w + pad), min(frame_h, obj.y + h + pad)
+    if x1 <= x0 or y1 <= y0:
+        return
+    # the mask, shifted into the widened patch (a sub-pixel shift: the blur smooths it anyway)
+    shift = np.array([[1.0, 0.0, obj.x - x0 + dx], [0.0, 1.0, obj.y - y0 + dy]])
+    shadow = cv2.warpAffine(obj.mask.astype(np.float32), shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+    shadow = cv2.GaussianBlur(shadow, (0, 0), sigma)
+    keep = 1.0 - opacity * shadow  # float32, the share of light left
+    patch = image[y0:y1, x0:x1]
+    patch[:] = cv2.blendLinear(patch, np.zeros_like(patch), keep, 1.0 - keep)
 
 
 def visible_pixels(objects: Sequence[PastedObject], instance_labels: np.ndarray) -> list[int]:
@@ -321,6 +362,12 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     # drawn only when asked for: with no squash the scenes of a seed stay what they were
     squashes = ([1.0] * count if tuple(config.squash_range) == (1.0, 1.0)
                 else rng.uniform(*config.squash_range, count).tolist())
+    shadows = [None] * count
+    if tuple(config.shadow_opacity) != (0.0, 0.0):  # drawn only when asked for, as the squash
+        light = rng.uniform(0.0, 2 * math.pi)  # one light per scene: every shadow falls the same way
+        reach = rng.uniform(0.0, config.shadow_offset, count).tolist()
+        opacities = rng.uniform(*config.shadow_opacity, count).tolist()
+        shadows = [(math.cos(light) * r, math.sin(light) * r, o) for r, o in zip(reach, opacities)]
     gains = [None] * count
     if config.item_colour_jitter:  # a brightness x a per-channel gain, as diagonal matrices
         jitter = config.item_colour_jitter
@@ -336,6 +383,9 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
             continue
         if blended[k]:
             obj.alpha = cv2.GaussianBlur(obj.mask.astype(np.float32), (0, 0), rng.uniform(0.5, 1.5))
+        if shadows[k] is not None:
+            ux, uy, opacity = shadows[k]
+            obj.shadow = (ux * longer, uy * longer, max(0.5, config.shadow_softness * longer), opacity)
         objects.append(obj)
     # a varied base was made for this scene alone: painted on, not copied
     return drop_occluded(base, objects, config.min_visible_fraction, grid, base_is_own=config.vary_bases)

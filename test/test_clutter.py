@@ -114,6 +114,47 @@ def test_a_squash_shortens_each_items_rows_and_keeps_its_columns():
             ClutterConfig(squash_range=bad)
 
 
+def test_shadows_darken_what_lies_beneath_and_never_the_labels_or_the_items_on_top():
+    # constructed: a square on a grey base, its shadow shifted right by 10 px, blurred by 2 px,
+    # opacity 0.5. Far from it the base is untouched; under the shifted square's interior (not
+    # under the square itself) the base is halved; the square keeps its own colour.
+    base = np.full((60, 80, 3), 200, np.uint8)
+    obj = square(1, 20, 20, 20)
+    obj.shadow = (10.0, 0.0, 2.0, 0.5)
+    image, class_labels, _ = compose(base, [obj])
+    plain, plain_labels, _ = compose(base, [square(1, 20, 20, 20)])
+    np.testing.assert_array_equal(class_labels, plain_labels)
+    np.testing.assert_array_equal(image[20:40, 20:40], plain[20:40, 20:40])  # the item is painted over its shadow
+    core = image[26:34, 40:44].astype(int)  # 3 sigma inside the shifted square, right of the item
+    assert np.all(np.abs(core - 100) <= 1), "the shadow's core: the base at half its light"
+    assert np.all(image[:, :12] == 200) and np.all(image[:12] == 200) and np.all(image[:, 60:] == 200)
+    assert np.all(image <= plain), "a shadow only darkens"
+    # synthesised: the same objects' labels with and without shadows; items on top keep their
+    # colours exactly where no later item's shadow falls, and the background only darkens
+    bank = solid_bank()
+    shadowed = replace(CONFIG, shadow_opacity=(0.4, 0.7))
+    darkened = 0
+    for seed in range(5):
+        scene = synthesise(bank, BASES, np.random.default_rng(seed), shadowed)
+        again = compose(BASES[0], [replace(o, shadow=None) for o in scene.objects])
+        np.testing.assert_array_equal(scene.class_labels, again[1])
+        np.testing.assert_array_equal(scene.instance_labels, again[2])
+        assert np.all(scene.image <= again[0])
+        top = scene.instance_labels == len(scene.objects)
+        np.testing.assert_array_equal(scene.image[top], again[0][top])
+        darkened += int((scene.image[scene.class_labels == 0] < BASE_COLOUR).any(axis=1).sum())
+        assert all(o.shadow is not None and 0.4 <= o.shadow[3] <= 0.7 for o in scene.objects)
+    assert darkened > 1000, "the shadows reached the tote floor"
+    # no shadows asked for: the stream is the one it was (no extra draws)
+    a = synthesise(bank, BASES, np.random.default_rng(7), CONFIG)
+    b = synthesise(bank, BASES, np.random.default_rng(7), replace(CONFIG, shadow_opacity=(0.0, 0.0)))
+    np.testing.assert_array_equal(a.image, b.image)
+    for bad in ({"shadow_opacity": (0.7, 0.4)}, {"shadow_opacity": (0.0, 1.5)}, {"shadow_opacity": (0.5,)},
+                {"shadow_softness": 0.0}, {"shadow_offset": -0.1}):
+        with pytest.raises(ValueError, match="shadow_"):
+            ClutterConfig(**bad)
+
+
 def square(class_id, x, y, size, colour_class=None):
     return PastedObject(class_id, x, y, np.ones((size, size), np.uint8),
                         np.full((size, size, 3), COLOURS[colour_class or class_id], np.uint8), size * size)
