@@ -66,9 +66,13 @@ tutor: env
 	$(VENV)/bin/train_tutor --data $(DATA) --minutes 40 --samples 6000 --backbone resnet18 \
 	  --out quickseg_ros/data/tutor.pt
 
-# Pretrain the shipped child start on `known` items only, from the shipped tutor (about 27 minutes).
+# Pretrain the shipped child starts on `known` items only: the default child's (ResNet-18 at half
+# width, from scratch, about 31 minutes), then a ResNet-18 child's (from the shipped tutor's
+# backbone, about 27 minutes).
 child_start: env
-	$(VENV)/bin/pretrain_child --data $(DATA) --minutes 25 --out quickseg_ros/data/child_start.pt
+	$(VENV)/bin/pretrain_child --data $(DATA) --minutes 30 --out quickseg_ros/data/child_start.pt
+	$(VENV)/bin/pretrain_child --data $(DATA) --minutes 25 --backbone resnet18 --head-channels 128 \
+		--out quickseg_ros/data/child_start_resnet18.pt
 
 clean:
 	rm -rf $(BUILD)

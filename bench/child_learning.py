@@ -53,7 +53,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.annotator import MASK_THRESHOLD, Annotator  # noqa: E402
-from quickseg_ros.child import (EDGE_RADIUS, SHIPPED_START, SMOOTHING_SIGMA, ChildConfig, ChildModel,  # noqa: E402
+from quickseg_ros.child import (EDGE_RADIUS, SHIPPED_START, SHIPPED_STARTS, SMOOTHING_SIGMA, ChildConfig, ChildModel,  # noqa: E402
                                 ChildTrainer, ScaledDetectors,
                                 apparent_size_ratio, class_probabilities, detection_input_size, network_logits,
                                 scale_at_distance)
@@ -78,7 +78,14 @@ TRAIN_SIZE = (320, 240)
 BATCH = 4
 CHILD_DEFAULTS = ChildConfig()  # the product's, as the quick curve trains and its setup line says
 DEFAULT_LR = CHILD_DEFAULTS.learning_rate  # Table IV sets the paper's two
-QUICK_SETUP = (f"child ResNet-18 started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
+BACKBONE_NAMES = {"resnet18": "ResNet-18", "resnet18_half": "ResNet-18 at half width", "resnet34": "ResNet-34",
+                  "resnet50": "ResNet-50"}
+# until 2026-12-18 the defaults' child was a ResNet-18 with a head of 128 channels, and the setups
+# of its runs (the cache keys of the paired defaults among them) named it "child ResNet-18"
+QUICK_SETUP = (f"child {BACKBONE_NAMES.get(CHILD_DEFAULTS.backbone, CHILD_DEFAULTS.backbone)}"
+               + ("" if (CHILD_DEFAULTS.backbone, CHILD_DEFAULTS.head_channels) == ("resnet18", 128) else
+                  f", head of {CHILD_DEFAULTS.head_channels} channels,")
+               + f" started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
                + ("all stages learning" if not CHILD_DEFAULTS.frozen_stages else f"stem + "
                   f"{CHILD_DEFAULTS.frozen_stages} backbone stage{'s' * (CHILD_DEFAULTS.frozen_stages > 1)} frozen")
                + f", lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
@@ -106,7 +113,10 @@ CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # The child's design choices the brief asks the numbers to make, one change from a baseline
 # per row (the defaults before this table chose frozen_stages 0). Runs of one choice are
 # reported side by side: the baseline's runs show the noise.
-CHOICE_BASELINE = {"frozen_stages": 1}
+# The table was made with a ResNet-18 child (the default until 2026-12-18, fourteenth): its
+# rows keep that shape, and its starts are the tutor and the ResNet-18 child start.
+CHOICE_BASELINE = {"frozen_stages": 1, "backbone": "resnet18", "head_channels": 128}
+RESNET18_START = SHIPPED_STARTS[("resnet18", 128)]
 CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fields])
     ("baseline", {}, SHIPPED_TUTOR),
     ("no tutor start (backbone from scratch)", {}, None),
@@ -120,17 +130,17 @@ CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fiel
     ("head_channels 64 and head from the tutor, all stages learn",
      {"frozen_stages": 0, "head_channels": 64, "start_head": True}, SHIPPED_TUTOR),
     ("start pretrained on the known items (child_start.pt: backbone + head), all stages learn",
-     {"frozen_stages": 0}, SHIPPED_START),
+     {"frozen_stages": 0}, RESNET18_START),
     ("learning_rate 0.02, all stages learn", {"frozen_stages": 0, "learning_rate": 0.02}, SHIPPED_TUTOR),
     ("learning_rate 0.04, all stages learn", {"frozen_stages": 0, "learning_rate": 0.04}, SHIPPED_TUTOR),
     ("scale_range 0.4-1.3 (wider), all stages learn", {"frozen_stages": 0}, SHIPPED_TUTOR,
      {"scale_range": (0.4, 1.3)}),
     ("start pretrained on the known items and learning_rate 0.02, all stages learn",
-     {"frozen_stages": 0, "learning_rate": 0.02}, SHIPPED_START),
+     {"frozen_stages": 0, "learning_rate": 0.02}, RESNET18_START),
     ("start pretrained on the known items, half the pasted items' edges blended, all stages learn",
-     {"frozen_stages": 0}, SHIPPED_START, {"edge_blend_fraction": 0.5}),
+     {"frozen_stages": 0}, RESNET18_START, {"edge_blend_fraction": 0.5}),
     ("start pretrained on the known items, every pasted item's edge blended, all stages learn",
-     {"frozen_stages": 0}, SHIPPED_START, {"edge_blend_fraction": 1.0}),
+     {"frozen_stages": 0}, RESNET18_START, {"edge_blend_fraction": 1.0}),
 ]
 
 
@@ -388,6 +398,27 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
                                   [(i.class_id, i.box) for i in detection.instances])
                 cv2.imwrite(str(RESULTS / f"child_detections_{name}_{k}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
     out.setdefault("instances", {})[name] = results
+
+
+def variant_instance_lines(tried: dict, defaults: dict) -> list[str]:
+    """The report's lines on a tried setting's instances at the detection scale, beside the
+    defaults' quick child's (the instances phase's, measured on its own day: latencies of two
+    days compare only roughly on these machines)."""
+    lines = []
+    for name, measured in tried.items():
+        def said(found):
+            mosaic, components = found["mosaic"], found.get("connected_components")
+            text = (f"mask AP50 {mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / "
+                    f"{mosaic['latency_ms_p90']:.0f} ms p50 / p90 with the tutor's boxes")
+            if components:
+                text += (f"; split by connected components mask AP50 {components['mask_ap50']:.1f}, "
+                         f"{components['latency_ms_p50']:.0f} / {components['latency_ms_p90']:.0f} ms")
+            return text
+        line = f"Its instances on {name} at scale {measured.get('detection_scale', '?')}: {said(measured)}"
+        if name in defaults and "mosaic" in defaults[name]:
+            line += f"; the defaults' quick child's (the instances phase): {said(defaults[name])}"
+        lines += [line + ".", ""]
+    return lines
 
 
 def error_analysis(child: ChildModel, scenes) -> dict:
@@ -675,7 +706,8 @@ def write_report(results: dict) -> None:
             lines += side_by_side(quick, before["rows"], with_images, with_images)
             lines.append("")
         for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
-            lines += [f"Tried and not kept: {variant['setup']}, same stream and seed (its images seen beside; "
+            verdict = f"Tried and kept ({variant['kept']})" if variant.get("kept") else "Tried and not kept"
+            lines += [f"{verdict}: {variant['setup']}, same stream and seed (its images seen beside; "
                       "in brackets the novel items only; after the slash at the cell's detection scale, where it "
                       "was measured):", "",
                       "| test set | minutes | mIoU of the defaults (their newest run) | mIoU tried, images |",
@@ -683,6 +715,7 @@ def write_report(results: dict) -> None:
 
             lines += side_by_side(quick, variant["rows"], both_sizes, with_images)
             lines.append("")
+            lines += variant_instance_lines(variant.get("instances", {}), results.get("instances", {}))
         for name, rows in quick.items():
             last = rows[-1]
             scaled = last.get("at_detection_size", {}).get("per_item")
@@ -1058,7 +1091,7 @@ def main(argv=None) -> int:
         if not args.start.is_file():
             parser.error(f"--start {args.start}: no such checkpoint")
         try:  # a start that cannot load or does not fit stops here, not after the teaching
-            ChildTrainer(ChildConfig(), {1: "probe"}, start_checkpoint=args.start)
+            ChildTrainer(ChildConfig(**child_variant), {1: "probe"}, start_checkpoint=args.start)
         except (CheckpointError, ValueError) as error:
             parser.error(f"--start {args.start}: {error}")
     if args.phases == "report":
@@ -1164,15 +1197,25 @@ def main(argv=None) -> int:
     if "quick" in phases and (variant or child_variant or args.start):
         marks = [60 * float(m) for m in args.quick_minutes.split(",")]
         setup = f"{QUICK_SETUP}, {change_description(variant, child_variant, args.start)}"
+        # the same setting run again on other cells adds to its rows; on the same cells it replaces them
+        earlier = [v for v in results.get("quick_variants", []) if v["setup"] == setup]
         results["quick_variants"] = [v for v in results.get("quick_variants", []) if v["setup"] != setup]
-        tried = {"setup": setup, "rows": {}}
+        tried = earlier[-1] if earlier else {"setup": setup, "rows": {}}
         results["quick_variants"].append(tried)
         for name, (items, scenes, _) in cells.items():
-            rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases, {name: scenes},
-                             clutter_options=variant, child_options=child_variant,
-                             detection_sizes=detection_sizes_of(name),
-                             start=args.start or SHIPPED_START)
+            rows, _, trainer = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases,
+                                   {name: scenes}, clutter_options=variant, child_options=child_variant,
+                                   detection_sizes=detection_sizes_of(name), start=args.start or SHIPPED_START,
+                                   keep_model=True)
             tried["rows"][name] = [cell_row(r, name, novel_items) for r in rows]
+            # its instances and detection time too: a change may buy speed (a lighter child) at a cost in labels
+            folder = CHILD_DIR / "variant" / name
+            for old in folder.glob("child_*.pt"):
+                old.unlink()
+            scale = DETECTION_SCALES[name]
+            instance_quality(ChildModel.load(trainer.save(folder), detection_input_size(TRAIN_SIZE, scale)), tutor,
+                             name, scenes, tried, pictures=False, ways=("mosaic", "connected_components"))
+            tried["instances"][name]["detection_scale"] = scale
             write_report(results)
         phases = [p for p in phases if p not in ("quick", "instances")]
     if "quick" in phases:

@@ -3,9 +3,9 @@ child_trainer:
   ros__parameters:
     checkpoint_dir: ""         # empty = $QUICKSEG_HOME/checkpoints
     store_dir: ""              # empty = $QUICKSEG_HOME/store; "none" = live annotated_images only
-    start_checkpoint: ""       # a new child starts from this child start or tutor; empty = shipped child start
-    backbone: resnet18
-    head_channels: 128
+    start_checkpoint: ""       # a new child starts from this child start or tutor; empty = the shipped start of this shape
+    backbone: resnet18_half    # ResNet-18 at half width; resnet18 (with head_channels 128) has a shipped start too
+    head_channels: 64
     width: 320
     height: 240
     batch_size: 4

@@ -24,13 +24,33 @@ from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_chec
 
 CHILD_FORMAT = "quickseg-child"
 START_FORMAT = "quickseg-child-start"  # backbone + head pretrained on known items (child_pretraining.py)
-SHIPPED_START = Path(__file__).resolve().parent / "data" / "child_start.pt"
+SHIPPED_START = Path(__file__).resolve().parent / "data" / "child_start.pt"  # for the default child
+# the shipped starts, by the child shape each fits (backbone, head channels)
+SHIPPED_STARTS = {("resnet18_half", 64): SHIPPED_START,
+                  ("resnet18", 128): SHIPPED_START.with_name("child_start_resnet18.pt")}
+
+
+def shipped_start(backbone: str, head_channels: int) -> Path:
+    """The shipped child start that fits a child of this backbone and head width; another shape
+    needs its own (``pretrain_child --backbone ... --head-channels ...``)."""
+    path = SHIPPED_STARTS.get((backbone, int(head_channels)))
+    if path is None:
+        shapes = ", ".join(f"{b} with {c} head channels" for b, c in SHIPPED_STARTS)
+        raise CheckpointError(f"no child start ships for a {backbone} child with {head_channels} head channels "
+                              f"(they fit: {shapes}); make one with pretrain_child --backbone {backbone} "
+                              f"--head-channels {head_channels} and give it as start_checkpoint")
+    return path
 
 
 @dataclass
 class ChildConfig:
-    backbone: str = "resnet18"
-    head_channels: int = 128
+    # ResNet-18 at half width (32-256 channels) with a head of 64 channels, started from a start
+    # pretrained on the known items from scratch: on the 2-core AVX2 machine it trained 4x the
+    # images of ResNet-18 + a 128-channel head in 10 minutes (23 against 5.8 images/s) and led
+    # the rendered tote by 62.7 against 55.6 mIoU at its detection scale, its whole detection
+    # 99 ms split by connected components (bench/HISTORY.md, 2026-12-18, fourteenth)
+    backbone: str = "resnet18_half"
+    head_channels: int = 64
     train_size: tuple[int, int] = (320, 240)  # width, height of training images
     batch_size: int = 4
     learning_rate: float = 0.01

@@ -1,12 +1,13 @@
 """Pretrain the child's start on `known` items: a better start for every new child.
 
-    pretrain_child --data ../shared/data --minutes 25 --out quickseg_ros/data/child_start.pt
+    pretrain_child --data ../shared/data --minutes 30 --out quickseg_ros/data/child_start.pt
 
-The tutor's backbone knows items from background; a child must also tell items apart. This
-trains the child's own network (backbone + the paper's head) on the product's stream (single
-item images and clutter scenes at 1:3, the same synthesis) to segment the `known` items one
-class each, from the tutor's backbone, with their exact masks. Only the backbone and head are
-kept: a cell's child starts from them with a fresh classifier for its own items. Plain Python.
+A child must tell items apart, not only item from background. This trains the child's own
+network (backbone + the paper's head) on the product's stream (single item images and clutter
+scenes at 1:3, the same synthesis) to segment the `known` items one class each, with their
+exact masks: the default child (ResNet-18 at half width) from scratch, a ResNet-18 child from
+the tutor's backbone (``--backbone resnet18 --head-channels 128``). Only the backbone and head
+are kept: a cell's child starts from them with a fresh classifier for its own items. Plain Python.
 """
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from .child import START_FORMAT, ChildConfig, ChildTrainer
 from .clutter import ClutterConfig, ClutterWorkers, ItemView
 from .plots import save_curves
 from .progress import Progress
-from .tutor import SHIPPED_TUTOR, half_precision, save_checkpoint_atomically, training_metadata
+from .networks import BACKBONES
+from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, SHIPPED_TUTOR, CheckpointError, half_precision, load_checkpoint, save_checkpoint_atomically, training_metadata
 from .training_stream import BatchMixer
 from .tutor_data import (empty_platforms, load_backgrounds, load_photo_cutouts, load_split, load_views,
                          platform_composite)
@@ -53,11 +55,14 @@ def known_item_images(data_root: Path, items: Sequence[str], composites_per_item
     return images
 
 
-def pretraining_config() -> ChildConfig:
+def pretraining_config(backbone: str = ChildConfig.backbone,
+                       head_channels: int = ChildConfig.head_channels) -> ChildConfig:
     """The child's defaults, but every backbone stage learning, as when the shipped start was
     made: it starts from the tutor's backbone, which knows item from background only (a cell's
-    child, started from this start, freezes the stem and first stage: ChildConfig.frozen_stages)."""
-    return ChildConfig(frozen_stages=0)
+    child, started from this start, freezes the stem and first stage: ChildConfig.frozen_stages).
+    Another backbone or head width makes a start for a child of that shape (a lighter one for a
+    cell whose detection must be faster)."""
+    return ChildConfig(backbone=backbone, head_channels=head_channels, frozen_stages=0)
 
 
 def training_bases(data_root: Path, size) -> list[np.ndarray]:
@@ -114,21 +119,38 @@ def main(argv=None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     parser.add_argument("--out", type=Path, default=Path("child_start.pt"))
-    parser.add_argument("--minutes", type=float, default=25.0, help="wall-clock training budget")
-    parser.add_argument("--tutor", type=Path, default=SHIPPED_TUTOR, help="whose backbone to start from")
+    parser.add_argument("--minutes", type=float, default=30.0, help="wall-clock training budget")
+    parser.add_argument("--tutor", default="auto",
+                        help="whose backbone to start from (a tutor of the child's backbone), 'none': from scratch, "
+                             "or 'auto': the shipped tutor where its backbone is the child's, else from scratch")
+    parser.add_argument("--backbone", default=ChildConfig.backbone, choices=sorted(BACKBONES),
+                        help="the child's backbone (children started from this start must have it too)")
+    parser.add_argument("--head-channels", type=int, default=ChildConfig.head_channels,
+                        help="width of the paper's head")
     parser.add_argument("--seed", type=int, default=0)
     options = parser.parse_args(argv)
+    if options.head_channels < 1:
+        parser.error(f"--head-channels must be positive, got {options.head_channels}")
+    config = pretraining_config(options.backbone, options.head_channels)
+    if options.tutor.lower() == "auto":
+        tutor_backbone = load_checkpoint(SHIPPED_TUTOR, TUTOR_FORMAT)["architecture"]["backbone"]
+        tutor = SHIPPED_TUTOR if tutor_backbone == options.backbone else None
+    else:
+        tutor = None if options.tutor.lower() == "none" else Path(options.tutor)
+    try:  # a tutor that cannot start this child is refused before the minutes of loading and training
+        ChildTrainer(config, {1: "probe"}, start_checkpoint=tutor)
+    except (CheckpointError, ValueError) as error:
+        parser.error(f"--tutor {options.tutor}: {error}")
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    config = pretraining_config()
     known = load_split(options.data)["known"]
     images = known_item_images(options.data, known, seed=options.seed)
     print(f"child pretraining on {len(images)} known items, {sum(map(len, images.values()))} single-item images",
           flush=True)
     trainer, history = pretrain(images, training_bases(options.data, config.train_size), options.minutes, config,
-                                options.tutor, options.seed)
+                                tutor, options.seed)
     description = {"items": "known only (arc2017/split.json)", "known_items": sorted(images),
                    "single_images": sum(map(len, images.values())), "minutes": options.minutes,
-                   "started_from": options.tutor.name}
+                   "started_from": tutor.name if tutor else "scratch (no tutor)"}
     save_checkpoint_atomically(start_payload(trainer, description, history), options.out)
     print(f"wrote {options.out} ({options.out.stat().st_size / 1e6:.1f} MB)")
     curve = options.out.with_name(options.out.stem + "_training.png")

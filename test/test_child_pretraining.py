@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from quickseg_ros.child import SHIPPED_START, START_FORMAT, ChildConfig, ChildTrainer
+from quickseg_ros.child import SHIPPED_START, SHIPPED_STARTS, START_FORMAT, ChildConfig, ChildTrainer, shipped_start
 from quickseg_ros.child_pretraining import (HELD_OUT_BACKGROUNDS, known_item_images, pretrain, pretraining_config,
                                             start_payload, training_bases)
-from quickseg_ros.tutor import CheckpointError, load_checkpoint, save_checkpoint_atomically
+from quickseg_ros.tutor import SHIPPED_TUTOR, CheckpointError, load_checkpoint, save_checkpoint_atomically
 from quickseg_ros.tutor_data import load_split
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -88,18 +88,30 @@ def test_start_keeps_backbone_and_head_and_a_new_child_gets_a_classifier_of_its_
                      start_checkpoint=tmp_path / "start.pt")
 
 
-def test_shipped_start_is_small_loads_safely_and_saw_known_items_only():
-    assert SHIPPED_START.is_file(), "quickseg_ros/data/child_start.pt must ship with the package"
-    assert SHIPPED_START.stat().st_size <= 25 * 1024 * 1024
-    payload = load_checkpoint(SHIPPED_START, START_FORMAT)
-    assert payload["architecture"]["backbone"] == ChildConfig().backbone
-    assert payload["architecture"]["head_channels"] == ChildConfig().head_channels
+@pytest.mark.parametrize("backbone, head_channels", sorted(SHIPPED_STARTS))
+def test_shipped_starts_are_small_load_safely_and_saw_known_items_only(backbone, head_channels):
+    path = shipped_start(backbone, head_channels)
+    assert path.is_file(), f"quickseg_ros/data/{path.name} must ship with the package"
+    assert path.stat().st_size <= 25 * 1024 * 1024
+    payload = load_checkpoint(path, START_FORMAT)
+    assert payload["architecture"]["backbone"] == backbone
+    assert payload["architecture"]["head_channels"] == head_channels
     trained_on = set(payload["metadata"]["training_data"]["known_items"])
     if (DATA / "arc2017").is_dir():
         split = load_split(DATA)
         assert trained_on and trained_on <= set(split["known"]) and not trained_on & set(split["novel"])
-    child = ChildTrainer(ChildConfig(), {1: "novel item"}, start_checkpoint=SHIPPED_START)
+    child = ChildTrainer(ChildConfig(backbone=backbone, head_channels=head_channels), {1: "novel item"},
+                         start_checkpoint=path)
     assert child.model.num_classes == 2
+
+
+def test_the_default_child_has_the_default_start_and_another_shape_is_told_how_to_make_one():
+    assert shipped_start(ChildConfig().backbone, ChildConfig().head_channels) == SHIPPED_START
+    with pytest.raises(CheckpointError, match="no child start ships for a resnet50 child with 128 head channels.*"
+                                              "pretrain_child --backbone resnet50 --head-channels 128"):
+        shipped_start("resnet50", 128)
+    with pytest.raises(CheckpointError, match="no child start ships"):
+        shipped_start("resnet18", 64)  # a shipped backbone with another head width does not fit either
 
 
 @needs_data
@@ -112,8 +124,41 @@ def test_pretrain_child_command_writes_a_start_a_new_child_can_use(tmp_path, cap
     payload = load_checkpoint(tmp_path / "start.pt", START_FORMAT)
     assert payload["metadata"]["training_data"]["known_items"] == sorted(load_split(DATA)["known"])
     assert payload["metadata"]["images_seen"] > 0
+    # the default child's shape; the shipped tutor is a resnet18, so this one starts from scratch
+    assert payload["architecture"] == {"network": "Segmenter", "backbone": ChildConfig().backbone,
+                                       "head_channels": ChildConfig().head_channels}
+    assert payload["metadata"]["training_data"]["started_from"] == "scratch (no tutor)"
     assert (tmp_path / "start_training.png").stat().st_size > 1000
-    ChildTrainer(ChildConfig(), {1: "a"}, start_checkpoint=tmp_path / "start.pt")
+    child = ChildTrainer(ChildConfig(), {1: "a"}, start_checkpoint=tmp_path / "start.pt")
+    started = {k: v.float() for k, v in payload["state_dict"].items()}
+    for name, value in child.model.state_dict().items():  # every part but the new classifier came from the start
+        if not name.startswith("classifier."):
+            assert torch.equal(value.float(), started[name]), name
+
+
+@needs_data
+def test_pretrain_child_makes_a_start_of_another_shape_from_the_tutor_that_fits_it(tmp_path, capsys):
+    from quickseg_ros.child_pretraining import main
+
+    out = tmp_path / "resnet18.pt"
+    # the shipped tutor's backbone is a resnet18: it cannot start a half-width child, said before any training
+    with pytest.raises(SystemExit):
+        main(["--data", str(DATA), "--minutes", "0.05", "--backbone", "resnet18_half", "--tutor", str(SHIPPED_TUTOR),
+              "--out", str(out)])
+    assert "has a resnet18 backbone, the child a resnet18_half" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--data", str(DATA), "--minutes", "0.05", "--head-channels", "0", "--out", str(out)])
+    assert "--head-channels must be positive" in capsys.readouterr().err
+    assert not out.exists()
+
+    main(["--data", str(DATA), "--minutes", "0.05", "--backbone", "resnet18", "--head-channels", "128",
+          "--out", str(out)])
+    payload = load_checkpoint(out, START_FORMAT)
+    assert payload["architecture"] == {"network": "Segmenter", "backbone": "resnet18", "head_channels": 128}
+    assert payload["metadata"]["training_data"]["started_from"] == SHIPPED_TUTOR.name
+    ChildTrainer(ChildConfig(backbone="resnet18", head_channels=128), {1: "a"}, start_checkpoint=out)
+    with pytest.raises(CheckpointError, match="resnet18 backbone, the child a resnet18_half"):
+        ChildTrainer(ChildConfig(), {1: "a"}, start_checkpoint=out)
 
 
 def test_a_start_of_another_kind_is_refused_with_the_formats_it_may_be(tmp_path):

@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
 
-from ..child import SHIPPED_START, ChildConfig, ChildModel, ChildTrainer
+from ..child import ChildConfig, ChildModel, ChildTrainer, shipped_start
 from ..child_eval import Confusion
 from ..clutter import Scene
 from ..image_conversion import ImageConversionError, image_msg_to_array
@@ -71,13 +71,15 @@ class ChildTrainerNode(Node):
         store_dir = declare(self, "store_dir", "", "Item store read at start; empty = $QUICKSEG_HOME/store; "
                                                     "'none' = only live annotated_images")
         start = declare(self, "start_checkpoint", "", "What a new child starts from: a child start (backbone + "
-                                                       "head) or a tutor (backbone); empty = the shipped child start")
+                                                       "head) or a tutor (backbone); empty = the shipped child "
+                                                       "start of the child's backbone and head width")
         self.precision = declare(self, "precision", "auto", "Training precision: bf16 autocast, fp32, or auto = "
                                  "bf16 where the CPU computes it (AVX512-BF16, AMX), fp32 elsewhere (emulated "
                                  "bf16 is about 10x slower)")
         self.config = ChildConfig(
-            backbone=declare(self, "backbone", "resnet18", "Child backbone (the start checkpoint's)"),
-            head_channels=int(declare(self, "head_channels", 128, "Channels of the paper's head")),
+            backbone=declare(self, "backbone", ChildConfig.backbone, "Child backbone (the start checkpoint's)"),
+            head_channels=int(declare(self, "head_channels", ChildConfig.head_channels,
+                                      "Channels of the paper's head (the start checkpoint's)")),
             train_size=(int(declare(self, "width", 320, "Training width")),
                         int(declare(self, "height", 240, "Training height"))),
             batch_size=int(declare(self, "batch_size", 4, "Images per SGD step")),
@@ -120,7 +122,7 @@ class ChildTrainerNode(Node):
             leftover.unlink(missing_ok=True)
         self.trainer, resumed = newest_loadable_checkpoint(self.checkpoint_dir, self.get_logger(), self.config.bf16)
         if self.trainer is None:
-            start_path = Path(start) if start else SHIPPED_START
+            start_path = Path(start) if start else shipped_start(self.config.backbone, self.config.head_channels)
             self.trainer = ChildTrainer(self.config, {}, start_checkpoint=start_path)
             self.get_logger().info(f"new child ({self.config.backbone}) started from '{start_path.name}'")
         else:
