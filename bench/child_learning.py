@@ -400,23 +400,27 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
     out.setdefault("instances", {})[name] = results
 
 
+def instances_said(found: dict) -> str:
+    """One test set's instance_quality results in words: mask AP50 and detection time of the
+    tutor's boxes on the mosaic and, where measured, of the connected-components split."""
+    mosaic, components = found["mosaic"], found.get("connected_components")
+    text = (f"mask AP50 {mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / "
+            f"{mosaic['latency_ms_p90']:.0f} ms p50 / p90 with the tutor's boxes")
+    if components:
+        text += (f"; split by connected components mask AP50 {components['mask_ap50']:.1f}, "
+                 f"{components['latency_ms_p50']:.0f} / {components['latency_ms_p90']:.0f} ms")
+    return text
+
+
 def variant_instance_lines(tried: dict, defaults: dict) -> list[str]:
     """The report's lines on a tried setting's instances at the detection scale, beside the
     defaults' quick child's (the instances phase's, measured on its own day: latencies of two
     days compare only roughly on these machines)."""
     lines = []
     for name, measured in tried.items():
-        def said(found):
-            mosaic, components = found["mosaic"], found.get("connected_components")
-            text = (f"mask AP50 {mosaic['mask_ap50']:.1f}, {mosaic['latency_ms_p50']:.0f} / "
-                    f"{mosaic['latency_ms_p90']:.0f} ms p50 / p90 with the tutor's boxes")
-            if components:
-                text += (f"; split by connected components mask AP50 {components['mask_ap50']:.1f}, "
-                         f"{components['latency_ms_p50']:.0f} / {components['latency_ms_p90']:.0f} ms")
-            return text
-        line = f"Its instances on {name} at scale {measured.get('detection_scale', '?')}: {said(measured)}"
+        line = f"Its instances on {name} at scale {measured.get('detection_scale', '?')}: {instances_said(measured)}"
         if name in defaults and "mosaic" in defaults[name]:
-            line += f"; the defaults' quick child's (the instances phase): {said(defaults[name])}"
+            line += f"; the defaults' quick child's (the instances phase): {instances_said(defaults[name])}"
         lines += [line + ".", ""]
     return lines
 

@@ -25,7 +25,8 @@ from .clutter import ClutterConfig, ClutterWorkers, ItemView
 from .plots import save_curves
 from .progress import Progress
 from .networks import BACKBONES
-from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, SHIPPED_TUTOR, CheckpointError, half_precision, load_checkpoint, save_checkpoint_atomically, training_metadata
+from .tutor import (CHECKPOINT_FORMAT as TUTOR_FORMAT, SHIPPED_TUTOR, half_precision, load_checkpoint,
+                    save_checkpoint_atomically, training_metadata)
 from .training_stream import BatchMixer
 from .tutor_data import (empty_platforms, load_backgrounds, load_photo_cutouts, load_split, load_views,
                          platform_composite)
@@ -57,11 +58,11 @@ def known_item_images(data_root: Path, items: Sequence[str], composites_per_item
 
 def pretraining_config(backbone: str = ChildConfig.backbone,
                        head_channels: int = ChildConfig.head_channels) -> ChildConfig:
-    """The child's defaults, but every backbone stage learning, as when the shipped start was
-    made: it starts from the tutor's backbone, which knows item from background only (a cell's
-    child, started from this start, freezes the stem and first stage: ChildConfig.frozen_stages).
-    Another backbone or head width makes a start for a child of that shape (a lighter one for a
-    cell whose detection must be faster)."""
+    """The child's defaults, but every backbone stage learning, as when the shipped starts were
+    made: from scratch or from the tutor's backbone, which knows item from background only (a
+    cell's child, started from this start, freezes the stem and first stage:
+    ChildConfig.frozen_stages). Another backbone or head width makes a start for a child of
+    that shape."""
     return ChildConfig(backbone=backbone, head_channels=head_channels, frozen_stages=0)
 
 
@@ -139,7 +140,7 @@ def main(argv=None) -> None:
         tutor = None if options.tutor.lower() == "none" else Path(options.tutor)
     try:  # a tutor that cannot start this child is refused before the minutes of loading and training
         ChildTrainer(config, {1: "probe"}, start_checkpoint=tutor)
-    except (CheckpointError, ValueError) as error:
+    except ValueError as error:  # a CheckpointError among them: missing, corrupt, another backbone
         parser.error(f"--tutor {options.tutor}: {error}")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     known = load_split(options.data)["known"]

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -23,14 +24,14 @@ from std_srvs.srv import Trigger
 from conftest import RosGraph, call_service, wait_until
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
 from quickseg_msgs.srv import ListItems, TeachItem
-from quickseg_ros.child import ChildTrainer
+from quickseg_ros.child import SHIPPED_STARTS, START_FORMAT, ChildTrainer
 from quickseg_ros.image_conversion import array_to_image_msg
 from quickseg_ros.item_store import AnnotatedRecord, ItemStore
 from quickseg_ros.nodes.child_trainer import ChildTrainerNode
 from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
 from quickseg_ros.recording import SAMPLE_RECORDING, load_recording
 from quickseg_ros.ros_helpers import latched_qos, reliable_qos
-from quickseg_ros.tutor import CheckpointError
+from quickseg_ros.tutor import CheckpointError, load_checkpoint
 
 BIN = Path(sys.executable).parent
 KILLS = int(os.environ.get("QUICKSEG_KILLS", "20"))  # more for a stress run
@@ -384,6 +385,20 @@ def test_a_save_that_times_out_says_so_and_the_write_still_comes(ros, tmp_path):
     assert wait_until(lambda: checkpoints and checkpoints[-1].model_version >= 1, timeout=60), \
         "the timed-out request was never written"
     assert list((tmp_path / "checkpoints").glob("child_*.pt"))
+
+
+def test_a_new_child_takes_the_shipped_start_of_its_shape_and_a_shape_with_none_is_refused(ros, tmp_path):
+    common = [Parameter("store_dir", value="none"), Parameter("width", value=64), Parameter("height", value=48)]
+    resnet18 = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
+        *common, Parameter("checkpoint_dir", value=str(tmp_path / "resnet18")),
+        Parameter("backbone", value="resnet18"), Parameter("head_channels", value=128)]))
+    started = load_checkpoint(SHIPPED_STARTS[("resnet18", 128)], START_FORMAT)["state_dict"]
+    weight = "backbone.stem.0.weight"
+    assert torch.equal(resnet18.trainer.model.state_dict()[weight].float(), started[weight].float())
+    with pytest.raises(CheckpointError, match="no child start ships for a resnet18 child with 64 head channels"):
+        ChildTrainerNode(context=ros.context, namespace="none_ships", parameter_overrides=[
+            *common, Parameter("checkpoint_dir", value=str(tmp_path / "none")),
+            Parameter("backbone", value="resnet18"), Parameter("head_channels", value=64)])
 
 
 @pytest.mark.parametrize("value", [0.0, -1.0, float("nan"), 7200.0])
