@@ -10,7 +10,7 @@ throughput and detection latency. Writes bench/results/child.md, child.json and 
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
                                    [--choice-minutes 4] [--choice-rows all]
                                    [--cells rendered_tote,novel_clutter] [--variant FIELD=YAML] [--start CHECKPOINT]
-                                   [--paired-images 1700,3500] [--seed 0]
+                                   [--paired-images 5000,10000] [--seed 0]
 
 Teaching is the product's: the shipped tutor labels single-item images, its gate decides, and
 only accepted (image, fused mask) pairs reach a child. The 8 rendered items are taught from
@@ -254,7 +254,7 @@ def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
 # chosen by the scales phase on the quick-learning children: the best mIoU within the 150 ms
 # detection budget. The novel piles: 1 by geometry (TEACH_PIXELS_PER_METRE).
 DETECTION_SCALES = {"rendered_tote": 1.75, "novel_clutter": 1.0}
-SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75)
+SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75, 2.0)
 
 
 def detection_sizes_of(cell: str) -> dict[str, tuple[int, int]] | None:
@@ -324,8 +324,8 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
     rows, losses, clock = [], [], 0.0
     by_images = marks_images is not None
     pending = sorted(marks_images) if by_images else sorted(marks_s)
-    progress = Progress(f"{network} lr={learning_rate} clutter={clutter}", max(pending), "images" if by_images else "s",
-                        show_rate=False)
+    progress = Progress(f"{network} lr={options['learning_rate']} clutter={clutter}", max(pending),
+                        "images" if by_images else "s", show_rate=False)
     try:
         while pending:
             for second in sorted(arrivals):
@@ -362,6 +362,9 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
 
 
 # ------------------------------------------------------------------ phases
+PICTURED_SPLIT = "connected_components"  # the detection server's default instance split
+
+
 def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, out: dict, pictures: bool = True,
                      ways=("mosaic", "mosaic_flip", "per_class_images", "connected_components")) -> None:
     """AP50 and latency of the paper's instance split (tutor boxes on the mosaic of masked
@@ -391,7 +394,7 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
         results[way] = {**average_precision_50(scenes, with_tutor, child.labels),
                         "latency_ms_p50": float(np.median(latencies)),
                         "latency_ms_p90": float(np.percentile(latencies, 90))}
-        if way == "mosaic" and pictures:
+        if way == PICTURED_SPLIT and pictures:
             for k in range(2):
                 detection = detector.detect(scenes[k].image)
                 picture = overlay(scenes[k].image, detection.class_labels, child.labels,
@@ -821,9 +824,10 @@ def write_report(results: dict) -> None:
                   "128 and the detector warmed up on each height first, as the detection server does when it "
                   "loads a child (an input shape met for the first time costs the tutor about twice as much); "
                   "beside it, the paper's one whole masked image per class in one batch, measured in the same "
-                  "run. Connected components: the detection server's `instance_split: connected_components`, "
-                  "each connected piece of a class's mask one instance scored by its mean class probability, "
-                  "no tutor pass (touching items of one class stay one instance).", "",
+                  "run. Connected components: the detection server's `instance_split: connected_components` "
+                  "(its default since 2026-12-19), each connected piece of a class's mask one instance scored "
+                  "by its mean class probability, no tutor pass (touching items of one class stay one "
+                  "instance). The pictures: the first two scenes of each test, detected that way.", "",
                   "![detections](child_detections_rendered_tote_0.png) "
                   "![detections](child_detections_novel_clutter_0.png)", ""]
     if "errors" in results:
@@ -1052,9 +1056,10 @@ def main(argv=None) -> int:
                              "defaults, e.g. 'scale_range=[0.5, 1.3]' or 'hard_pixel_fraction=0.25'; the curve "
                              "goes to the report's 'Tried' section and the quick children and curve of the "
                              "defaults stay")
-    parser.add_argument("--paired-images", default="1700,3500",
-                        help="with --phases paired: the marks, in images seen (1700 and 3500 are about 5 and "
-                             "10 minutes on this 2-core AVX2 machine); scene_scales trains to the last")
+    parser.add_argument("--paired-images", default="5000,10000",
+                        help="with --phases paired: the marks, in images seen (5000 and 10000 are about 5 and "
+                             "10 minutes of the half-width child on the 2-core AVX2 machine; the ResNet-18 "
+                             "child's runs used 1700,3500); scene_scales trains to the last")
     parser.add_argument("--seed", type=int, default=0,
                         help="with --phases paired or scene_scales: the stream's seed (the paired defaults' run "
                              "of a seed is kept and reused)")

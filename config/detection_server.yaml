@@ -10,10 +10,12 @@ detection_server:
     min_instance_pixels: 80
     box_threshold: 0.3
     tutor_mosaic: true         # one tutor pass over all classes' masked regions; false = one image per class
-    # tutor_boxes: the paper's instance split (the tutor's boxes split touching items of one class);
-    # connected_components: each connected piece of a class one instance, no tutor pass: on 2 AVX2
-    # cores it saves about a third of the detection at the same AP50 (bench/results/child.md, "Instances")
-    instance_split: tutor_boxes
+    # connected_components: each connected piece of a class one instance, no tutor pass (the tutor
+    # is not loaded); tutor_boxes: the paper's split, the tutor's boxes on the masked regions split
+    # touching items of one class. On both test sets connected components gave the better mask
+    # AP50 in every run but one, in half the time: 53.2 / 57.7 against 49.5 / 54.2, 118 / 65 ms p50
+    # against 263 / 135 on 2 AVX2 cores (tote / piles, bench/results/child.md, "Instances")
+    instance_split: connected_components
     frame_stale_s: 2.0
     # items look this many times smaller to this camera than to the turntable cameras:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);

@@ -56,7 +56,9 @@ class Cell:
             Parameter("store_dir", value=str(self.store_dir)), Parameter("width", value=160),
             Parameter("height", value=120), Parameter("rate_hz", value=20.0)]))
         self.server = self.ros.add(DetectionServer(context=ctx, parameter_overrides=[
-            Parameter("checkpoint_dir", value=str(self.checkpoints)), Parameter("camera", value="cam0")]))
+            Parameter("checkpoint_dir", value=str(self.checkpoints)), Parameter("camera", value="cam0"),
+            # the paper's split, the tutor's boxes, end to end (the default splits by connected components)
+            Parameter("instance_split", value="tutor_boxes")]))
         self.client = self.ros.node("grasp_planner")
         self.teach = self.client.create_client(TeachItem, "/teach_item")
         self.list_items = self.client.create_client(ListItems, "/list_items")
@@ -187,6 +189,7 @@ def test_two_items_taught_from_replayed_frames_are_learnt_and_detected(cell):
     with ItemStore(cell.store_dir) as store:
         assert store.labels() == {1: "composition_book", 2: "windex"}
     reply = detects(cell, ITEMS[:2])
+    assert cell.server.tutor is not None and cell.server.model.detector.split == "tutor_boxes"
     assert reply.result.model_version >= 1 and reply.result.inference_ms > 0
     assert {i.label for i in reply.result.instances} <= set(ITEMS[:2])
     class_map = image_msg_to_array(reply.result.class_labels)

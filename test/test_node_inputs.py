@@ -274,7 +274,8 @@ def test_a_test_time_flip_is_configured_at_start_and_the_flipped_child_serves(ro
     assert reply.success and (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)
 
 
-def test_connected_components_split_serves_without_a_tutor_and_a_bad_split_is_refused(ros, tmp_path):
+def test_connected_components_split_is_the_default_serves_without_a_tutor_and_a_bad_split_is_refused(ros,
+                                                                                                       tmp_path):
     import cv2
     from quickseg_ros.image_conversion import image_msg_to_array
 
@@ -293,7 +294,7 @@ def test_connected_components_split_serves_without_a_tutor_and_a_bad_split_is_re
     trainer.save(checkpoints)
     node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
         Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
-        Parameter("instance_split", value="connected_components"), Parameter("min_instance_pixels", value=20)]))
+        Parameter("min_instance_pixels", value=20)]))  # instance_split left at its default
     assert node.tutor is None and node.model.detector.split == "connected_components"
     detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
     image = np.full((48, 64, 3), 128, np.uint8)
