@@ -81,8 +81,8 @@ class DetectionServer(Node):
         self.box_threshold = float(declare(self, "box_threshold", 0.3, "Tutor box score threshold"))
         self.mosaic = bool(declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked "
                                                                "regions (CPU); false: one masked image per class"))
-        # connected_components by default: on both benchmarks' test sets its AP50 beat the tutor's
-        # boxes in every run, in half the time (bench/results/child.md, "Instances")
+        # connected_components by default: on both benchmarks' test sets its mask AP50 beat the
+        # tutor's boxes' in every run but one, in half the time (bench/results/child.md, "Instances")
         split = declare(self, "instance_split", "connected_components", "How a class's mask becomes "
                         "instances: connected_components (each connected piece one instance, no tutor "
                         "pass) or tutor_boxes (the paper's: the tutor's boxes on the masked regions "
