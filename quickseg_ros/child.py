@@ -53,7 +53,10 @@ class ChildConfig:
     head_channels: int = 64
     train_size: tuple[int, int] = (320, 240)  # width, height of training images
     batch_size: int = 4
-    learning_rate: float = 0.01
+    # 0.02 for the half-width child: paired on the rendered tote at 10000 images (about 10
+    # minutes here) it led 0.01 on three seeds, +2.3 / +1.9 / +1.7 mIoU at the detection scale;
+    # the ResNet-18 child had lost with it (bench/HISTORY.md, 2026-12-19)
+    learning_rate: float = 0.02
     momentum: float = 0.9
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations

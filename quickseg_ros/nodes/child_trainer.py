@@ -83,7 +83,7 @@ class ChildTrainerNode(Node):
             train_size=(int(declare(self, "width", 320, "Training width")),
                         int(declare(self, "height", 240, "Training height"))),
             batch_size=int(declare(self, "batch_size", 4, "Images per SGD step")),
-            learning_rate=float(declare(self, "learning_rate", 0.01, "SGD learning rate (step policy)")),
+            learning_rate=float(declare(self, "learning_rate", 0.02, "SGD learning rate (step policy)")),
             lr_step_iterations=int(declare(self, "lr_step_iterations", 2000, "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", 0.5, "Learning-rate factor at each drop")),
             lr_warmup_iterations=int(declare(self, "lr_warmup_iterations", ChildConfig.lr_warmup_iterations,
