@@ -624,18 +624,26 @@ def paired_section(pairs: list[dict]) -> list[str]:
              "dearer or cheaper must still be judged by time (the quick phase's --variant); the seconds "
              "column says what each run took. After the slash, at the cell's detection scale; in brackets the "
              "novel items only.", "",
-             "| change | seed | test set | images | defaults mIoU | changed mIoU | difference (at the detection "
-             "scale) | seconds, defaults / changed |", "|---|---|---|---|---|---|---|---|"]
+             ]
+    # the defaults move (a change kept becomes one): each pair stands under the defaults it was run against
+    groups: dict[str, list[dict]] = {}
     for pair in pairs:
-        for name, rows in pair["rows"].items():
-            for mine, theirs in zip(rows["defaults"], rows["tried"]):
-                scaled = [r.get("at_detection_size", {}).get("miou") for r in (mine, theirs)]
-                difference = theirs["miou"] - mine["miou"]
-                change = f"{difference:+.1f}" + (f" ({scaled[1] - scaled[0]:+.1f})" if None not in scaled else "")
-                lines.append(f"| {pair['setup']} | {pair['seed']} | {name} | {mine['images']} | {both_sizes(mine)} | "
-                             f"{both_sizes(theirs)} | {change} | {mine['seconds']:.0f} / {theirs['seconds']:.0f} |")
+        groups.setdefault(pair["defaults_setup"], []).append(pair)
+    for defaults_setup, group in groups.items():
+        lines += ["| change | seed | test set | images | defaults mIoU | changed mIoU | difference (at the detection "
+                  "scale) | seconds, defaults / changed |", "|---|---|---|---|---|---|---|---|"]
+        for pair in group:
+            for name, rows in pair["rows"].items():
+                for mine, theirs in zip(rows["defaults"], rows["tried"]):
+                    scaled = [r.get("at_detection_size", {}).get("miou") for r in (mine, theirs)]
+                    difference = theirs["miou"] - mine["miou"]
+                    change = f"{difference:+.1f}" + (f" ({scaled[1] - scaled[0]:+.1f})" if None not in scaled else "")
+                    lines.append(f"| {pair['setup']} | {pair['seed']} | {name} | {mine['images']} | "
+                                 f"{both_sizes(mine)} | {both_sizes(theirs)} | {change} | "
+                                 f"{mine['seconds']:.0f} / {theirs['seconds']:.0f} |")
+        lines += ["", f"The defaults of the rows above: {defaults_setup}.", ""]
     machines = sorted({p["machine"] for p in pairs})
-    lines += ["", f"Defaults: {pairs[-1]['defaults_setup']}. Machine: {'; '.join(machines)}.", ""]
+    lines += [f"Machine: {'; '.join(machines)}.", ""]
     return lines
 
 

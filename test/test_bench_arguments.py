@@ -105,6 +105,20 @@ def test_the_paired_section_gives_each_marks_difference():
     assert len(table) == 2
     assert "| +2.5 (-1.0) |" in table[0] and "| -1.0 (+2.0) |" in table[1]
     assert "| 20 / 20 |" in table[0] and "Machine: test machine." in lines[-2]
+    assert "The defaults of the rows above: the defaults." in lines
+
+
+def test_the_paired_section_puts_each_pair_under_the_defaults_it_was_run_against():
+    def pair(setup, defaults_setup):
+        row = {"images": 100, "seconds": 20.0, "miou": 40.0, "novel_miou": 35.0}
+        return {"setup": setup, "seed": 0, "marks": [100], "defaults_setup": defaults_setup, "machine": "m",
+                "rows": {"toy": {"defaults": [row], "tried": [dict(row, miou=41.0)]}}}
+    lines = child_learning.paired_section([pair("lr 0.02", "old defaults"), pair("jitter 0.5", "new defaults"),
+                                           pair("lr 0.01", "new defaults")])
+    old, new = (lines.index(f"The defaults of the rows above: {name}.") for name in ("old defaults", "new defaults"))
+    rows = [i for i, line in enumerate(lines) if line.startswith("| lr ") or line.startswith("| jitter")]
+    assert rows[0] < old < rows[1] < rows[2] < new  # the kept change's pair under the defaults it was run against
+    assert sum(line.startswith("| change |") for line in lines) == 2
 
 
 def test_the_scene_scales_phase_needs_the_rendered_tote(capsys):
