@@ -623,8 +623,7 @@ def paired_section(pairs: list[dict]) -> list[str]:
              "5-minute mIoU by up to 4 points on this machine, bench/HISTORY.md). A change that makes steps "
              "dearer or cheaper must still be judged by time (the quick phase's --variant); the seconds "
              "column says what each run took. After the slash, at the cell's detection scale; in brackets the "
-             "novel items only.", "",
-             ]
+             "novel items only.", ""]
     # the defaults move (a change kept becomes one): each pair stands under the defaults it was run against
     groups: dict[str, list[dict]] = {}
     for pair in pairs:
