@@ -71,12 +71,23 @@ def camera_info_msg(calibration: Optional[Calibration], width: int, height: int,
     return info
 
 
+# How often a spinning executor looks at its context. rclpy's C++ signal handler wakes the
+# executor first and shuts the context down after, without the Python on_shutdown callbacks:
+# an executor that wakes in between sees a live context, waits again with no timeout, and
+# sleeps through the shutdown (a camera driver did so in CI, publishing into the dead
+# context until it was killed).
+SHUTDOWN_POLL_S = 0.25
+
+
 def spin_until_shutdown(executor) -> None:
-    """Spin until Ctrl-C or SIGTERM (rclpy's default handlers turn both into a shutdown)."""
+    """Spin until Ctrl-C or SIGTERM (rclpy's default handlers turn both into a shutdown),
+    or until the executor's context is shut down by anyone."""
     from rclpy._rclpy_pybind11 import RCLError
 
     try:
-        executor.spin()
+        # the loop of Executor.spin(), with a timeout on each wait
+        while executor.context.ok() and not executor._is_shutdown:
+            executor.spin_once(timeout_sec=SHUTDOWN_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:

@@ -152,3 +152,34 @@ def test_a_node_stuck_on_its_way_out_prints_its_stacks_and_exits_1():
     assert "stuck_node: shutting down" in done.stderr
     assert "most recent call first" in done.stderr and "<string>\", line 4" in done.stderr, done.stderr
     assert time.monotonic() - started < 30
+
+
+def test_spinning_ends_when_the_context_is_shut_down_without_waking_the_executor():
+    # rclpy's C++ signal handler wakes executors, then shuts the context down with no Python
+    # on_shutdown callback; an executor woken in between waits again. This shuts the context
+    # down the same way, with nothing to wake the executor at all.
+    import threading
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import MultiThreadedExecutor
+
+    from quickseg_ros.ros_helpers import spin_until_shutdown
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("shutdown_probe", context=context)
+    executor = MultiThreadedExecutor(context=context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=spin_until_shutdown, args=(executor,), daemon=True)
+    spinner.start()
+    try:
+        time.sleep(0.5)
+        assert spinner.is_alive()
+        context.handle.shutdown()
+        spinner.join(timeout=10)
+        assert not spinner.is_alive(), "spin_until_shutdown slept through the shutdown of its context"
+    finally:
+        executor.shutdown(timeout_sec=1)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -188,6 +188,8 @@ class CameraDriver(Node):
             try:
                 self._publish(frame)
             except Exception as error:  # one bad frame must not kill the driver
+                if not self.context.ok():
+                    break  # shutting down: nothing more can be published
                 logger.error(f"cannot publish frame {frame.index} from {frame.origin}: {error}")
 
     def _describe_source(self) -> str:
