@@ -924,10 +924,12 @@ def write_report(results: dict) -> None:
                   "Each test set's own child (its items only; started from "
                   f"{table.get('start', 'the tutor backbone of tutor.pt')}) and a PSPNet on the same stream: "
                   "ResNet-50 dilated with pyramid pooling 1/2/3/6, from scratch (no pretrained ResNet-50 exists "
-                  "here), its BN learning. PSPNet's rows do not depend on the child's start and were kept from "
-                  "the run before; the last column is the child started from the tutor's backbone, that run.", "",
-                  "| test set | network | lr | clutter | images seen | images/s | mIoU | mIoU, child from the tutor's "
-                  "backbone |", "|---|---|---|---|---|---|---|---|"]
+                  "here), its BN learning. mIoU at the training size. Rows measured "
+                  + ", ".join(sorted({r.get("date", "before 2026-12-17") for r in table["rows"]}))
+                  + f"; the last column is an earlier child (the ResNet-18 child of 2026-12-16, on the "
+                  f"{EARLIER_MACHINE}) started from the tutor's backbone instead.", "",
+                  "| test set | network | lr | clutter | images seen | images/s | mIoU | mIoU, earlier child from the "
+                  "tutor's backbone |", "|---|---|---|---|---|---|---|---|"]
         earlier = {(r["cell"], r["lr"], r["clutter"]): r for r in results.get("table4_tutor_start_child_rows", [])}
         for row in sorted(table["rows"], key=lambda r: (r["cell"] != "rendered_tote", r["network"], -r["lr"],
                                                         list(CLUTTER_LEVELS).index(r["clutter"]))):
@@ -1363,7 +1365,7 @@ def main(argv=None) -> int:
                         (row,), _, _ = run(network, lr, clutter, [60 * args.table_minutes], taught, labels, bases,
                                            {name: scenes}, seed=2)
                         rows.append({"cell": name, "network": network, "lr": lr, "clutter": clutter,
-                                     **cell_row(row, name, novel_items)})
+                                     "date": time.strftime("%Y-%m-%d"), **cell_row(row, name, novel_items)})
                         results["table4"] = {"minutes": args.table_minutes, "rows": rows,
                                              "start": f"{SHIPPED_START.name} (backbone + head)"}
                         write_report(results)
