@@ -98,9 +98,10 @@ def main() -> None:
              f"{torch.__version__}, {time.strftime('%Y-%m-%d %H:%M')}. CPU flags: {', '.join(flags) or 'none of note'}; "
              f"bf16 in hardware: **{'yes' if cpu_has_bf16() else 'no'}**, so `QUICKSEG_BF16=auto` (the default of "
              f"every node, and the trainer's `precision: auto`) runs **{'bf16' if chosen else 'fp32'}** here.", "",
-             f"Median of {args.rounds} alternating rounds. The child: the default (backbone {ChildConfig().backbone}, "
-             f"a head of {ChildConfig().head_channels} channels) from its shipped start, 8 classes; inference folded, its weights in the precision; the tutor: the shipped one, "
-             "its two passes (GrabCut refinement not included).", "",
+             f"Median of {args.rounds} alternating rounds. The child: the default (backbone {ChildConfig.backbone}, "
+             f"a head of {ChildConfig.head_channels} channels) from its shipped start, 8 classes; inference folded, "
+             "its weights in the precision; the tutor: the shipped one, its two passes (GrabCut refinement not "
+             "included).", "",
              "| work | fp32 | bf16 | bf16 / fp32 |", "|---|---|---|---|"]
     for name, by_precision in times.items():
         fp32, bf16 = (float(np.median(by_precision[p])) for p in PRECISIONS)

@@ -8,13 +8,18 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
+import rclpy
 import yaml
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
 
 from quickseg_ros.bringup import GRAPH, parse_override
+from quickseg_ros.ros_helpers import spin_until_shutdown
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -158,14 +163,6 @@ def test_spinning_ends_when_the_context_is_shut_down_without_waking_the_executor
     # rclpy's C++ signal handler wakes executors, then shuts the context down with no Python
     # on_shutdown callback; an executor woken in between waits again. This shuts the context
     # down the same way, with nothing to wake the executor at all.
-    import threading
-
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import MultiThreadedExecutor
-
-    from quickseg_ros.ros_helpers import spin_until_shutdown
-
     context = Context()
     rclpy.init(context=context)
     node = rclpy.create_node("shutdown_probe", context=context)
