@@ -13,8 +13,8 @@ detection_server:
     # connected_components: each connected piece of a class one instance, no tutor pass (the tutor
     # is not loaded); tutor_boxes: the paper's split, the tutor's boxes on the masked regions split
     # touching items of one class. On both test sets connected components gave the better mask
-    # AP50 in every run but one, in half the time: 53.2 / 57.7 against 49.5 / 54.2, 118 / 65 ms p50
-    # against 263 / 135 on 2 AVX2 cores (tote / piles, bench/results/child.md, "Instances")
+    # AP50 in every run but one, in a third of the time: 55.1 / 60.4 against 52.1 / 60.1, 78 / 32 ms
+    # p50 against 215 / 107 on 2 AVX2 cores (tote / piles, bench/results/child.md, "Instances")
     instance_split: connected_components
     frame_stale_s: 2.0
     # items look this many times smaller to this camera than to the turntable cameras:
@@ -27,7 +27,7 @@ detection_server:
     reference_distance_m: 0.0
     smoothing_sigma: 3.0       # class probabilities smoothed (Gaussian, child input px) before labelling; 0 = none
     # the class probabilities follow the image's colour edges over this many cells of the child's
-    # stride 4 (a guided filter) on their way to its input size: +1.9 / +3.4 mIoU for 39 / 26 ms on
+    # stride 4 (a guided filter) on their way to its input size: +0.9 to +3.4 mIoU for 8-14 ms on
     # 2 AVX2 cores (bench/results/child.md, "Where the child errs"); 0 = plain bilinear
     edge_radius: 4
     # a second child pass on the mirrored image, averaged in: more mIoU for the time of that pass

@@ -501,34 +501,49 @@ def follow_edges(probabilities: np.ndarray, image: np.ndarray, size: tuple[int, 
     colour edges (see EDGE_RADIUS), each pixel's summing to 1."""
     height, width = size
     h, w, classes = probabilities.shape
-    full = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32) * (1 / 255)
+    if image.shape[:2] != (height, width):
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    full = image.astype(np.float32) * (1 / 255)
     guide = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
-    mean_guide = _box_mean(guide, radius)
-    mean_p = _box_mean(probabilities, radius)
+    # every window's means, in one box filter: of the colour, of the colour channels' products,
+    # of the probabilities and of each probability times each colour channel
     pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-    products = _box_mean(np.stack([guide[..., i] * guide[..., j] for i, j in pairs], axis=2), radius)
-    covariance = np.empty((h, w, 3, 3), np.float32)
-    for n, (i, j) in enumerate(pairs):
-        covariance[..., i, j] = covariance[..., j, i] = products[..., n] - mean_guide[..., i] * mean_guide[..., j]
-    covariance += eps * np.eye(3, dtype=np.float32)
-    cross = _box_mean((probabilities[..., :, None] * guide[..., None, :]).reshape(h, w, classes * 3), radius)
-    cross = cross.reshape(h, w, classes, 3) - mean_p[..., None] * mean_guide[:, :, None, :]
-    slopes = np.matmul(cross, np.linalg.inv(covariance))  # (h, w, C, 3): probability per unit of colour
-    offsets = mean_p - np.einsum("hwci,hwi->hwc", slopes, mean_guide)
-    # the coefficients averaged over the windows, brought to the full size (OpenCV, all
-    # channels in one pass), applied there in torch (both cores; numpy took twice as long)
-    coefficients = _box_mean(np.concatenate([slopes.reshape(h, w, classes * 3), offsets], axis=2), radius)
-    coefficients = torch.from_numpy(_by_channel_chunks(
-        lambda chunk: cv2.resize(chunk, (width, height), interpolation=cv2.INTER_LINEAR), coefficients))
-    slopes_full = coefficients[..., :3 * classes].view(height, width, classes, 3)
-    out = torch.addcmul(coefficients[..., 3 * classes:], slopes_full[..., 0], torch.from_numpy(full[..., 0:1]))
+    means = _box_mean(np.concatenate([guide, np.stack([guide[..., i] * guide[..., j] for i, j in pairs], axis=2),
+                                      probabilities,
+                                      (guide[..., :, None] * probabilities[..., None, :]).reshape(h, w, 3 * classes)],
+                                     axis=2), radius)
+    mean_guide, mean_p = means[..., 0:3], means[..., 9:9 + classes]
+    # each window's colour covariance (+ eps), symmetric 3x3, inverted by its cofactors (a
+    # batched np.linalg.inv and matmul over the windows took 5x as long)
+    a, b, c, d, e, f = (means[..., 3 + n] - mean_guide[..., i] * mean_guide[..., j] + (eps if i == j else 0.0)
+                        for n, (i, j) in enumerate(pairs))
+    cofactors = ((d * f - e * e, c * e - b * f, b * e - c * d),
+                 (c * e - b * f, a * f - c * c, b * c - a * e),
+                 (b * e - c * d, b * c - a * e, a * d - b * b))
+    inverse_det = 1.0 / (a * cofactors[0][0] + b * cofactors[0][1] + c * cofactors[0][2])
+    # the covariance of each probability with each colour channel, (h, w, 3, C)
+    cross = means[..., 9 + classes:].reshape(h, w, 3, classes) - mean_guide[..., :, None] * mean_p[..., None, :]
+    # slopes (probability per unit of colour channel i, (h, w, C) each) = covariance^-1 cross
+    slopes = [(cross[..., 0, :] * (cofactors[i][0] * inverse_det)[..., None]
+               + cross[..., 1, :] * (cofactors[i][1] * inverse_det)[..., None]
+               + cross[..., 2, :] * (cofactors[i][2] * inverse_det)[..., None]) for i in range(3)]
+    offsets = mean_p - sum(slopes[i] * mean_guide[..., i:i + 1] for i in range(3))
+    # the coefficients averaged over the windows, brought to the full size channel by channel
+    # (OpenCV) and applied there in torch (both cores), all of it class-major, (K, H, W): whole
+    # planes at a time, twice as fast as the pixel-major (H, W, K) arrays of one resize call
+    coefficients = _box_mean(np.concatenate(slopes + [offsets], axis=2), radius).transpose(2, 0, 1)
+    full_size = np.empty((4 * classes, height, width), np.float32)
+    for k, plane in enumerate(coefficients):
+        cv2.resize(np.ascontiguousarray(plane), (width, height), dst=full_size[k], interpolation=cv2.INTER_LINEAR)
+    full_size, colour = torch.from_numpy(full_size), torch.from_numpy(np.ascontiguousarray(full.transpose(2, 0, 1)))
+    out = torch.addcmul(full_size[3 * classes:], full_size[:classes], colour[0:1])
     for i in (1, 2):
-        out.addcmul_(slopes_full[..., i], torch.from_numpy(full[..., i:i + 1]))
+        out.addcmul_(full_size[i * classes:(i + 1) * classes], colour[i:i + 1])
     # the fit overshoots a little at strong edges: negative probabilities cut to 0, and each
     # pixel's shared out again so that they sum to 1
     out.clamp_(min=0.0)
-    out /= out.sum(dim=2, keepdim=True).clamp_(min=1e-6)
-    return out.permute(2, 0, 1).contiguous().numpy()
+    out /= out.sum(dim=0, keepdim=True).clamp_(min=1e-6)
+    return out.numpy()
 
 
 def class_probabilities(logits: torch.Tensor, size: Optional[tuple[int, int]] = None,
@@ -573,7 +588,8 @@ def network_logits(model: torch.nn.Module, image: np.ndarray, input_size: tuple[
     image in the same batch, its logits mirrored back, (2, C, h, w). bf16: a network held in
     bf16 as it is, any other under autocast."""
     width, height = input_size
-    resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    resized = np.ascontiguousarray(image) if image.shape[:2] == (height, width) else \
+        cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
     x = normalise(torch.from_numpy(resized[None]))
     if mirrored:
         x = torch.cat([x, x.flip(3)])
@@ -657,8 +673,10 @@ class ChildModel:
         at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the
         instance detector works on); smoothed by ``smoothing_sigma`` input pixels, following
         the image's edges over ``edge_radius`` cells."""
-        logits, stride = network_logits(self.model, image, self.input_size, mirrored=self.test_time_flip)
         width, height = self.input_size
+        if at_input_size and image.shape[:2] != (height, width):  # resized once, for the network and the edges
+            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+        logits, stride = network_logits(self.model, image, self.input_size, mirrored=self.test_time_flip)
         return class_probabilities(logits, (height, width) if at_input_size else image.shape[:2],
                                    self.smoothing_sigma, stride, edges_of=image, edge_radius=self.edge_radius)
 

@@ -136,18 +136,65 @@ def boxes_per_tile(tiles: Sequence[Tile], boxes: np.ndarray,
     return result
 
 
-def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
-                     min_pixels: int, duplicate_iou: float = 0.5,
-                     components_with_stats: Optional[tuple] = None) -> list[tuple[np.ndarray, float]]:
-    """One class's mask -> instance masks, one connected component at a time: a component
+def most_likely_class(probabilities: np.ndarray) -> np.ndarray:
+    """(C, H, W) probabilities -> uint16 (H, W) index of the largest (the first of equals), as
+    argmax(axis=0), a plane at a time: numpy's argmax across planes took 4-5x as long on
+    the tote's 9 classes at 560x416 (4.5 against 1.0 ms)."""
+    best = probabilities[0].copy()
+    labels = np.zeros(best.shape, np.uint16)
+    greater = np.empty(best.shape, bool)
+    for c in range(1, probabilities.shape[0]):
+        np.greater(probabilities[c], best, out=greater)
+        labels[greater] = c
+        np.maximum(best, probabilities[c], out=best)
+    return labels
+
+
+def connected_pieces(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """cv2.connectedComponentsWithStats of a bool or uint8 mask, in the whole mask's
+    coordinates, found in the box around its pixels only: OpenCV's statistics pass cost 5x
+    as much over the whole frame as over that box on the tote's class masks (1.2 against
+    0.24 ms). The same pieces, though OpenCV's parallel labelling of a large frame may number
+    them in another order; row 0 of the statistics (the background) counts only the box's."""
+    mask = mask.view(np.uint8) if mask.dtype == bool else mask.astype(np.uint8)
+    x, y, w, h = cv2.boundingRect(mask)
+    components = np.zeros(mask.shape, np.int32)
+    if not w:
+        return 1, components, np.array([[0, 0, mask.shape[1], mask.shape[0], mask.size]], np.int32), np.zeros((1, 2))
+    count, components[y:y + h, x:x + w], stats, centroids = cv2.connectedComponentsWithStats(mask[y:y + h, x:x + w])
+    stats[:, 0] += x
+    stats[:, 1] += y
+    return count, components, stats, centroids + (x, y)
+
+
+@dataclass(frozen=True)
+class InstancePiece:
+    """One instance's pixels as the split finds them: a mask cut to its box at (x, y)."""
+    x: int
+    y: int
+    mask: np.ndarray  # bool (h, w)
+    score: float
+
+    def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
+        mask = np.zeros(shape, bool)
+        mask[self.y:self.y + self.mask.shape[0], self.x:self.x + self.mask.shape[1]] = self.mask
+        return mask
+
+
+def split_class_pieces(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+                       min_pixels: int, duplicate_iou: float = 0.5,
+                       components_with_stats: Optional[tuple] = None) -> list[InstancePiece]:
+    """One class's mask -> its instances, one connected component at a time: a component
     that holds two or more of the tutor's boxes (touching items of one class) is split among
     them, each pixel to the box whose centre is nearest in units of its size, so pixels shared
     by overlapping boxes belong to one instance; a component with one box or none stays whole
     (the tutor's boxes are used only where they add information: on these benchmarks a
     split on every box cut single items apart). ``components_with_stats``: what
-    cv2.connectedComponentsWithStats gave for ``class_mask``, where the caller has it already."""
+    connected_pieces gave for ``class_mask``, where the caller has it already.
+    Each instance comes cut to its component's box: no whole-frame mask to make and scan per
+    instance."""
     if components_with_stats is None:
-        components_with_stats = cv2.connectedComponentsWithStats(class_mask.astype(np.uint8))
+        components_with_stats = connected_pieces(class_mask)
     count, components, stats, _ = components_with_stats
     boxes = np.asarray(boxes, np.int64).reshape(-1, 4)
     scores = np.asarray(scores, np.float64).reshape(-1)
@@ -159,7 +206,7 @@ def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarr
     fallback_score = 0.5 * float(np.max(scores, initial=0.5))
     instances = []
     for c in range(1, count):
-        x, y, w, h, area = stats[c]
+        x, y, w, h, area = (int(v) for v in stats[c])
         if area < min_pixels:
             continue
         component = components[y:y + h, x:x + w] == c
@@ -171,9 +218,7 @@ def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarr
             if inside >= min_pixels and inside >= 0.5 * np.count_nonzero(window):
                 members.append(k)
         if len(members) < 2:
-            mask = np.zeros(class_mask.shape, bool)
-            mask[y:y + h, x:x + w] = component
-            instances.append((mask, float(scores[members[0]]) if members else fallback_score))
+            instances.append(InstancePiece(x, y, component, float(scores[members[0]]) if members else fallback_score))
             continue
         ys, xs = np.nonzero(component)
         distances = np.stack([np.hypot((xs + x + 0.5 - bx - bw / 2) / max(bw, 1), (ys + y + 0.5 - by - bh / 2) / max(bh, 1))
@@ -182,10 +227,19 @@ def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarr
         for m, k in enumerate(members):
             take = nearest == m
             if take.sum() >= min_pixels:
-                mask = np.zeros(class_mask.shape, bool)
-                mask[ys[take] + y, xs[take] + x] = True
-                instances.append((mask, float(scores[k])))
+                mask = np.zeros(component.shape, bool)
+                mask[ys[take], xs[take]] = True
+                instances.append(InstancePiece(x, y, mask, float(scores[k])))
     return instances
+
+
+def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+                     min_pixels: int, duplicate_iou: float = 0.5,
+                     components_with_stats: Optional[tuple] = None) -> list[tuple[np.ndarray, float]]:
+    """split_class_pieces with each instance as a whole-frame bool mask: (mask, score)."""
+    return [(piece.full_mask(class_mask.shape), piece.score)
+            for piece in split_class_pieces(class_mask, boxes, scores, min_pixels, duplicate_iou,
+                                            components_with_stats)]
 
 
 INSTANCE_SPLITS = ("tutor_boxes", "connected_components")
@@ -243,22 +297,21 @@ class InstanceDetector:
         probabilities = self.segment(image)
         full_h, full_w = image.shape[:2]
         h, w = probabilities.shape[1:]
-        if (h, w) != (full_h, full_w):
+        by_tutor = self.split == "tutor_boxes"
+        if (h, w) != (full_h, full_w) and by_tutor:  # the mosaic is cut from the image at (h, w)
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         min_pixels = max(1, int(round(self.min_pixels * h * w / (full_h * full_w))))
-        class_map = probabilities.argmax(axis=0).astype(np.uint16)
-        present = [int(c) for c, n in zip(*np.unique(class_map, return_counts=True)) if c and n >= min_pixels]
+        class_map = most_likely_class(probabilities)
+        counts = np.bincount(class_map.ravel(), minlength=probabilities.shape[0])
+        present = [c for c in range(1, len(counts)) if counts[c] >= min_pixels]
         if target_labels:
             wanted = set(target_labels)
             present = [c for c in present if self.labels.get(c) in wanted]
         masks = [class_map == c for c in present]
         # each class mask's connected pieces, found once: for the mosaic and for the split
-        pieces_of = [cv2.connectedComponentsWithStats(mask.view(np.uint8)) for mask in masks]
-        box_sets = []
-        by_tutor = self.split == "tutor_boxes"
-        if not by_tutor:
-            box_sets = [(np.zeros((0, 4)), np.zeros(0)) for _ in masks]
-        elif masks and self.mosaic:
+        pieces_of = [connected_pieces(mask) for mask in masks]
+        box_sets = [(np.zeros((0, 4)), np.zeros(0)) for _ in masks]
+        if by_tutor and masks and self.mosaic:
             pieces, owners = [], []  # each class's connected pieces (x, y, cut mask), the class index of each
             for k, (count, components, stats, _) in enumerate(pieces_of):
                 for c in range(1, count):
@@ -266,7 +319,6 @@ class InstanceDetector:
                     if area >= min_pixels:  # smaller ones make no instance
                         pieces.append((int(x), int(y), components[y:y + bh, x:x + bw] == c))
                         owners.append(k)
-            box_sets = [(np.zeros((0, 4)), np.zeros(0)) for _ in masks]
             if pieces:
                 mosaic, tiles = pieces_mosaic(image, pieces, [present[k] for k in owners],
                                               height_step=self.mosaic_height_step)
@@ -274,35 +326,56 @@ class InstanceDetector:
                 for k, (tile_boxes, tile_scores) in zip(owners, boxes_per_tile(tiles, boxes, scores)):
                     box_sets[k] = (np.concatenate([box_sets[k][0], tile_boxes]),
                                    np.concatenate([box_sets[k][1], tile_scores]))
-        elif masks:
+        elif by_tutor and masks:
             box_sets = self.find_boxes([np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks])
         instance_labels = np.zeros(class_map.shape, np.uint16)
         found = [(0, 0.0)]  # instance id k -> (class id, score)
+        windows = [None]  # instance id k -> its pixels' box at (h, w): x0, y0, x1, y1
         for class_id, mask, (boxes, scores), pieces_with_stats in zip(present, masks, box_sets, pieces_of):
             confidence = probabilities[class_id]
-            for pixels, box_score in split_class_mask(mask, np.round(boxes).astype(int), scores, min_pixels,
-                                                      components_with_stats=pieces_with_stats):
+            for piece in split_class_pieces(mask, np.round(boxes).astype(int), scores, min_pixels,
+                                            components_with_stats=pieces_with_stats):
+                ph, pw = piece.mask.shape
+                window = (slice(piece.y, piece.y + ph), slice(piece.x, piece.x + pw))
                 # no tutor: the child's own confidence alone
-                score = (box_score if by_tutor else 1.0) * float(confidence[pixels].mean())
+                score = (piece.score if by_tutor else 1.0) * float(confidence[window][piece.mask].mean())
                 if score >= min_score:
-                    instance_labels[pixels] = len(found)
+                    instance_labels[window][piece.mask] = len(found)
                     found.append((class_id, score))
+                    windows.append((piece.x, piece.y, piece.x + pw, piece.y + ph))
         if (h, w) != (full_h, full_w):
             instance_labels = cv2.resize(instance_labels, (full_w, full_h), interpolation=cv2.INTER_NEAREST)
         class_of_instance = np.array([c for c, _ in found], np.uint16)
-        counts = np.bincount(instance_labels.ravel(), minlength=len(found))
         instances = []
         for instance_id, (class_id, score) in enumerate(found[1:], start=1):
-            if counts[instance_id]:
+            box = _label_box(instance_labels, instance_id, _scaled_window(windows[instance_id], (w, h),
+                                                                          (full_w, full_h)))
+            if box is not None:  # a later instance's pixels may have covered it all
+                pixels, box = box
                 instances.append(DetectedInstance(class_id, self.labels.get(class_id, str(class_id)), instance_id,
-                                                  score, _label_box(instance_labels, instance_id),
-                                                  int(counts[instance_id])))
+                                                  score, box, pixels))
         instances.sort(key=lambda i: -i.score)
         return Detection(instances, class_of_instance[instance_labels], instance_labels,
                          1000 * (time.perf_counter() - start))
 
 
-def _label_box(labels: np.ndarray, value: int) -> Box:
-    mask = labels == value
+def _scaled_window(window: tuple[int, int, int, int], size: tuple[int, int],
+                   full_size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A box x0, y0, x1, y1 of an image of ``size`` (w, h) -> a box of the same image at
+    ``full_size`` that holds every pixel a nearest-neighbour resize maps from it (one pixel
+    of margin each side)."""
+    (x0, y0, x1, y1), (w, h), (full_w, full_h) = window, size, full_size
+    return (max(0, x0 * full_w // w - 1), max(0, y0 * full_h // h - 1),
+            min(full_w, -(-x1 * full_w // w) + 1), min(full_h, -(-y1 * full_h // h) + 1))
+
+
+def _label_box(labels: np.ndarray, value: int, window: tuple[int, int, int, int]) -> Optional[tuple[int, Box]]:
+    """(pixel count, box x, y, w, h) of the pixels equal to ``value`` in ``labels``, all of which
+    lie in ``window`` (x0, y0, x1, y1); None where there are none."""
+    x0, y0, x1, y1 = window
+    mask = labels[y0:y1, x0:x1] == value
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    return int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)
+    if not len(rows):
+        return None
+    return int(np.count_nonzero(mask)), (int(cols[0] + x0), int(rows[0] + y0), int(cols[-1] - cols[0] + 1),
+                                         int(rows[-1] - rows[0] + 1))

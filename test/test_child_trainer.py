@@ -2,6 +2,7 @@
 import copy
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -306,6 +307,43 @@ def test_smoothing_takes_a_lone_pixels_label_from_its_neighbours_and_keeps_proba
     assert ChildModel.load(path).smoothing_sigma == 3.0 and ChildModel.load(path, smoothing_sigma=0).smoothing_sigma == 0
     with pytest.raises(ValueError, match="smoothing sigma"):
         ChildModel.load(path, smoothing_sigma=-2)
+
+
+def _reference_guided_filter(probabilities, image, size, radius, eps):
+    """The colour guided filter written out plainly, one window at a time: a least-squares fit
+    of each class's probability to the colour (np.linalg.solve), the fits' coefficients
+    averaged over the windows, brought to ``size`` and applied to the image there."""
+    height, width = size
+    h, w, classes = probabilities.shape
+    full = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA).astype(np.float64) / 255
+    guide = cv2.resize(full.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+    pad = lambda a: np.pad(a, ((radius, radius), (radius, radius), (0, 0)), mode="reflect")  # = BORDER_REFLECT_101
+    guide_p, probabilities_p = pad(guide), pad(probabilities.astype(np.float64))
+    coefficients = np.zeros((h, w, 4, classes))
+    for y in range(h):
+        for x in range(w):
+            colours = guide_p[y:y + 2 * radius + 1, x:x + 2 * radius + 1].reshape(-1, 3)
+            values = probabilities_p[y:y + 2 * radius + 1, x:x + 2 * radius + 1].reshape(-1, classes)
+            mean_colour, mean_value = colours.mean(axis=0), values.mean(axis=0)
+            covariance = (colours - mean_colour).T @ (colours - mean_colour) / len(colours) + eps * np.eye(3)
+            slopes = np.linalg.solve(covariance, (colours - mean_colour).T @ (values - mean_value) / len(colours))
+            coefficients[y, x, :3], coefficients[y, x, 3] = slopes, mean_value - mean_colour @ slopes
+    coefficients = pad(coefficients.reshape(h, w, -1))
+    averaged = np.stack([coefficients[y:y + 2 * radius + 1, x:x + 2 * radius + 1].mean(axis=(0, 1))
+                         for y in range(h) for x in range(w)]).reshape(h, w, 4 * classes).astype(np.float32)
+    averaged = cv2.resize(averaged, (width, height), interpolation=cv2.INTER_LINEAR).reshape(height, width, 4, classes)
+    out = np.clip(np.einsum("hwic,hwi->hwc", averaged[..., :3, :], full) + averaged[..., 3, :], 0, None)
+    return (out / np.maximum(out.sum(axis=2, keepdims=True), 1e-6)).transpose(2, 0, 1)
+
+
+def test_following_the_edges_is_the_guided_filter_written_out_one_window_at_a_time():
+    rng = np.random.default_rng(8)
+    image = cv2.resize(rng.integers(0, 256, (12, 16, 3)).astype(np.uint8), (64, 48), interpolation=cv2.INTER_CUBIC)
+    probabilities = rng.random((12, 16, 5)).astype(np.float32) ** 3
+    probabilities /= probabilities.sum(axis=2, keepdims=True)
+    for radius, eps, size in ((4, 1e-3, (48, 64)), (2, 1e-2, (37, 53))):
+        fast = follow_edges(probabilities, image, size, radius, eps)
+        np.testing.assert_allclose(fast, _reference_guided_filter(probabilities, image, size, radius, eps), atol=2e-4)
 
 
 def test_following_the_edges_puts_a_label_edge_on_the_images_colour_edge_where_bilinear_misses_it(tmp_path):

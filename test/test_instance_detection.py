@@ -3,7 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
-from quickseg_ros.instance_detection import InstanceDetector, boxes_per_tile, masked_mosaic, shelf_pack, split_class_mask
+from quickseg_ros.instance_detection import (InstanceDetector, boxes_per_tile, connected_pieces, masked_mosaic,
+                                          most_likely_class, shelf_pack, split_class_mask)
 
 
 def test_two_touching_items_of_one_class_become_two_instances():
@@ -197,3 +198,56 @@ def test_connected_components_split_makes_each_piece_an_instance_without_the_tut
         InstanceDetector(lambda _image: probabilities, None, {1: "windex"}, split="watershed")
     with pytest.raises(ValueError, match="needs find_boxes"):
         InstanceDetector(lambda _image: probabilities, None, {1: "windex"})
+
+
+def test_connected_pieces_are_opencvs_components_of_the_whole_mask():
+    rng = np.random.default_rng(3)
+    for shape in [(47, 71)] * 20 + [(416, 560)] * 3:  # the large ones take OpenCV's parallel labelling
+        mask = np.zeros(shape, bool)
+        for _ in range(int(rng.integers(1, 40))):  # blobs anywhere, touching the border too
+            x, y = int(rng.integers(-5, shape[1])), int(rng.integers(-5, shape[0]))
+            size = int(rng.integers(1, shape[0] // 3))
+            mask[max(y, 0):y + size, max(x, 0):x + int(rng.integers(1, size + 2))] = True
+        count, components, stats, centroids = connected_pieces(mask)
+        expected = cv2.connectedComponentsWithStats(mask.view(np.uint8))
+        assert count == expected[0]
+        # the same pieces, perhaps numbered in another order: each label is one of OpenCV's
+        pairs = np.unique(np.stack([components.ravel(), expected[1].ravel()]), axis=1)
+        assert pairs.shape[1] == count and len(set(pairs[0])) == len(set(pairs[1])) == count
+        for label, theirs in pairs.T[1:]:
+            assert np.array_equal(stats[label], expected[2][theirs]), "row 0 (the background) is the box's alone"
+            np.testing.assert_allclose(centroids[label], expected[3][theirs])
+    count, components, _, _ = connected_pieces(np.zeros((5, 7), np.uint8))
+    assert count == 1 and components.shape == (5, 7) and not components.any()
+
+
+def test_instances_boxes_and_pixel_counts_are_those_of_the_label_image_at_any_scale():
+    # the detector measures each instance where the nearest-neighbour resize put its pixels,
+    # in a window around its working-size box: the window has to hold them at any size ratio
+    rng = np.random.default_rng(4)
+    for (image_h, image_w), (h, w) in (((61, 97), (23, 37)), ((48, 64), (48, 64)), ((50, 70), (33, 41))):
+        probabilities = np.zeros((4, h, w), np.float32)
+        probabilities[0] = 0.5
+        for _ in range(12):
+            c, x, y = int(rng.integers(1, 4)), int(rng.integers(0, w)), int(rng.integers(0, h))
+            probabilities[c, y:y + int(rng.integers(1, 8)), x:x + int(rng.integers(1, 8))] = 0.9
+        detection = InstanceDetector(lambda _image: probabilities, None, {1: "a", 2: "b", 3: "c"}, min_pixels=1,
+                                     split="connected_components").detect(np.zeros((image_h, image_w, 3), np.uint8))
+        assert detection.instances
+        for found in detection.instances:
+            pixels = detection.instance_labels == found.instance_id
+            rows, cols = np.flatnonzero(pixels.any(axis=1)), np.flatnonzero(pixels.any(axis=0))
+            assert found.pixels == int(pixels.sum())
+            assert found.box == (cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1)
+        assert int((detection.instance_labels > 0).sum()) == sum(i.pixels for i in detection.instances)
+
+
+def test_the_most_likely_class_is_argmax_with_ties_to_the_first():
+    rng = np.random.default_rng(9)
+    probabilities = rng.random((7, 30, 40)).astype(np.float32)
+    probabilities[3, :5] = probabilities[5, :5] = 2.0  # ties: the first class wins, as numpy's argmax
+    probabilities[:, 10] = 0.25
+    labels = most_likely_class(probabilities)
+    assert labels.dtype == np.uint16 and np.array_equal(labels, probabilities.argmax(axis=0))
+    assert (labels[:5] == 3).all() and (labels[10] == 0).all()
+    assert not most_likely_class(np.ones((1, 4, 4), np.float32)).any()
