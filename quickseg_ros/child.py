@@ -531,10 +531,11 @@ def follow_edges(probabilities: np.ndarray, image: np.ndarray, size: tuple[int, 
     # the coefficients averaged over the windows, brought to the full size channel by channel
     # (OpenCV) and applied there in torch (both cores), all of it class-major, (K, H, W): whole
     # planes at a time, twice as fast as the pixel-major (H, W, K) arrays of one resize call
-    coefficients = _box_mean(np.concatenate(slopes + [offsets], axis=2), radius).transpose(2, 0, 1)
+    coefficients = _box_mean(np.concatenate(slopes + [offsets], axis=2), radius)
+    coefficients = np.ascontiguousarray(coefficients.transpose(2, 0, 1))
     full_size = np.empty((4 * classes, height, width), np.float32)
     for k, plane in enumerate(coefficients):
-        cv2.resize(np.ascontiguousarray(plane), (width, height), dst=full_size[k], interpolation=cv2.INTER_LINEAR)
+        cv2.resize(plane, (width, height), dst=full_size[k], interpolation=cv2.INTER_LINEAR)
     full_size, colour = torch.from_numpy(full_size), torch.from_numpy(np.ascontiguousarray(full.transpose(2, 0, 1)))
     out = torch.addcmul(full_size[3 * classes:], full_size[:classes], colour[0:1])
     for i in (1, 2):
