@@ -35,6 +35,9 @@ CLIENTS = 8
 RSS_GROWTH_BOUND_MB = 150  # of the floor between checkpoint swaps; a leak grows without end
 SAMPLE_S = 0.5  # between RSS samples
 SETTLE_S = 4.0  # after the last request: a few swaps, each one's old model freed and trimmed
+# The load goes on past REQUESTS until the server has hot-swapped a checkpoint under it, for at
+# most this long: a fast server can answer REQUESTS before the trainer's next checkpoint lands
+SWAP_WAIT_S = 120.0
 
 
 def rss_mb(pid: int) -> float:
@@ -93,11 +96,20 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
             (tmp_path / "server.log").read_text()
         latencies, problems, served_versions, memory = [], [], [], []
         lock = threading.Lock()
-        counter = iter(range(REQUESTS))
+        issued = [0]
+
+        def next_request():
+            """The next request's number, or None once REQUESTS are out and a swap was served."""
+            with lock:
+                swapped = len(set(served_versions)) >= 2
+                if issued[0] >= REQUESTS and (swapped or time.monotonic() - started > SWAP_WAIT_S):
+                    return None
+                issued[0] += 1
+                return issued[0] - 1
 
         def work(k):
             last_version = 0
-            for n in counter:
+            while (n := next_request()) is not None:
                 msg = array_to_image_msg(images[n % len(images)], "rgb8")
                 msg.header.frame_id = f"client{k}_request{n}"
                 start = time.perf_counter()
@@ -132,10 +144,11 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
         stop.set()
         sampler.join()
         assert trainer.poll() is None and server.poll() is None, "a node died under load"
+        total = issued[0]
         # A checkpoint swap holds two models for a moment (the peak); what a leak raises is the
         # floor between swaps: the lowest RSS early in the load against the lowest once it is over.
-        early = [mb for done, mb in memory if 0.2 * REQUESTS <= done <= 0.5 * REQUESTS] or [memory[0][1]]
-        settled = [mb for done, mb in memory if done == REQUESTS][-int(SETTLE_S / SAMPLE_S):]
+        early = [mb for done, mb in memory if 0.2 * total <= done <= 0.5 * total] or [memory[0][1]]
+        settled = [mb for done, mb in memory if done == total][-int(SETTLE_S / SAMPLE_S):]
         growth = min(settled) - min(early)
         p50, p99 = np.percentile(latencies, 50), np.percentile(latencies, 99)
         print(f"\nload: {len(latencies)} requests of 640x480 from {CLIENTS} clients in {wall:.0f} s "
@@ -145,7 +158,7 @@ def test_detect_instances_under_8_clients_while_the_trainer_trains(tmp_path):
               f"server RSS floor {min(early):.0f} MB early in the load -> {min(settled):.0f} MB after it, "
               f"peak {max(mb for _, mb in memory):.0f} MB "
               f"(growth {growth:.0f} MB)")
-        assert len(latencies) == REQUESTS and not problems, problems[:5]
+        assert len(latencies) == total >= REQUESTS and not problems, problems[:5]
         assert len(set(served_versions)) >= 2, "no checkpoint was hot-swapped during the load"
         assert growth < RSS_GROWTH_BOUND_MB, memory
     finally:
