@@ -233,15 +233,6 @@ def split_class_pieces(class_mask: np.ndarray, boxes: np.ndarray, scores: np.nda
     return instances
 
 
-def split_class_mask(class_mask: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
-                     min_pixels: int, duplicate_iou: float = 0.5,
-                     components_with_stats: Optional[tuple] = None) -> list[tuple[np.ndarray, float]]:
-    """split_class_pieces with each instance as a whole-frame bool mask: (mask, score)."""
-    return [(piece.full_mask(class_mask.shape), piece.score)
-            for piece in split_class_pieces(class_mask, boxes, scores, min_pixels, duplicate_iou,
-                                            components_with_stats)]
-
-
 INSTANCE_SPLITS = ("tutor_boxes", "connected_components")
 
 
@@ -265,7 +256,7 @@ class InstanceDetector:
         each image's own pixels; the detector calls it once, with one mosaic of every present
         class's masked region; with ``mosaic`` off, with every class's whole masked image (a
         GPU, whose cost is not the input's area, may prefer that). The mosaic holds one tile per
-        connected piece of a class's mask (an instance never spans two pieces: split_class_mask
+        connected piece of a class's mask (an instance never spans two pieces: split_class_pieces
         works piece by piece), so scattered pixels of a class do not widen its tile; its height
         is padded to a multiple of ``mosaic_height_step`` (see warm_up).
         ``split``: "tutor_boxes" (the paper's, above) or "connected_components": every connected
@@ -329,8 +320,7 @@ class InstanceDetector:
         elif by_tutor and masks:
             box_sets = self.find_boxes([np.where(mask[..., None], image, 0).astype(np.uint8) for mask in masks])
         instance_labels = np.zeros(class_map.shape, np.uint16)
-        found = [(0, 0.0)]  # instance id k -> (class id, score)
-        windows = [None]  # instance id k -> its pixels' box at (h, w): x0, y0, x1, y1
+        found = [(0, 0.0, None)]  # instance id k -> (class id, score, its pixels' box at (h, w): x0, y0, x1, y1)
         for class_id, mask, (boxes, scores), pieces_with_stats in zip(present, masks, box_sets, pieces_of):
             confidence = probabilities[class_id]
             for piece in split_class_pieces(mask, np.round(boxes).astype(int), scores, min_pixels,
@@ -341,16 +331,14 @@ class InstanceDetector:
                 score = (piece.score if by_tutor else 1.0) * float(confidence[window][piece.mask].mean())
                 if score >= min_score:
                     instance_labels[window][piece.mask] = len(found)
-                    found.append((class_id, score))
-                    windows.append((piece.x, piece.y, piece.x + pw, piece.y + ph))
+                    found.append((class_id, score, (piece.x, piece.y, piece.x + pw, piece.y + ph)))
         if (h, w) != (full_h, full_w):
             instance_labels = cv2.resize(instance_labels, (full_w, full_h), interpolation=cv2.INTER_NEAREST)
-        class_of_instance = np.array([c for c, _ in found], np.uint16)
+        class_of_instance = np.array([c for c, _, _ in found], np.uint16)
         instances = []
-        for instance_id, (class_id, score) in enumerate(found[1:], start=1):
-            box = _label_box(instance_labels, instance_id, _scaled_window(windows[instance_id], (w, h),
-                                                                          (full_w, full_h)))
-            if box is not None:  # a later instance's pixels may have covered it all
+        for instance_id, (class_id, score, window) in enumerate(found[1:], start=1):
+            box = _label_box(instance_labels, instance_id, _scaled_window(window, (w, h), (full_w, full_h)))
+            if box is not None:  # instances are disjoint: none is lost unless the label image shrank
                 pixels, box = box
                 instances.append(DetectedInstance(class_id, self.labels.get(class_id, str(class_id)), instance_id,
                                                   score, box, pixels))

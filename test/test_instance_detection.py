@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from quickseg_ros.instance_detection import (InstanceDetector, boxes_per_tile, connected_pieces, masked_mosaic,
-                                          most_likely_class, shelf_pack, split_class_mask)
+                                          most_likely_class, shelf_pack, split_class_pieces)
+
+
+def split_class_mask(class_mask, boxes, scores, min_pixels):
+    """split_class_pieces with each instance as a whole-frame mask: (mask, score)."""
+    return [(piece.full_mask(class_mask.shape), piece.score)
+            for piece in split_class_pieces(class_mask, boxes, scores, min_pixels)]
 
 
 def test_two_touching_items_of_one_class_become_two_instances():
