@@ -91,7 +91,9 @@ QUICK_SETUP = (f"child {BACKBONE_NAMES.get(CHILD_DEFAULTS.backbone, CHILD_DEFAUL
                + f", lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
                f"(band {RefineConfig().band} px"
                + (f", tutor probability above {MASK_THRESHOLD:g}" if MASK_THRESHOLD != 0.5 else "")
-               + "), training's bilinear upsampling as matrix products"
+               + ("), training's bilinear upsampling as matrix products" if CHILD_DEFAULTS.loss_stride == 1 else
+                  f"), the loss at 1/{CHILD_DEFAULTS.loss_stride} of the labels' size against each cell's class shares"
+                  + (" (the head's grid, nothing upsampled)" if CHILD_DEFAULTS.loss_stride == 4 else ""))
                + (f", the loss on the hardest {CHILD_DEFAULTS.hard_pixel_fraction:.0%} of the pixels"
                   if CHILD_DEFAULTS.hard_pixel_fraction < 1 else "")
                + (f", labels from probabilities smoothed by a {SMOOTHING_SIGMA:g} px Gaussian" if SMOOTHING_SIGMA else "")

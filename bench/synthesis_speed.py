@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from quickseg_ros.clutter import ClutterConfig, ItemBank, ItemView, synthesise  # noqa: E402
+from quickseg_ros.networks import cpu_model_name  # noqa: E402
 from quickseg_ros.tutor_data import load_views, read_rgb  # noqa: E402
 
 PAPER_MS = {3: 135, 4: 220, 5: 290}
@@ -134,7 +135,8 @@ def main() -> None:
               f"{removed[k] / scenes:.1f} objects dropped per scene", flush=True)
 
     lines = ["# Clutter synthesis speed, one core", "",
-             f"Machine: {platform.processor() or platform.machine()}, OpenCV {cv2.__version__} on one thread, "
+             f"Machine: {cpu_model_name()} ({platform.machine()}), {time.strftime('%Y-%m-%d')}, "
+             f"OpenCV {cv2.__version__} on one thread, "
              f"{scenes} scenes per row in {options.rounds} interleaved rounds (the figure is the median "
              f"round, the range beside it), item bank of {len(bank)} views of {len(items)} items in "
              "RAM, tote/bin/box bases. Produced by `python bench/synthesis_speed.py`.", "",

@@ -98,6 +98,13 @@ class ChildConfig:
     # of after hundreds of SGD steps from near zero (bench/results/child.md)
     fit_new_classes: bool = True
     fit_min_pixels: int = 16  # at the head's stride (4): fewer pixels of a class wait for a later batch
+    # the loss computed at 1/loss_stride of the labels' size: 1 = the paper's (the logits
+    # upsampled to the labels); 2, or 4 = the head's own grid (no upsampling), against each
+    # cell's class shares as soft targets (class_shares). 4: a step 1.25x cheaper here, as much
+    # learnt per image (paired at 2000 / 5000 images: the rendered tote -0.1 / +0.3 and +2.4 /
+    # -0.8 mIoU on seeds 0 / 1, -1.0 at 10000 on seed 0; the novel piles -1.4 / -0.7;
+    # bench/HISTORY.md, 2026-12-20)
+    loss_stride: int = 4
 
     def __post_init__(self):
         if not 0.0 < self.hard_pixel_fraction <= 1.0:
@@ -110,6 +117,9 @@ class ChildConfig:
             raise ValueError(f"lr_warmup_iterations must be >= 0, got {self.lr_warmup_iterations}")
         if self.fit_min_pixels < 1:
             raise ValueError(f"fit_min_pixels must be at least 1, got {self.fit_min_pixels}")
+        if self.loss_stride not in (1, 2, 4) or any(side % self.loss_stride for side in self.train_size):
+            raise ValueError(f"loss_stride must be 1, 2 or 4 and divide train_size {list(self.train_size)} "
+                             f"(else set loss_stride 1), got {self.loss_stride}")
 
 
 @dataclass
@@ -123,17 +133,35 @@ class TrainerState:
     fitted_classes: set[int] = field(default_factory=set)
 
 
+def class_shares(labels: torch.Tensor, num_classes: int, stride: int) -> torch.Tensor:
+    """(N, H, W) class ids -> (N, num_classes, H / stride, W / stride) float: each class's share
+    of each stride x stride cell (the labels brought to a coarser grid without losing a thin
+    item or an edge's position: soft targets). One bincount: a tenth of one-hot + pooling."""
+    n, height, width = labels.shape
+    h, w = height // stride, width // stride
+    rows = torch.arange(h * stride).div(stride, rounding_mode="floor")
+    columns = torch.arange(w * stride).div(stride, rounding_mode="floor")
+    cell = rows[:, None] * w + columns[None, :]
+    index = (torch.arange(n)[:, None, None] * num_classes + labels[:, :h * stride, :w * stride]) * (h * w) + cell
+    counts = torch.bincount(index.flatten(), minlength=n * num_classes * h * w)
+    return counts.view(n, num_classes, h, w).float().div_(stride * stride)
+
+
 def pixel_loss(logits: torch.Tensor, labels: torch.Tensor, hard_fraction: float = 1.0,
                iou_weight: float = 0.0, iou_stride: int = 2) -> torch.Tensor:
     """Cross entropy per pixel, averaged over all pixels or over the ``hard_fraction`` of them
     with the highest loss (the rest are learnt already: their gradient is spent elsewhere),
-    plus ``iou_weight`` x the Lovasz-softmax loss on every ``iou_stride``-th pixel."""
+    plus ``iou_weight`` x the Lovasz-softmax loss on every ``iou_stride``-th pixel. ``labels``:
+    (N, H, W) class ids, or (N, C, H, W) class shares (soft targets, class_shares); the
+    Lovasz term takes each pixel's largest share."""
     if hard_fraction >= 1.0:
         loss = F.cross_entropy(logits, labels)
     else:
         per_pixel = F.cross_entropy(logits, labels, reduction="none").flatten()
         loss = per_pixel.topk(max(1, int(hard_fraction * per_pixel.numel())), sorted=False).values.mean()
     if iou_weight > 0:
+        if labels.is_floating_point():
+            labels = labels.argmax(1)
         loss = loss + iou_weight * lovasz_softmax(logits[:, :, ::iou_stride, ::iou_stride],
                                                   labels[:, ::iou_stride, ::iou_stride])
     return loss
@@ -293,9 +321,11 @@ class ChildTrainer:
                              "call set_labels first")
         if self.config.fit_new_classes:
             self._fit_new_classes(x, y)
+        stride = self.config.loss_stride
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            logits = self._forward(x)
-        loss = pixel_loss(logits.float(), y, self.config.hard_pixel_fraction,
+            logits = self._forward(x, stride)
+        targets = y if stride == 1 else class_shares(y, self.model.num_classes, stride)
+        loss = pixel_loss(logits.float(), targets, self.config.hard_pixel_fraction,
                           self.config.iou_loss_weight, self.config.iou_loss_stride)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

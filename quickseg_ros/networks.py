@@ -325,8 +325,12 @@ class Segmenter(nn.Module):
         probabilities are smoothed and brought to any size more cheaply there."""
         return self.classifier(self.head(self.backbone(x)))
 
-    def forward(self, x):
-        return upsample_bilinear(self.logits(x), x.shape[-2:])
+    def forward(self, x, stride: int = 1):
+        """Logits at 1/``stride`` of the input's size: 1 = the input's (the paper's), 4 = the
+        head's own grid, where nothing is upsampled."""
+        logits = self.logits(x)
+        size = (x.shape[-2] // stride, x.shape[-1] // stride)
+        return logits if tuple(logits.shape[-2:]) == size else upsample_bilinear(logits, size)
 
     def freeze_backbone_batchnorm(self, frozen_stages: int = 0) -> None:
         """As the paper: the backbone's BN statistics and affine parameters stay as pretrained

@@ -532,3 +532,38 @@ def test_a_classs_row_is_fitted_the_first_time_it_shows_and_learns_on_from_there
     del payload["fitted_classes"]
     save_checkpoint_atomically(payload, tmp_path / "older.pt")
     assert ChildTrainer.resume(tmp_path / "older.pt").state.fitted_classes == {0, 1, 2, 3, 4}
+
+
+def test_a_coarser_loss_stride_learns_from_each_cells_class_shares():
+    from quickseg_ros.child import class_shares, pixel_loss
+    from quickseg_ros.networks import Segmenter
+    labels = torch.tensor([[[0, 0, 1, 1], [1, 2, 1, 1], [3, 3, 3, 3], [3, 3, 0, 3]]])
+    shares = class_shares(labels, 4, 2)  # four 2x2 cells
+    assert shares.shape == (1, 4, 2, 2)
+    assert torch.equal(shares[0, :, 0, 0], torch.tensor([0.5, 0.25, 0.25, 0.0]))
+    assert torch.equal(shares[0, :, 0, 1], torch.tensor([0.0, 1.0, 0.0, 0.0]))
+    assert torch.equal(shares[0, :, 1, 1], torch.tensor([0.25, 0.0, 0.0, 0.75]))
+    torch.manual_seed(9)
+    many = torch.randint(0, 6, (3, 24, 32))
+    planes = torch.nn.functional.one_hot(many, 6).permute(0, 3, 1, 2).float()
+    for stride in (1, 2, 4):  # the same as one-hot planes averaged over each cell
+        pooled = torch.nn.functional.avg_pool2d(planes, stride)
+        assert torch.allclose(class_shares(many, 6, stride), pooled)
+    logits = torch.randn(3, 6, 6, 8)
+    soft = class_shares(many, 6, 4)
+    expected = -(soft * torch.log_softmax(logits, 1)).sum(1).mean()
+    assert torch.allclose(pixel_loss(logits, soft), expected)
+    network = Segmenter("resnet18_half", 3, 16).eval()
+    x = torch.randn(1, 3, 48, 64)
+    with torch.no_grad():
+        assert torch.equal(network(x, 4), network.logits(x))  # the head's own grid: nothing upsampled
+        assert network(x, 2).shape[-2:] == (24, 32) and network(x).shape[-2:] == (48, 64)
+    for bad in (3, 8):
+        with pytest.raises(ValueError, match="loss_stride"):
+            ChildConfig(loss_stride=bad)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    trainer = ChildTrainer(replace(TINY, loss_stride=4), {1: "red", 2: "blue"})
+    for _ in range(120):
+        trainer.train_step(*toy_batch(rng, [1, 2]))
+    assert miou(trainer, rng, [1, 2]) > 0.6

@@ -99,7 +99,10 @@ class ChildTrainerNode(Node):
                                           "Weight of the Lovasz-softmax (per-class IoU) loss added to the "
                                           "cross entropy; 0 = cross entropy alone")),
             fit_new_classes=bool(declare(self, "fit_new_classes", True, "Fit a class's classifier row the first "
-                                         "time the class shows in a batch, instead of leaving it to SGD")))
+                                         "time the class shows in a batch, instead of leaving it to SGD")),
+            loss_stride=int(declare(self, "loss_stride", ChildConfig.loss_stride, "The loss at 1/this of the "
+                                    "labels' size (1, 2 or 4 = the head's own grid, against each cell's class "
+                                    "shares): a cheaper step")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
