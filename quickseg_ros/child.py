@@ -102,7 +102,7 @@ class ChildConfig:
     # upsampled to the labels); 2, or 4 = the head's own grid (no upsampling), against each
     # cell's class shares as soft targets (class_shares). 4: a step 1.25x cheaper here, as much
     # learnt per image (paired at 2000 / 5000 images: the rendered tote -0.1 / +0.3 and +2.4 /
-    # -0.8 mIoU on seeds 0 / 1, -1.0 at 10000 on seed 0; the novel piles -1.4 / -0.7;
+    # -0.8 mIoU on seeds 0 / 1, -1.0 / -0.5 at 10000; the novel piles -1.4 / -0.7;
     # bench/HISTORY.md, 2026-12-20)
     loss_stride: int = 4
 
