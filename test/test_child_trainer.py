@@ -561,6 +561,9 @@ def test_a_coarser_loss_stride_learns_from_each_cells_class_shares():
     for bad in (3, 8):
         with pytest.raises(ValueError, match="loss_stride"):
             ChildConfig(loss_stride=bad)
+    with pytest.raises(ValueError, match="divide train_size"):  # 66 columns are no whole number of 4-cells
+        ChildConfig(train_size=(66, 48), loss_stride=4)
+    assert ChildConfig(train_size=(66, 48), loss_stride=2).loss_stride == 2
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     trainer = ChildTrainer(replace(TINY, loss_stride=4), {1: "red", 2: "blue"})
