@@ -146,7 +146,7 @@ def test_resumed_trainer_continues_exactly(tmp_path):
         trainer.train_step(*toy_batch(rng, [1, 2]))
     path = trainer.save(tmp_path)
     assert path.name == "child_000001.pt"
-    resumed = ChildTrainer.resume(path)
+    resumed = ChildTrainer.resume(path, bf16=TINY.bf16)  # the same precision, whatever this CPU would pick
     assert resumed.state.labels == {1: "red", 2: "blue"}
     assert (resumed.state.iteration, resumed.state.images_seen, resumed.state.version) == (5, 20, 1)
     batch = toy_batch(rng, [1, 2])
