@@ -85,8 +85,9 @@ def test_trainer_killed_at_random_instants_while_checkpointing_never_loads_a_cor
                  "-p", "checkpoint_interval_s:=0.2", "-p", "validation_every:=0", "-p", "torch_threads:=1"],
                 stdout=log, stderr=subprocess.STDOUT)
         try:
-            # killed at a random instant once it is checkpointing: inside a write most of the time,
-            # since a write (about 85 MB, fsync) takes longer than the 0.2 s of training between them
+            # killed at a random instant once it is checkpointing: inside a write a fifth to a third of
+            # the time (a write of the default child, 23 MB with fsync, took 40-100 ms here against
+            # the 0.2 s of training between writes), elsewhere in the training loop otherwise
             # (a resumed trainer first announces the checkpoint it resumed from: one line more)
             assert wait_until(lambda: read_log(log_path).count("checkpoint version") >= 2,
                               timeout=120, interval=0.05), read_log(log_path)
