@@ -101,6 +101,8 @@ QUICK_SETUP = (f"child {BACKBONE_NAMES.get(CHILD_DEFAULTS.backbone, CHILD_DEFAUL
                # first mark on its head's batch norm trained on frozen statistics (the product's trainer
                # node always put it back in training mode)
                + ", the head's batch norm on batch statistics between evaluations"
+               + (f", its statistics recomputed from the last {CHILD_DEFAULTS.precise_bn_batches} training batches "
+                  "before each evaluation" if CHILD_DEFAULTS.precise_bn_batches else "")
                + ", the gate taking the box around an item's parts"
                + (", each class's classifier row fitted the first time the class shows in a batch"
                   if CHILD_DEFAULTS.fit_new_classes else "")
@@ -347,6 +349,8 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
             progress.update(min(seen if by_images else clock, max(pending)),
                             f"loss {np.mean([l for _, l in losses[-20:]]):.3f}")
             if (seen if by_images else clock) >= pending[0]:
+                if network == "child":
+                    trainer.refresh_batchnorm()  # as the product's trainer does before a checkpoint
                 scores = evaluate(trainer.model, labels, test_sets, size)
                 mark = pending.pop(0)
                 rows.append({"seconds": clock if by_images else mark, "images": seen, "images_per_s": seen / clock,

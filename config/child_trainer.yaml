@@ -19,6 +19,7 @@ child_trainer:
     iou_loss_weight: 0.0       # Lovasz-softmax (per-class IoU) loss added to the cross entropy; 0 = none
     fit_new_classes: true     # a new class's classifier row fitted on the first batch it shows in
     loss_stride: 4            # the loss at 1/this of the labels' size; 4 = the head's grid, soft targets (cheaper)
+    precise_bn_batches: 10    # the head's BN statistics recomputed from the last batches before checkpoints; 0 = as trained
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5
     save_timeout_s: 60.0       # how long save_checkpoint waits for the loop's next write

@@ -14,6 +14,7 @@ clutter_generator:
     item_colour_jitter: 0.35
     edge_blend_fraction: 0.0   # share of pasted items whose edge is blended (soft), not cut hard
     squash_range: [1.0, 1.0]   # pasted items' rows squashed by a factor in this range (foreshortening); 1 = none
+    grid_extent: [1.0, 1.0]    # share of the frame's sides the paste grid spans, per scene (a pile); 1 = whole frame
     rate_hz: 10.0
     workers: 1
     store_poll_s: 1.0

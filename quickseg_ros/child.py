@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Generic, Optional, TypeVar
@@ -105,6 +105,15 @@ class ChildConfig:
     # -0.8 mIoU on seeds 0 / 1, -1.0 / -0.5 at 10000; the novel piles -1.4 / -0.7;
     # bench/HISTORY.md, 2026-12-20)
     loss_stride: int = 4
+    # the head's batch-norm statistics recomputed at the current weights from the last this many
+    # training batches (their plain mean, no grad) before every checkpoint and evaluation; 0 =
+    # the running averages as trained. Training itself is untouched (in training BN uses each
+    # batch's own statistics), only what inference uses: the running averages (momentum 0.1)
+    # trail weights that move at every step. Paired on the rendered tote (the same training, so
+    # the difference is the statistics' alone): +2.1 / +1.0 mIoU at 5000 / 10000 images on seed
+    # 0, +2.8 / +0.2 on seed 1, at its detection scale (bench/HISTORY.md, 2026-12-21); a refresh
+    # of 10 batches took 0.3 s on the 2-core AVX-512 machine in bf16.
+    precise_bn_batches: int = 10
 
     def __post_init__(self):
         if not 0.0 < self.hard_pixel_fraction <= 1.0:
@@ -115,6 +124,8 @@ class ChildConfig:
             raise ValueError(f"iou_loss_stride must be in 1..16, got {self.iou_loss_stride}")
         if self.lr_warmup_iterations < 0:
             raise ValueError(f"lr_warmup_iterations must be >= 0, got {self.lr_warmup_iterations}")
+        if not 0 <= self.precise_bn_batches <= 1000:
+            raise ValueError(f"precise_bn_batches must be in 0..1000, got {self.precise_bn_batches}")
         if self.fit_min_pixels < 1:
             raise ValueError(f"fit_min_pixels must be at least 1, got {self.fit_min_pixels}")
         if self.loss_stride not in (1, 2, 4) or any(side % self.loss_stride for side in self.train_size):
@@ -249,6 +260,9 @@ class ChildTrainer:
         self._distributed = False
         self._forward = self.model  # the module that runs the training forward pass
         self.model.train()
+        # the last batches trained on (copies of the images as given), for refresh_batchnorm
+        self._recent_batches: deque = deque(maxlen=max(1, config.precise_bn_batches))
+        self._refreshed_at: Optional[int] = None  # the iteration of the last refresh
 
     def enable_distributed(self) -> None:
         """Replicate training across the processes of the default torch.distributed group
@@ -332,7 +346,36 @@ class ChildTrainer:
         self.optimizer.step()
         self.state.iteration += 1
         self.state.images_seen += len(images)
+        if self.config.precise_bn_batches:
+            self._recent_batches.append(np.array(images, copy=True))
         return float(loss.detach())
+
+    @torch.no_grad()
+    def refresh_batchnorm(self) -> bool:
+        """Recompute the running statistics of the batch norms that learn (the head's; the
+        backbone's are frozen) as the plain mean over the last ``precise_bn_batches`` training
+        batches at the current weights. Only inference reads them, so training goes on exactly as
+        it would have. Returns whether it ran: not with the option off, before the first step, or
+        twice at one iteration. Checkpoints and evaluations call it."""
+        if not self.config.precise_bn_batches or not self._recent_batches \
+                or self._refreshed_at == self.state.iteration:
+            return False
+        self.model.train()  # the frozen backbone's BN stays in eval mode (Segmenter.train)
+        learning = [m for m in self.model.modules() if isinstance(m, torch.nn.BatchNorm2d) and m.training]
+        momenta = [m.momentum for m in learning]
+        for norm in learning:
+            norm.reset_running_stats()
+            norm.momentum = None  # a cumulative mean over the batches below
+        try:
+            for images in self._recent_batches:
+                x = normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                    self.model.logits(x)
+        finally:
+            for norm, momentum in zip(learning, momenta):
+                norm.momentum = momentum
+        self._refreshed_at = self.state.iteration
+        return True
 
     @torch.no_grad()
     def _fit_new_classes(self, x: torch.Tensor, y: torch.Tensor) -> list[int]:
@@ -402,6 +445,7 @@ class ChildTrainer:
 
     def save(self, directory: Path) -> Path:
         """Write the next version atomically as child_<version>.pt; returns its path."""
+        self.refresh_batchnorm()
         self.state.version += 1
         path = Path(directory) / f"child_{self.state.version:06d}.pt"
         save_checkpoint_atomically(self.checkpoint_payload(), path)

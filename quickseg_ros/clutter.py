@@ -143,6 +143,13 @@ class ClutterConfig:
     shadow_softness: float = 0.04
     shadow_offset: float = 0.08
     position_jitter: float = 0.25  # of a cell, +-
+    # The grid spans a share of the frame's width and height drawn from this range (one draw
+    # per scene), at a random place in it: the items gathered in a pile with the base around
+    # them, as a tote's walls and floor surround its items (the rendered tote's items fill the
+    # middle of its frame). (1, 1) = the whole frame, the paper's grid, the scene stream unchanged.
+    # Measured and not kept: 0.5-1 on the rendered tote, two seeds paired, at its detection scale
+    # -6.6 / -5.6 mIoU at 2000 images, +3.5 / +9.2 at 5000, -3.6 / -3.3 at 10000 (bench/results/child.md)
+    grid_extent: tuple[float, float] = (1.0, 1.0)
     min_visible_fraction: float = 0.3
     # Share of pasted items whose edge is blended (their mask softened by a Gaussian of 0.5-1.5
     # px) instead of cut hard, as rendered and photographed items' edges are soft. Measured and
@@ -172,6 +179,8 @@ class ClutterConfig:
         if len(self.shadow_opacity) != 2 or not 0.0 <= self.shadow_opacity[0] <= self.shadow_opacity[1] <= 1.0:
             raise ValueError(f"shadow_opacity must be [low, high] with 0 <= low <= high <= 1, "
                              f"got {list(self.shadow_opacity)}")
+        if len(self.grid_extent) != 2 or not 0.0 < self.grid_extent[0] <= self.grid_extent[1] <= 1.0:
+            raise ValueError(f"grid_extent must be [low, high] with 0 < low <= high <= 1, got {list(self.grid_extent)}")
         if not 0.0 < self.shadow_softness <= 1.0 or not 0.0 <= self.shadow_offset <= 1.0:
             raise ValueError(f"shadow_softness must be in (0, 1] and shadow_offset in [0, 1], "
                              f"got {self.shadow_softness} and {self.shadow_offset}")
@@ -345,7 +354,11 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
         if base.shape[1] != width or base.shape[0] != height:
             base = cv2.resize(base, (width, height), interpolation=cv2.INTER_AREA)
     grid = int(config.grid_sizes[rng.integers(len(config.grid_sizes))])
-    cell_w, cell_h = width / grid, height / grid
+    extent, left, top = 1.0, 0.0, 0.0
+    if tuple(config.grid_extent) != (1.0, 1.0):  # drawn only when asked for, as the squash
+        extent = rng.uniform(*config.grid_extent)
+        left, top = rng.uniform(0.0, 1.0 - extent, 2) * (width, height)
+    cell_w, cell_h = extent * width / grid, extent * height / grid
     empty_fraction = rng.uniform(0.0, config.max_empty_cell_fraction) if config.max_empty_cell_fraction else 0.0
     # Every cell's draws at once: drawn one by one, the generator's calls cost a tenth of a scene.
     rows, cols = np.divmod(np.arange(grid * grid), grid)
@@ -354,8 +367,8 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     count = len(rows)
     views = bank.pick_many(rng, count)
     jitter_xy = rng.uniform(-config.position_jitter, config.position_jitter, (2, count))
-    centres_x = ((cols + 0.5 + jitter_xy[0]) * cell_w).tolist()
-    centres_y = ((rows + 0.5 + jitter_xy[1]) * cell_h).tolist()
+    centres_x = (left + (cols + 0.5 + jitter_xy[0]) * cell_w).tolist()
+    centres_y = (top + (rows + 0.5 + jitter_xy[1]) * cell_h).tolist()
     scales = rng.uniform(*config.scale_range, count).tolist()
     angles = rng.uniform(-config.rotation_deg, config.rotation_deg, count).tolist()
     blended = (rng.random(count) < config.edge_blend_fraction).tolist()

@@ -78,6 +78,51 @@ def test_a_step_after_an_evaluation_trains_the_heads_batch_norm_as_before_it():
     assert torch.equal(backbone_norm.running_mean, frozen_mean)
 
 
+def test_precise_batchnorm_statistics_are_the_mean_over_the_last_batches_and_leave_training_alone(tmp_path):
+    torch.manual_seed(0)
+    precise = ChildTrainer(replace(TINY, precise_bn_batches=3), {1: "red", 2: "blue"})
+    torch.manual_seed(0)
+    as_trained = ChildTrainer(replace(TINY, precise_bn_batches=0), {1: "red", 2: "blue"})
+    assert not precise.refresh_batchnorm(), "nothing to recompute from before the first step"
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    batches = []
+    for step in range(8):
+        batch = toy_batch(rng_a, [1, 2])
+        batches.append(batch[0])
+        loss = precise.train_step(*batch)
+        assert loss == as_trained.train_step(*toy_batch(rng_b, [1, 2])), "training is the same step for step"
+        if step in (3, 5):
+            assert precise.refresh_batchnorm()
+            assert not precise.refresh_batchnorm(), "once per iteration"
+    for a, b in zip(precise.model.parameters(), as_trained.model.parameters()):
+        assert torch.equal(a, b)
+    head_norm, backbone_norm = precise.model.head.merge[1], precise.model.backbone.stem[1]
+    frozen = {k: v.clone() for k, v in backbone_norm.state_dict().items()}
+    # what the head's norm sees of the last 3 batches at today's weights: their mean and variance
+    inputs = []
+    hook = head_norm.register_forward_pre_hook(lambda module, args: inputs.append(args[0].detach().float()))
+    with torch.no_grad():
+        precise.model.train()
+        for images in batches[-3:]:
+            precise.model.logits(normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last))
+    hook.remove()
+    seen = torch.cat([x.permute(1, 0, 2, 3).reshape(x.shape[1], -1) for x in inputs], dim=1)
+    means = torch.stack([x.mean(dim=(0, 2, 3)) for x in inputs]).mean(0)
+    variances = torch.stack([x.permute(1, 0, 2, 3).reshape(x.shape[1], -1).var(dim=1) for x in inputs]).mean(0)
+    assert seen.shape[1] == 3 * inputs[0][0, 0].numel() * 4
+    path = precise.save(tmp_path)  # a checkpoint carries the recomputed statistics
+    assert torch.allclose(head_norm.running_mean, means, atol=1e-5)
+    assert torch.allclose(head_norm.running_var, variances, rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(as_trained.model.head.merge[1].running_mean, means, atol=1e-3)
+    assert head_norm.momentum == 0.1, "the running average goes on as before"
+    for name, value in backbone_norm.state_dict().items():
+        assert torch.equal(value, frozen[name]), f"the frozen backbone's {name}"
+    state = torch.load(path, weights_only=True)["state_dict"]
+    assert torch.equal(state["head.merge.1.running_mean"], head_norm.running_mean)
+    with pytest.raises(ValueError, match="precise_bn_batches"):
+        ChildConfig(precise_bn_batches=-1)
+
+
 @pytest.mark.parametrize("bf16", ["1", "0"])
 def test_a_loaded_child_runs_folded_in_the_cpus_precision_and_labels_as_the_trained_network(tmp_path, monkeypatch,
                                                                                            bf16):

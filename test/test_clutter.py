@@ -29,11 +29,12 @@ CONFIG = ClutterConfig(size=(320, 240), min_visible_fraction=0.3, vary_bases=Fal
                        edge_blend_fraction=0.0)
 
 
-@pytest.mark.parametrize("squash_range", [(1.0, 1.0), (0.5, 1.0)])
-def test_every_pixel_label_matches_the_image(squash_range):
+@pytest.mark.parametrize("squash_range, grid_extent", [((1.0, 1.0), (1.0, 1.0)), ((0.5, 1.0), (1.0, 1.0)),
+                                                       ((1.0, 1.0), (0.4, 0.8))])
+def test_every_pixel_label_matches_the_image(squash_range, grid_extent):
     rng = np.random.default_rng(0)
     for _ in range(10):
-        scene = synthesise(solid_bank(), BASES, rng, replace(CONFIG, squash_range=squash_range))
+        scene = synthesise(solid_bank(), BASES, rng, replace(CONFIG, squash_range=squash_range, grid_extent=grid_extent))
         assert scene.grid_size in (3, 4, 5)
         for class_id, colour in COLOURS.items():
             labelled = scene.class_labels == class_id
@@ -112,6 +113,30 @@ def test_a_squash_shortens_each_items_rows_and_keeps_its_columns():
     for bad in ((0.5, 1.2), (0.0, 1.0), (0.9, 0.8), (1.0,)):
         with pytest.raises(ValueError, match="squash_range"):
             ClutterConfig(squash_range=bad)
+
+
+def test_a_grid_extent_gathers_the_items_in_one_part_of_the_frame_and_its_default_changes_nothing():
+    bank = solid_bank(classes=(1,))
+    # items a third of their views' size: none reaches past the frame's edge, so each mask's centroid is its centre
+    exact = dict(size=(320, 240), grid_sizes=(3,), vary_bases=False, scale_range=(0.3, 0.3), rotation_deg=0.0,
+                 position_jitter=0.0, min_visible_fraction=0.0, max_empty_cell_fraction=0.0)
+    spans = []
+    for seed in range(6):
+        scene = synthesise(bank, BASES, np.random.default_rng(seed), ClutterConfig(**exact, grid_extent=(0.5, 0.5)))
+        assert len(scene.objects) == 9
+        # no jitter: the 3 x 3 centres sit at 1/6, 3/6, 5/6 of a region half the frame's width and height
+        centres = np.array([(o.x + np.nonzero(o.mask)[1].mean(), o.y + np.nonzero(o.mask)[0].mean())
+                            for o in scene.objects])
+        xs, ys = np.unique(np.round(centres[:, 0])), np.unique(np.round(centres[:, 1]))
+        assert len(xs) == 3 and len(ys) == 3
+        assert np.allclose(np.diff(xs), 320 * 0.5 / 3, atol=1.5) and np.allclose(np.diff(ys), 240 * 0.5 / 3, atol=1.5)
+        left, top = xs[0] - 320 * 0.5 / 6, ys[0] - 240 * 0.5 / 6
+        assert -1.5 <= left <= 160 + 1.5 and -1.5 <= top <= 120 + 1.5, "the region lies inside the frame"
+        spans.append((left, top))
+    assert len({(round(x), round(y)) for x, y in spans}) > 3, "the region's place is drawn per scene"
+    for bad in ((0.5, 1.2), (0.0, 1.0), (0.9, 0.8), (1.0,)):
+        with pytest.raises(ValueError, match="grid_extent"):
+            ClutterConfig(grid_extent=bad)
 
 
 def test_shadows_darken_what_lies_beneath_and_never_the_labels_or_the_items_on_top():

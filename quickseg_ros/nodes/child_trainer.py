@@ -102,7 +102,10 @@ class ChildTrainerNode(Node):
                                          "time the class shows in a batch, instead of leaving it to SGD")),
             loss_stride=int(declare(self, "loss_stride", ChildConfig.loss_stride, "The loss at 1/this of the "
                                     "labels' size (1, 2 or 4 = the head's own grid, against each cell's class "
-                                    "shares): a cheaper step")))
+                                    "shares): a cheaper step")),
+            precise_bn_batches=int(declare(self, "precise_bn_batches", ChildConfig.precise_bn_batches,
+                                           "The head's BN statistics recomputed from the last this many "
+                                           "batches before each checkpoint and validation; 0 = as trained")))
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
@@ -318,6 +321,7 @@ class ChildTrainerNode(Node):
             scenes = list(self._validation)
         if not scenes:
             return
+        self.trainer.refresh_batchnorm()  # what the checkpoints carry: validation measures them
         model = ChildModel(self.trainer.model, self.trainer.state.labels, self.config.train_size)
         confusion = Confusion(self.trainer.model.num_classes)
         present = set()

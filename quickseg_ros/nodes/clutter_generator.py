@@ -74,7 +74,10 @@ class ClutterGenerator(Node):
                                               "Share of pasted items whose edge is blended, not cut hard")),
             squash_range=tuple(float(v) for v in declare(self, "squash_range", list(ClutterConfig.squash_range),
                                                          "Pasted items' rows squashed by a factor in [low, high] "
-                                                         "(foreshortening); [1, 1] = none")))
+                                                         "(foreshortening); [1, 1] = none")),
+            grid_extent=tuple(float(v) for v in declare(self, "grid_extent", list(ClutterConfig.grid_extent),
+                                                        "Share of the frame's sides the grid spans, drawn per scene "
+                                                        "from [low, high] (items in a pile); [1, 1] = the whole frame")))
         self.rate_hz = float(declare(self, "rate_hz", 10.0, "Most scenes published per second"))
         workers = int(declare(self, "workers", 1, "Synthesis worker processes"))
         self.poll_s = float(declare(self, "store_poll_s", 1.0, "Seconds between looks for new store records"))
