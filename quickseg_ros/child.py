@@ -112,8 +112,8 @@ class ChildConfig:
     # trail weights that move at every step. Paired on the rendered tote (the same training, so
     # the difference is the statistics' alone): +2.1 / +1.0 mIoU at 5000 / 10000 images on seed
     # 0, +2.8 / +0.2 on seed 1, at its detection scale; the novel piles +4.4 / +0.7 at 2000 /
-    # 5000 (bench/HISTORY.md, 2026-12-21); a refresh
-    # of 10 batches took 0.3 s on the 2-core AVX-512 machine in bf16.
+    # 5000 (bench/HISTORY.md, 2026-12-21); a refresh of 10 batches took 0.3 s on the 2-core
+    # AVX-512 machine in bf16.
     precise_bn_batches: int = 10
 
     def __post_init__(self):

@@ -106,10 +106,10 @@ def test_precise_batchnorm_statistics_are_the_mean_over_the_last_batches_and_lea
         for images in batches[-3:]:
             precise.model.logits(normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last))
     hook.remove()
-    seen = torch.cat([x.permute(1, 0, 2, 3).reshape(x.shape[1], -1) for x in inputs], dim=1)
-    means = torch.stack([x.mean(dim=(0, 2, 3)) for x in inputs]).mean(0)
-    variances = torch.stack([x.permute(1, 0, 2, 3).reshape(x.shape[1], -1).var(dim=1) for x in inputs]).mean(0)
-    assert seen.shape[1] == 3 * inputs[0][0, 0].numel() * 4
+    channels = [x.permute(1, 0, 2, 3).reshape(x.shape[1], -1) for x in inputs]  # each batch: channel x pixels
+    assert sum(c.shape[1] for c in channels) == 3 * inputs[0][0, 0].numel() * 4
+    means = torch.stack([c.mean(dim=1) for c in channels]).mean(0)
+    variances = torch.stack([c.var(dim=1) for c in channels]).mean(0)
     path = precise.save(tmp_path)  # a checkpoint carries the recomputed statistics
     assert torch.allclose(head_norm.running_mean, means, atol=1e-5)
     assert torch.allclose(head_norm.running_var, variances, rtol=1e-4, atol=1e-6)

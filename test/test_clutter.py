@@ -115,7 +115,7 @@ def test_a_squash_shortens_each_items_rows_and_keeps_its_columns():
             ClutterConfig(squash_range=bad)
 
 
-def test_a_grid_extent_gathers_the_items_in_one_part_of_the_frame_and_its_default_changes_nothing():
+def test_a_grid_extent_gathers_the_items_in_one_part_of_the_frame():
     bank = solid_bank(classes=(1,))
     # items a third of their views' size: none reaches past the frame's edge, so each mask's centroid is its centre
     exact = dict(size=(320, 240), grid_sizes=(3,), vary_bases=False, scale_range=(0.3, 0.3), rotation_deg=0.0,
