@@ -440,17 +440,24 @@ def error_analysis(child: ChildModel, scenes) -> dict:
     same child with its test-time flip gives (``ChildModel(test_time_flip=True)``: a mirrored
     pass in the same batch, averaged in), with what the flip adds to the child's time; and the
     same child with its probabilities not following the image's edges (``edge_radius`` 0), with
-    the time the edges take."""
+    the time the edges take. Where scenes hold instances lying with a side up that the teaching
+    views never showed (``InstanceScene.unseen_side_up``), also the mIoU with those instances'
+    pixels left out ("as taught") and their share of the items' pixels."""
     flipping, edgeless = child.with_test_time_flip(), child.with_edge_radius(0)
     class_of = {label: class_id for class_id, label in child.labels.items()}
-    plain, flipped, without_edges = (Confusion(max(child.labels) + 1) for _ in range(3))
-    counts = {"missed": 0, "false": 0, "confused": 0, "pixels": 0}
-    present, plain_ms, flip_ms, edgeless_ms = set(), [], [], []
+    plain, flipped, without_edges, as_taught = (Confusion(max(child.labels) + 1) for _ in range(4))
+    counts = {"missed": 0, "false": 0, "confused": 0, "pixels": 0, "unseen_side": 0, "item_pixels": 0}
+    present, present_as_taught, plain_ms, flip_ms, edgeless_ms = set(), set(), [], [], []
     for scene in scenes:
         truth = scene.class_map(class_of)
         present.update(int(c) for c in np.unique(truth) if c)
         predicted = child.probabilities(scene.image).argmax(axis=0)
         plain.add(truth, predicted)
+        taught = ~np.isin(scene.instance_labels, list(scene.unseen_side_up))
+        as_taught.add(truth[taught], predicted[taught])
+        present_as_taught.update(int(c) for c in np.unique(truth[taught]) if c)
+        counts["unseen_side"] += int((truth > 0).sum() - (truth[taught] > 0).sum())
+        counts["item_pixels"] += int((truth > 0).sum())
         flipped.add(truth, flipping.probabilities(scene.image).argmax(axis=0))
         without_edges.add(truth, edgeless.probabilities(scene.image).argmax(axis=0))
         for model, times in ((child, plain_ms), (flipping, flip_ms), (edgeless, edgeless_ms)):
@@ -470,6 +477,11 @@ def error_analysis(child: ChildModel, scenes) -> dict:
             "edge_radius": child.edge_radius, "miou_without_edges": without_edges.mean_iou(sorted(present)),
             "edges_ms_p50": float(np.median(plain_ms) - np.median(edgeless_ms)),
             "wrong_fraction": wrong / counts["pixels"],
+            **({"miou_as_taught": as_taught.mean_iou(sorted(present_as_taught)),
+                "per_item_as_taught": {child.labels[c]: 100.0 * float(as_taught.iou()[c])
+                                       for c in sorted(present_as_taught)},
+                "unseen_side_share": counts["unseen_side"] / max(1, counts["item_pixels"])}
+               if counts["unseen_side"] else {}),
             **{f"{k}_share": counts[k] / max(1, wrong) for k in ("missed", "false", "confused")}}
 
 
@@ -864,6 +876,19 @@ def write_report(results: dict) -> None:
                          + (f"{e['miou_without_edges']:.1f} | {e['edges_ms_p50']:.0f} | " if "miou_without_edges" in e
                             else "not measured | - | ")
                          + f"{e['miou_flip']:.1f} | {e['second_pass_ms_p50']:.0f} |")
+        for name, e in results["errors"].items():
+            if "miou_as_taught" not in e:
+                continue
+            worst = sorted(e["per_item_as_taught"], key=lambda item: e["per_item"][item]["iou"])  # as in the table
+            lines += ["", f"On {name}, {100 * e['unseen_side_share']:.0f} % of the items' pixels belong to "
+                      "instances lying with a side up that their teaching views never showed (the scenes' "
+                      "`scanned_side_up: false`: the scan's unscanned side, smeared colour, which the turntable "
+                      "kept face down; a cell teaches such an item a second revolution lying on that side: "
+                      "`teach_item` with the same name adds to its class). With those pixels left out the "
+                      "same labels score "
+                      f"**{e['miou_as_taught']:.1f}** mIoU against {e['miou']:.1f}; per item, worst first: "
+                      + ", ".join(f"{item} {e['per_item_as_taught'][item]:.1f} against "
+                                  f"{e['per_item'][item]['iou']:.1f}" for item in worst) + "."]
         gains = [e["miou_flip"] - e["miou"] for e in results["errors"].values()]
         with_flip = [f"{name} {r['mosaic_flip']['latency_ms_p50']:.0f} / {r['mosaic_flip']['latency_ms_p90']:.0f}"
                      for name, r in results.get("instances", {}).items() if "mosaic_flip" in r]

@@ -22,6 +22,9 @@ class InstanceScene:
     image: np.ndarray  # RGB
     instance_labels: np.ndarray  # uint16, 0 = background
     instance_items: dict[int, str]  # instance id -> item label
+    # instances lying with a side up that the item's teaching views never showed (the rendered
+    # tote: the scans' unscanned side, which the turntable kept face down), for error analysis
+    unseen_side_up: frozenset[int] = frozenset()
 
     def class_map(self, class_of_label: dict[str, int]) -> np.ndarray:
         """uint16 class ids (0 = background; an item the child does not know stays 0)."""
@@ -37,7 +40,8 @@ SHIPPED_TOTE_SCENES = Path(__file__).resolve().parent / "data" / "tote_scenes"
 
 def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceScene]:
     """Rendered tote scenes (true 3D occlusion): <scene>.jpg, <scene>_inst.png, <scene>.json, as
-    in rendered_dev/clutter (the 30 scenes ship in quickseg_ros/data/tote_scenes)."""
+    in rendered_dev/clutter (the 30 scenes ship in quickseg_ros/data/tote_scenes); an instance
+    whose json says ``scanned_side_up: false`` goes into the scene's ``unseen_side_up``."""
     folder = Path(folder)
     scenes = []
     for meta_path in sorted(folder.glob("[0-9][0-9][0-9][0-9].json")):
@@ -45,8 +49,9 @@ def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceSc
         instances = cv2.imread(str(folder / meta["instance_map"]), cv2.IMREAD_UNCHANGED)
         if instances is None:
             raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read")
+        unseen = frozenset(int(i["id"]) for i in meta["instances"] if not i.get("scanned_side_up", True))
         scenes.append(InstanceScene(read_rgb(folder / meta["image"]), instances.astype(np.uint16),
-                                    {int(i["id"]): str(i["item"]) for i in meta["instances"]}))
+                                    {int(i["id"]): str(i["item"]) for i in meta["instances"]}, unseen))
     return scenes
 
 

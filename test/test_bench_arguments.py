@@ -153,3 +153,32 @@ def test_scaled_detectors_measure_each_scene_at_its_own_scale(tmp_path):
     (row,) = [line for line in lines if line.startswith("| 3 | 40 |")]
     assert "| 2 sizes, 64x48 to 128x96 |" in row and f"| {timings[1]['latency_ratio']:.2f}x |" in row
     assert "0.800 m" in lines[-2] and "test machine" in lines[-2]
+
+
+def test_the_error_analysis_leaves_out_instances_lying_on_a_side_never_taught(tmp_path):
+    from quickseg_ros.child import ChildConfig, ChildModel, ChildTrainer
+    from quickseg_ros.child_eval import Confusion, InstanceScene, load_rendered_clutter
+
+    labels = {1: "red_box", 2: "blue_box"}
+    child = ChildModel.load(ChildTrainer(ChildConfig(train_size=(64, 48)), labels).save(tmp_path))
+    rng = np.random.default_rng(0)
+    image, instances = rng.integers(0, 255, (48, 64, 3), np.uint8), np.zeros((48, 64), np.uint16)
+    instances[5:25, 5:25], instances[25:45, 30:60], instances[5:20, 40:60] = 1, 2, 3
+    items = {1: "red_box", 2: "blue_box", 3: "blue_box"}
+    plain = child_learning.error_analysis(child, [InstanceScene(image, instances, items)])
+    assert "miou_as_taught" not in plain  # nothing lies on an unseen side: no second score
+    found = child_learning.error_analysis(child, [InstanceScene(image, instances, items, frozenset({3}))])
+    assert found["miou"] == plain["miou"]
+    assert found["unseen_side_share"] == 15 * 20 / (20 * 20 + 20 * 30 + 15 * 20)
+    # the same labels scored with instance 3's pixels left out, by hand
+    predicted, kept = child.probabilities(image).argmax(axis=0), instances != 3
+    truth = np.select([instances == 1, instances >= 2], [1, 2], 0)
+    confusion = Confusion(3)
+    confusion.add(truth[kept], predicted[kept])
+    assert found["miou_as_taught"] == confusion.mean_iou([1, 2])
+    assert set(found["per_item_as_taught"]) == {"red_box", "blue_box"}
+    # the rendered tote's scenes say which instances lie with their unscanned side up
+    scenes = load_rendered_clutter()
+    unseen = [i for scene in scenes for i in scene.unseen_side_up]
+    assert 0 < len(unseen) < sum(len(scene.instance_items) for scene in scenes) / 4
+    assert all(set(scene.unseen_side_up) <= set(scene.instance_items) for scene in scenes)

@@ -67,6 +67,17 @@ def test_teaching_survives_a_restart_of_the_annotator(ros, annotator, tmp_path):
     assert stop.success and again.teaching is None
 
 
+def test_an_item_taught_again_keeps_its_class(annotator):
+    # a second revolution with the item turned over (the side the first never showed) adds to
+    # the same class, however the name is written and whatever was taught in between
+    node, teach, _ = annotator
+    for label, class_id in (("windex", 1), ("duct_tape", 2), (" Windex ", 1)):
+        start = call_service(teach, TeachItem.Request(label=label, start=True))
+        assert start.success and start.class_id == class_id, start.message
+        assert call_service(teach, TeachItem.Request(label="", start=False)).success
+    assert node.store.labels() == {1: "windex", 2: "duct_tape"}
+
+
 image_messages = st.builds(
     lambda encoding, width, height, step_delta, data_delta, big_endian: _image(encoding, width, height, step_delta,
                                                                               data_delta, big_endian),
