@@ -453,11 +453,15 @@ def error_analysis(child: ChildModel, scenes) -> dict:
         present.update(int(c) for c in np.unique(truth) if c)
         predicted = child.probabilities(scene.image).argmax(axis=0)
         plain.add(truth, predicted)
-        taught = ~np.isin(scene.instance_labels, list(scene.unseen_side_up))
-        as_taught.add(truth[taught], predicted[taught])
-        present_as_taught.update(int(c) for c in np.unique(truth[taught]) if c)
-        counts["unseen_side"] += int((truth > 0).sum() - (truth[taught] > 0).sum())
-        counts["item_pixels"] += int((truth > 0).sum())
+        item, said_item = truth > 0, predicted > 0
+        truth_taught, predicted_taught = truth, predicted
+        if scene.unseen_side_up:
+            taught = ~np.isin(scene.instance_labels, list(scene.unseen_side_up))
+            truth_taught, predicted_taught = truth[taught], predicted[taught]
+        as_taught.add(truth_taught, predicted_taught)
+        present_as_taught.update(int(c) for c in np.unique(truth_taught) if c)
+        counts["unseen_side"] += int(item.sum()) - int((truth_taught > 0).sum())
+        counts["item_pixels"] += int(item.sum())
         flipped.add(truth, flipping.probabilities(scene.image).argmax(axis=0))
         without_edges.add(truth, edgeless.probabilities(scene.image).argmax(axis=0))
         for model, times in ((child, plain_ms), (flipping, flip_ms), (edgeless, edgeless_ms)):
@@ -465,12 +469,12 @@ def error_analysis(child: ChildModel, scenes) -> dict:
             start = time.perf_counter()
             model.probabilities_at_input_size(scene.image)
             times.append(1000 * (time.perf_counter() - start))
-        item, said_item = truth > 0, predicted > 0
         counts["missed"] += int((item & ~said_item).sum())
         counts["false"] += int((~item & said_item).sum())
         counts["confused"] += int((item & said_item & (predicted != truth)).sum())
         counts["pixels"] += truth.size
     wrong = counts["missed"] + counts["false"] + counts["confused"]
+    taught_ious = as_taught.iou()
     return {"miou": plain.mean_iou(sorted(present)), "miou_flip": flipped.mean_iou(sorted(present)),
             "per_item": item_errors(plain, sorted(present), child.labels),
             "second_pass_ms_p50": float(np.median(flip_ms) - np.median(plain_ms)),
@@ -478,7 +482,7 @@ def error_analysis(child: ChildModel, scenes) -> dict:
             "edges_ms_p50": float(np.median(plain_ms) - np.median(edgeless_ms)),
             "wrong_fraction": wrong / counts["pixels"],
             **({"miou_as_taught": as_taught.mean_iou(sorted(present_as_taught)),
-                "per_item_as_taught": {child.labels[c]: 100.0 * float(as_taught.iou()[c])
+                "per_item_as_taught": {child.labels[c]: 100.0 * float(taught_ious[c])
                                        for c in sorted(present_as_taught)},
                 "unseen_side_share": counts["unseen_side"] / max(1, counts["item_pixels"])}
                if counts["unseen_side"] else {}),
