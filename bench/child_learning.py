@@ -284,6 +284,12 @@ def camera_size_ratios(cell: str) -> list[float] | None:
             for camera in meta["cameras"]]
 
 
+def clutter_config(grids: tuple[int, ...], size: tuple[int, int], clutter_options: dict | None = None) -> ClutterConfig:
+    """The synthesis settings of a run: the clutter level's grids at the training size, with
+    ``clutter_options`` (a variant's ClutterConfig fields) over them, ``grid_sizes`` included."""
+    return ClutterConfig(**{"grid_sizes": grids, "size": size, **(clutter_options or {})})
+
+
 def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], taught, labels: dict[int, str],
         bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False,
         child_options: dict | None = None, start: Path | None = SHIPPED_START, clutter_options: dict | None = None,
@@ -323,7 +329,7 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
     # the start's items are the workers' first bank, so the scene stream repeats under the seed
     # (only a late item's views arrive while synthesis runs)
     first_views = [view for label in start_labels.values() for view in teach(label)]
-    workers = ClutterWorkers(bases, ClutterConfig(grid_sizes=grids, size=size, **(clutter_options or {})), workers=1,
+    workers = ClutterWorkers(bases, clutter_config(grids, size, clutter_options), workers=1,
                              seed=seed, views=first_views) if grids else None
     rows, losses, clock = [], [], 0.0
     by_images = marks_images is not None
@@ -1122,6 +1128,8 @@ def main(argv=None) -> int:
         target[field_name] = yaml.safe_load(value)
         if isinstance(target[field_name], list):
             target[field_name] = tuple(target[field_name])
+    if "size" in variant:  # the scenes are made at the child's training size
+        parser.error("--variant size: the scenes' size is the child's training size; vary train_size instead")
     try:  # refused here, not ten minutes in
         if variant:
             ClutterConfig(**variant)

@@ -36,6 +36,15 @@ def test_a_bad_variant_is_refused_with_the_reason(variant, reason, capsys):
     assert "--variant" in message and reason in message
 
 
+def test_a_variant_may_set_the_grids_but_not_the_scenes_size(capsys):
+    # the clutter level gives the grids unless a variant names its own (a run used to stop with a
+    # TypeError after the teaching); the scenes' size is the child's train_size
+    assert child_learning.clutter_config((3, 4, 5), (320, 240)).grid_sizes == (3, 4, 5)
+    varied = child_learning.clutter_config((3, 4, 5), (320, 240), {"grid_sizes": (4, 5, 6), "rotation_deg": 90.0})
+    assert (varied.grid_sizes, varied.size, varied.rotation_deg) == ((4, 5, 6), (320, 240), 90.0)
+    assert "vary train_size instead" in refused(["--variant", "size=[640, 480]"], capsys)
+
+
 def test_item_errors_reads_each_items_row_and_its_worst_confusion():
     confusion = child_learning.Confusion(4)
     # truth row by row: background 0, items 1..3 (class 3 never present in the scenes)
