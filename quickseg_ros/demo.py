@@ -56,8 +56,8 @@ from .tutor_eval import iou
 class Cell(Node):
     """The main job's side of the graph: platform, teaching, detection requests, monitoring."""
 
-    def __init__(self, cameras):
-        super().__init__("quickseg_main_job")
+    def __init__(self, cameras, **node_options):
+        super().__init__("quickseg_main_job", **node_options)
         self.lock = threading.Lock()
         self.step_pub = self.create_publisher(UInt32, "/platform/step", reliable_qos(50))
         self.teach = self.create_client(TeachItem, "/teach_item")
@@ -70,13 +70,15 @@ class Cell(Node):
         self.start = time.monotonic()
         # frames are matched to their recorded views by arrival order, so a lost one would shift
         # the rest: a revolution of depth, as the annotator keeps
-        for camera in cameras:
-            self.create_subscription(Image, f"/{camera}/image_raw", lambda m, c=camera: self._on_frame(c, m),
-                                     sensor_qos(12))
+        self._frame_subscriptions = {
+            camera: self.create_subscription(Image, f"/{camera}/image_raw", lambda m, c=camera: self._on_frame(c, m),
+                                             sensor_qos(12))
+            for camera in cameras}
         self.create_subscription(AnnotatedImage, "/annotated_images", self._on_annotated, reliable_qos(100))
         self.create_subscription(TrainerStatus, "/child_trainer/status", self._on_status, reliable_qos(10))
         self.create_subscription(TrainerStatus, "/child_trainer/checkpoint", self._on_checkpoint, latched_qos())
         self.annotator_health: dict[str, str] = {}  # the annotator's latest diagnostics values
+        self.driver_health: dict[str, dict[str, str]] = {}  # camera -> its driver's latest diagnostics values
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
 
     def _on_frame(self, camera, msg):
@@ -97,9 +99,36 @@ class Cell(Node):
 
     def _on_diagnostics(self, msg):
         for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
             if status.name.startswith("tutor_annotator"):
                 with self.lock:
-                    self.annotator_health = {kv.key: kv.value for kv in status.values}
+                    self.annotator_health = values
+            elif "camera" in values and "image subscribers" in values:  # a camera driver
+                with self.lock:
+                    self.driver_health[values["camera"]] = values
+
+    def frames_would_arrive(self, cameras) -> bool:
+        """Whether a frame published now by every camera would reach the annotator and this job:
+        discovery has matched both sides. The annotator's subscriptions have matched their
+        camera's publisher (its diagnostics), and each driver's publisher has matched every
+        reader the graph shows on its topic, the annotator's among them (the driver's
+        diagnostics). Seeing the annotator's subscription in the graph is not enough: best-effort
+        frames sent before the driver has matched it are lost (the first steps of a turn were)."""
+        with self.lock:
+            annotator, drivers = dict(self.annotator_health), dict(self.driver_health)
+        for camera in cameras:
+            readers = self.get_subscriptions_info_by_topic(f"/{camera}/image_raw")
+            if not any(reader.node_name == "tutor_annotator" for reader in readers):
+                return False
+            if self._frame_subscriptions[camera].get_publisher_count() < 1:  # this job's own count of frames
+                return False
+            try:
+                if int(annotator.get(f"publishers {camera}", "0")) < 1 or \
+                        int(drivers.get(camera, {}).get("image subscribers", "0")) < len(readers):
+                    return False
+            except ValueError:
+                return False
+        return True
 
     def frames_received(self) -> int:
         with self.lock:
@@ -367,10 +396,11 @@ def main(argv=None) -> None:
         print("[start] waiting for the graph (services, cameras) ...", flush=True)
         wait_for(lambda: cell.teach.service_is_ready() and cell.detect.service_is_ready()
                  and cell.save.service_is_ready(), 120, "graph services", graph)
-        wait_for(lambda: cell.step_pub.get_subscription_count() >= len(recording.cameras)
-                 and all(cell.count_subscribers(f"/{c}/image_raw") >= 2 for c in recording.cameras),
-                 60, "camera drivers and annotator subscriptions", graph)
-        time.sleep(1.0)  # discovery is two-way: let the drivers match the annotator too
+        for _ in range(2):  # twice, a second apart: a reader the graph had not shown yet must be matched too
+            wait_for(lambda: cell.step_pub.get_subscription_count() >= len(recording.cameras)
+                     and cell.frames_would_arrive(recording.cameras),
+                     60, "camera drivers and annotator subscriptions, matched both ways", graph)
+            time.sleep(1.0)
         metrics["taught"] = teach_items(cell, recording, rate_hz, graph)
         metrics["teaching_s"] = time.monotonic() - started
         train_until(cell, deadline, graph)

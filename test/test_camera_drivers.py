@@ -97,6 +97,28 @@ def test_platform_step_trigger_emits_one_frame_per_step(ros, image_folder):
         np.testing.assert_array_equal(image_msg_to_array(msg), expected[:, :, ::-1])
 
 
+def test_a_driver_reports_the_readers_its_publisher_has_matched_and_a_missing_source(ros, image_folder, tmp_path):
+    # what a cell waits on before it steps the platform (the demo's frames_would_arrive): a
+    # best-effort frame sent before the driver has matched a reader never reaches it
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    folder, _ = image_folder
+    cam = driver(ros, "cam0", source_type="folder", source=str(folder), trigger="platform_step")
+    assert wait_until(lambda: cam._source is not None)
+    level, message, values = cam._health()
+    assert (level, message, values["image subscribers"], values["frames published"]) == (0, "publishing", 0, 0)
+    collect(ros, "cam0")
+    assert wait_until(lambda: cam._health()[2]["image subscribers"] == 1)
+    seen = []
+    ros.node("diagnostics_listener").create_subscription(DiagnosticArray, "/diagnostics", seen.append, 10)
+    assert wait_until(lambda: any(status.name == "cam0_driver: health"
+                                  and {kv.key: kv.value for kv in status.values}.get("image subscribers") == "1"
+                                  for array in seen for status in array.status), timeout=10)
+    missing = driver(ros, "cam1", source_type="folder", source=str(tmp_path / "not_there"), retry_s=0.2)
+    assert wait_until(lambda: missing._health()[0] == 2)  # ERROR, with the reason
+    assert "not_there" in missing._health()[1] and "retrying every 0.2 s" in missing._health()[1]
+
+
 def test_bag_source_replays_recorded_bytes_unchanged(ros, tmp_path):
     from rclpy.serialization import serialize_message
 

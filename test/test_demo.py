@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import wait_until
+
 ITEMS = ["composition_book", "crayons", "duct_tape", "epsom_salts", "expo_eraser", "laugh_out_loud_jokes",
          "tennis_ball_container", "windex"]
 
@@ -47,3 +49,39 @@ def test_main_job_teaches_learns_detects_and_writes_the_report(tmp_path):
     assert [r[0] for r in rows] == ITEMS, output
     assert "[teach]" in output and "[train]" in output and "ETA" in output
     assert f"report: {report}" in output
+
+
+def test_the_main_job_steps_the_platform_only_once_both_sides_of_discovery_are_matched(ros):
+    # a run lost the first two steps' frames of its first item: the annotator's subscription was
+    # in the graph, but the drivers' publishers had not matched it yet (best-effort frames sent
+    # before that never arrive); now the drivers and the annotator say what they have matched
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    from quickseg_ros.demo import Cell
+
+    cell = ros.add(Cell(["cam0"], context=ros.context))
+    annotator = ros.node("tutor_annotator")
+    annotator.create_subscription(Image, "/cam0/image_raw", lambda msg: None, qos_profile_sensor_data)
+    camera = ros.node("cam0_driver").create_publisher(Image, "/cam0/image_raw", qos_profile_sensor_data)
+    diagnostics = ros.node("health").create_publisher(DiagnosticArray, "/diagnostics", 10)
+    assert wait_until(lambda: len(cell.get_subscriptions_info_by_topic("/cam0/image_raw")) == 2
+                      and camera.get_subscription_count() == 2)
+
+    def report(annotator_publishers: int, driver_subscribers: int) -> None:
+        def status(name, values):
+            return DiagnosticStatus(name=name, values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        diagnostics.publish(DiagnosticArray(status=[
+            status("tutor_annotator: health", {"frames pending": 0, "publishers cam0": annotator_publishers}),
+            status("cam0_driver: health", {"camera": "cam0", "image subscribers": driver_subscribers})]))
+
+    assert not cell.frames_would_arrive(["cam0"])  # nobody has said anything yet
+    report(1, 1)  # the driver has matched one of the graph's two readers: perhaps not the annotator
+    assert wait_until(lambda: cell.driver_health.get("cam0", {}).get("image subscribers") == "1")
+    assert not cell.frames_would_arrive(["cam0"])
+    report(0, 2)  # the annotator's subscription has not matched the driver yet
+    assert wait_until(lambda: cell.driver_health["cam0"]["image subscribers"] == "2")
+    assert not cell.frames_would_arrive(["cam0"])
+    report(1, 2)
+    assert wait_until(lambda: cell.frames_would_arrive(["cam0"]))

@@ -124,6 +124,19 @@ def test_fuzzed_frames_into_the_annotator_are_refused_and_counted(annotator, msg
     assert "annotation failed" not in node.rejections, node.rejections
 
 
+def test_the_annotator_reports_the_camera_publishers_each_frame_subscription_has_matched(ros, annotator):
+    # the other side of discovery a cell waits on before stepping the platform (demo.frames_would_arrive)
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    node, _, client = annotator
+    assert node._health()[2]["publishers cam0"] == 0
+    camera = client.create_publisher(Image, "/cam0/image_raw", qos_profile_sensor_data)
+    assert wait_until(lambda: node._health()[2]["publishers cam0"] == 1)
+    client.destroy_publisher(camera)
+    assert wait_until(lambda: node._health()[2]["publishers cam0"] == 0)
+
+
 @pytest.fixture
 def detection_server(ros, tmp_path):
     checkpoints = tmp_path / "checkpoints"

@@ -35,7 +35,7 @@ from ..calibration import CalibrationError, load_calibration
 from ..camera_sources import BagSource, FolderSource, Frame, OpenCVSource, RawFrame, SourceError
 from ..image_conversion import array_to_image_msg
 from ..recording import SAMPLE_RECORDING, RecordingError, load_recording
-from ..ros_helpers import camera_info_msg, prepare_dds, reliable_qos, run_node, spin_until_shutdown
+from ..ros_helpers import Diagnostics, camera_info_msg, prepare_dds, reliable_qos, run_node, spin_until_shutdown
 
 SOURCE_TYPES = ("sample", "folder", "bag", "opencv")
 TRIGGERS = ("timer", "platform_step")
@@ -86,8 +86,23 @@ class CameraDriver(Node):
         self._stop = threading.Event()
         self._last_stamp_ns = 0
         self._source = None
+        self._source_error = ""
+        self.diagnostics = Diagnostics(self, self._health)
         self._worker = threading.Thread(target=self._run, name=f"{self.camera}_driver", daemon=True)
         self._worker.start()
+
+    def _health(self):
+        # "image subscribers": the readers this publisher has matched (its side of discovery),
+        # which a cell compares with the graph's before it steps the platform: best-effort frames
+        # sent before a reader is matched never reach it
+        values = {"camera": self.camera, "frames published": self.frames_published,
+                  "image subscribers": self.image_pub.get_subscription_count(),
+                  "source": self.source_type, "trigger": self.trigger}
+        if self._source_error:
+            return Diagnostics.ERROR, self._source_error, values
+        if self.finished.is_set():
+            return Diagnostics.OK, f"replay finished after {self.frames_published} frames", values
+        return Diagnostics.OK, "publishing" if self._source is not None else "opening its source", values
 
     # --- configuration -------------------------------------------------------------------
     def _check_parameters(self) -> None:
@@ -160,9 +175,11 @@ class CameraDriver(Node):
             if self._source is None:
                 try:
                     self._source = self._open_source()
+                    self._source_error = ""
                     logger.info(f"replaying {self._describe_source()}")
                 except SourceError as error:
-                    logger.error(f"{error}; retrying every {self.retry_s:g} s", throttle_duration_sec=30.0)
+                    self._source_error = f"{error}; retrying every {self.retry_s:g} s"
+                    logger.error(self._source_error, throttle_duration_sec=30.0)
                     self._stop.wait(self.retry_s)
                     continue
             if self.trigger == "platform_step":

@@ -109,9 +109,10 @@ class TutorAnnotator(Node):
         # default depth of 5, a burst of steps while the executor waits on the GIL (training
         # on the same cores) lost views silently, before any count saw them.
         frame_qos = sensor_qos(self.queue_size // len(self.cameras))
-        for camera in self.cameras:
-            self.create_subscription(Image, f"{camera}/image_raw", lambda msg, c=camera: self._on_frame(c, msg),
-                                     frame_qos, callback_group=frames)
+        self._frame_subscriptions = {
+            camera: self.create_subscription(Image, f"{camera}/image_raw", lambda msg, c=camera: self._on_frame(c, msg),
+                                             frame_qos, callback_group=frames)
+            for camera in self.cameras}
         self.annotated_pub = self.create_publisher(AnnotatedImage, "annotated_images", reliable_qos(50))
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(TeachItem, "teach_item", self._teach_item, callback_group=services)
@@ -309,6 +310,10 @@ class TutorAnnotator(Node):
                       "annotated per s": self.annotate_rate.rate(), **self.counts,
                       **{f"rejected: {k}": v for k, v in self.rejections.items()},
                       "stale cameras": ",".join(stale)}
+        # the camera publishers each frame subscription has matched (this side of discovery): a
+        # cell that steps the platform before they are matched loses the first views
+        values.update({f"publishers {camera}": subscription.get_publisher_count()
+                       for camera, subscription in self._frame_subscriptions.items()})
         if self.teaching and len(stale) == len(self.cameras):
             return Diagnostics.WARN, "teaching paused: every camera is stale", values
         if stale:
