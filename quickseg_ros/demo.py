@@ -396,11 +396,13 @@ def main(argv=None) -> None:
         print("[start] waiting for the graph (services, cameras) ...", flush=True)
         wait_for(lambda: cell.teach.service_is_ready() and cell.detect.service_is_ready()
                  and cell.save.service_is_ready(), 120, "graph services", graph)
-        for _ in range(2):  # twice, a second apart: a reader the graph had not shown yet must be matched too
+        def wait_until_matched():
             wait_for(lambda: cell.step_pub.get_subscription_count() >= len(recording.cameras)
                      and cell.frames_would_arrive(recording.cameras),
                      60, "camera drivers and annotator subscriptions, matched both ways", graph)
-            time.sleep(1.0)
+        wait_until_matched()
+        time.sleep(1.0)  # and again a second later: a reader the graph had not shown yet must be matched too
+        wait_until_matched()
         metrics["taught"] = teach_items(cell, recording, rate_hz, graph)
         metrics["teaching_s"] = time.monotonic() - started
         train_until(cell, deadline, graph)
