@@ -296,7 +296,9 @@ def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, 
     publish_for(2.0)
     assert wait_until(lambda: statuses[-1][1].level == b"\x00", timeout=5), statuses[-1][1].message
     assert wait_until(lambda: annotator.counts["stored"] > stored, timeout=20), "teaching did not resume"
-    assert annotator._paused_warned is False
+    # the pause is lifted by the annotator's 1 s camera watch, a timer of its own beside the
+    # diagnostics' (a fresh-clone CI run read it between the two): within a few of its periods
+    assert wait_until(lambda: annotator._paused_warned is False, timeout=5)
 
 
 def test_a_camera_is_not_stale_before_stale_after_s_has_passed_since_start(ros, tmp_path):
