@@ -96,8 +96,9 @@ def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequ
         while (elapsed := time.perf_counter() - start) < 60 * minutes:
             batch, targets, _ = mixer.batch(config.batch_size, lambda: workers.get(timeout=60))
             history.append((elapsed, trainer.train_step(batch, targets)))
-            rate = trainer.state.images_seen / max(elapsed, 1e-6)
-            progress.update(elapsed, f"{trainer.state.images_seen} images, {rate:.1f} images/s, "
+            done = time.perf_counter() - start  # after the step, as the rate and the ETA need
+            rate = trainer.state.images_seen / done
+            progress.update(done, f"{trainer.state.images_seen} images, {rate:.1f} images/s, "
                                      f"loss {np.mean([v for _, v in history[-50:]]):.3f}")
     return trainer, history
 

@@ -101,8 +101,9 @@ def train(sampler: TutorSampler, minutes: float, samples: int, batch_size: int =
         step += 1
         seen += batch_size
         history.append((elapsed, loss.item()))
-        progress.update(elapsed, extra=f"step {step}  loss {np.mean([h[1] for h in history[-20:]]):.3f}  "
-                                       f"{seen / max(elapsed, 1e-6):.1f} img/s")
+        done = time.monotonic() - start  # after the step: the time before it made the first line's rate and ETA absurd
+        progress.update(done, extra=f"step {step}  loss {np.mean([h[1] for h in history[-20:]]):.3f}  "
+                                    f"{seen / done:.1f} img/s")
     log(f"trained {step} steps, {seen} images in {format_duration(time.monotonic() - start)}")
     return network.eval(), {"steps": step, "images_seen": seen, "history": history}
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -36,6 +37,12 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool
             return True
         time.sleep(interval)
     return predicate()
+
+
+def eta_seconds(line: str) -> int:
+    """The ETA of a progress line ("ETA 5s", "ETA 1m05s", "ETA 2h03m") in seconds."""
+    hours, minutes, seconds = re.search(r"ETA (?:(\d+)h)?(?:(\d+)m)?(?:(\d+)s)?", line).groups()
+    return 3600 * int(hours or 0) + 60 * int(minutes or 0) + int(seconds or 0)
 
 
 class RosGraph:

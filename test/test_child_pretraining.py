@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import eta_seconds
 from quickseg_ros.child import SHIPPED_START, SHIPPED_STARTS, START_FORMAT, ChildConfig, ChildTrainer, shipped_start
 from quickseg_ros.child_pretraining import (HELD_OUT_BACKGROUNDS, known_item_images, pretrain, pretraining_config,
                                             start_payload, training_bases)
@@ -121,6 +122,9 @@ def test_pretrain_child_command_writes_a_start_a_new_child_can_use(tmp_path, cap
     main(["--data", str(DATA), "--minutes", "0.05", "--out", str(tmp_path / "start.pt")])
     printed = capsys.readouterr().out
     assert "child pretraining on 20 known items" in printed and "ETA" in printed
+    # every line after a step, within the 3 s budget (timed before the step, the first line's ETA was absurd)
+    progress = [line for line in printed.splitlines() if line.startswith("[pretraining") and "ETA" in line]
+    assert progress and all(eta_seconds(line) <= 3 for line in progress), progress
     payload = load_checkpoint(tmp_path / "start.pt", START_FORMAT)
     assert payload["metadata"]["training_data"]["known_items"] == sorted(load_split(DATA)["known"])
     assert payload["metadata"]["images_seen"] > 0

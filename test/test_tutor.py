@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import eta_seconds
 from quickseg_ros.fusion import box_iou, mask_box
 from quickseg_ros.networks import Tutor, decode_boxes
 from quickseg_ros.recording import SAMPLE_RECORDING, load_recording
@@ -267,3 +268,16 @@ def test_training_checkpoint_is_fp16_with_its_provenance_and_loads(tmp_path):
     assert metadata["images_seen"] == 200 and metadata["loss_history"] == [[0.0, 3.0], [5.0, 2.9], [10.0, 2.8]]
     save_checkpoint_atomically(payload, tmp_path / "tutor.pt")
     assert TutorModel.load(tmp_path / "tutor.pt").input_size == (64, 48)
+
+
+def test_training_shows_progress_whose_eta_stays_inside_the_time_budget(capsys):
+    from quickseg_ros.tutor_training import train
+
+    cutouts = [Cutout(np.full((30, 20, 3), c, np.uint8), np.ones((30, 20), np.uint8)) for c in (60, 250)]
+    sampler = TutorSampler([], cutouts, [np.zeros((480, 640, 3), np.uint8)], (64, 48))
+    _, stats = train(sampler, minutes=0.05, samples=8, batch_size=2, backbone="resnet18_half", log=lambda *_: None)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[train tutor]")]
+    assert stats["steps"] >= 1 and lines
+    # the first line comes after one step: timed before that step, it once said "ETA 451h19m" for a 50-minute budget
+    assert all(eta_seconds(line) <= 3 for line in lines if "ETA" in line), lines
+    assert "ETA" in lines[0] and "img/s" in lines[0]
