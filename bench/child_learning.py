@@ -261,11 +261,12 @@ DETECTION_SCALES = {"rendered_tote": 1.75, "novel_clutter": 1.0}
 SWEPT_SCALES = (0.8, 1.0, 1.25, 1.5, 1.75, 2.0)
 
 
-def detection_sizes_of(cell: str) -> dict[str, tuple[int, int]] | None:
-    """run()'s ``detection_sizes`` for a cell: its child's input at its detection scale, or
-    None where that is the training size."""
+def detection_sizes_of(cell: str, train_size: tuple[int, int] = TRAIN_SIZE) -> dict[str, tuple[int, int]] | None:
+    """run()'s ``detection_sizes`` for a cell: its child's input at its detection scale (its
+    training size enlarged, as the detector does: a train_size variant is measured at its own),
+    or None where that is the training size."""
     scale = DETECTION_SCALES[cell]
-    return {cell: detection_input_size(TRAIN_SIZE, scale)} if scale != 1.0 else None
+    return {cell: detection_input_size(train_size, scale)} if scale != 1.0 else None
 
 
 def camera_size_ratios(cell: str) -> list[float] | None:
@@ -1128,6 +1129,7 @@ def main(argv=None) -> int:
         target[field_name] = yaml.safe_load(value)
         if isinstance(target[field_name], list):
             target[field_name] = tuple(target[field_name])
+    variant_train_size = tuple(child_variant.get("train_size", TRAIN_SIZE))
     if "size" in variant:  # the scenes are made at the child's training size
         parser.error("--variant size: the scenes' size is the child's training size; vary train_size instead")
     try:  # refused here, not ten minutes in
@@ -1220,8 +1222,8 @@ def main(argv=None) -> int:
                 defaults[key] = [cell_row(r, name, novel_items) for r in rows]
             rows, _, _ = run("child", DEFAULT_LR, "3+4+5", [], taught, class_table(items), bases, {name: scenes},
                              seed=args.seed, clutter_options=variant, child_options=child_variant,
-                             detection_sizes=detection_sizes_of(name), start=args.start or SHIPPED_START,
-                             marks_images=paired_marks)
+                             detection_sizes=detection_sizes_of(name, variant_train_size),
+                             start=args.start or SHIPPED_START, marks_images=paired_marks)
             pair["rows"][name] = {"defaults": defaults[key], "tried": [cell_row(r, name, novel_items) for r in rows]}
             write_report(results)
         phases = [p for p in phases if p != "paired"]
@@ -1266,16 +1268,17 @@ def main(argv=None) -> int:
         for name, (items, scenes, _) in cells.items():
             rows, _, trainer = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases,
                                    {name: scenes}, clutter_options=variant, child_options=child_variant,
-                                   detection_sizes=detection_sizes_of(name), start=args.start or SHIPPED_START,
-                                   keep_model=True)
+                                   detection_sizes=detection_sizes_of(name, variant_train_size),
+                                   start=args.start or SHIPPED_START, keep_model=True)
             tried["rows"][name] = [cell_row(r, name, novel_items) for r in rows]
             # its instances and detection time too: a change may buy speed (a lighter child) at a cost in labels
             folder = CHILD_DIR / "variant" / name
             for old in folder.glob("child_*.pt"):
                 old.unlink()
             scale = DETECTION_SCALES[name]
-            instance_quality(ChildModel.load(trainer.save(folder), detection_input_size(TRAIN_SIZE, scale)), tutor,
-                             name, scenes, tried, pictures=False, ways=("mosaic", "connected_components"))
+            detector = ChildModel.load(trainer.save(folder), detection_input_size(variant_train_size, scale))
+            instance_quality(detector, tutor, name, scenes, tried, pictures=False,
+                             ways=("mosaic", "connected_components"))
             tried["instances"][name]["detection_scale"] = scale
             write_report(results)
         phases = [p for p in phases if p not in ("quick", "instances")]

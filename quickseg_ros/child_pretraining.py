@@ -12,7 +12,6 @@ are kept: a cell's child starts from them with a fresh classifier for its own it
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 from typing import Sequence
 
@@ -23,7 +22,7 @@ import torch
 from .child import START_FORMAT, ChildConfig, ChildTrainer
 from .clutter import ClutterConfig, ClutterWorkers, ItemView
 from .plots import save_curves
-from .progress import Progress
+from .progress import BudgetProgress
 from .networks import BACKBONES
 from .tutor import (CHECKPOINT_FORMAT as TUTOR_FORMAT, SHIPPED_TUTOR, half_precision, load_checkpoint,
                     save_checkpoint_atomically, training_metadata)
@@ -90,16 +89,12 @@ def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequ
                 views.append(view)
     # every item in the workers' first bank: the scene stream repeats under the seed
     with ClutterWorkers(bases, ClutterConfig(size=config.train_size), workers=1, seed=seed, views=views) as workers:
-        progress = Progress(f"pretraining the child on {len(labels)} known items", 60 * minutes, "s",
-                            show_rate=False)
-        start = time.perf_counter()
-        while (elapsed := time.perf_counter() - start) < 60 * minutes:
+        progress = BudgetProgress(f"pretraining the child on {len(labels)} known items", 60 * minutes, "images",
+                                  interval_s=2.0)
+        while (elapsed := progress.elapsed()) < 60 * minutes:
             batch, targets, _ = mixer.batch(config.batch_size, lambda: workers.get(timeout=60))
             history.append((elapsed, trainer.train_step(batch, targets)))
-            done = time.perf_counter() - start  # after the step, as the rate and the ETA need
-            rate = trainer.state.images_seen / done
-            progress.update(done, f"{trainer.state.images_seen} images, {rate:.1f} images/s, "
-                                     f"loss {np.mean([v for _, v in history[-50:]]):.3f}")
+            progress.update(trainer.state.images_seen, f"loss {np.mean([v for _, v in history[-50:]]):.3f}")
     return trainer, history
 
 

@@ -1,4 +1,5 @@
-"""Progress lines for long work: done/total, rate and ETA, printed at most every few seconds."""
+"""Progress lines for long work: done/total, rate and ETA, printed at most every few seconds;
+for work run to a wall-clock budget, the time left and the work done in it."""
 from __future__ import annotations
 
 import sys
@@ -18,7 +19,8 @@ def format_duration(seconds: float) -> str:
 class Progress:
     def __init__(self, phase: str, total: Optional[float], unit: str = "items", interval_s: float = 2.0,
                  stream: Optional[TextIO] = None, show_rate: bool = True):
-        """``show_rate=False`` for a time budget (done = seconds elapsed), whose rate says nothing."""
+        """``show_rate=False`` where done counts seconds of the caller's own clock, whose rate says nothing
+        (a run to a wall-clock budget takes BudgetProgress, which reads the clock itself)."""
         self.phase, self.total, self.unit, self.show_rate = phase, total, unit, show_rate
         self.interval_s, self.stream = interval_s, stream  # None: sys.stdout as it is when printing
         self.start = time.monotonic()
@@ -49,3 +51,40 @@ class Progress:
         if force or now - self._last_print >= self.interval_s:
             self._last_print = now
             print(self.line(extra), file=self.stream or sys.stdout, flush=True)
+
+
+class BudgetProgress:
+    """Progress through a wall-clock budget (a training run for N minutes): the time used and
+    left, the work done and its rate. It reads its own clock at each update, so a line printed
+    after the first step cannot take that step's time for zero (a caller's clock read before the
+    step once made the first line say "ETA 451h19m")."""
+
+    def __init__(self, phase: str, budget_s: float, work_unit: str = "images", interval_s: float = 15.0,
+                 stream: Optional[TextIO] = None):
+        if not budget_s > 0:
+            raise ValueError(f"a time budget must be positive, got {budget_s} s")
+        self.phase, self.budget_s, self.work_unit = phase, float(budget_s), work_unit
+        self.interval_s, self.stream = interval_s, stream  # None: sys.stdout as it is when printing
+        self.start = time.monotonic()
+        self._last_print = None
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.start
+
+    def line(self, work_done: float, extra: str = "", elapsed: Optional[float] = None) -> str:
+        elapsed = self.elapsed() if elapsed is None else elapsed
+        used = min(elapsed, self.budget_s)
+        parts = [f"[{self.phase}]", f"{format_duration(used)} of {format_duration(self.budget_s)} "
+                                    f"({100.0 * used / self.budget_s:.0f}%)",
+                 f"ETA {format_duration(self.budget_s - used)}", f"{work_done:.0f} {self.work_unit}"]
+        if elapsed > 0:
+            parts.append(f"{work_done / elapsed:.1f} {self.work_unit}/s")
+        if extra:
+            parts.append(extra)
+        return "  ".join(parts)
+
+    def update(self, work_done: float, extra: str = "", force: bool = False) -> None:
+        now = time.monotonic()
+        if force or self._last_print is None or now - self._last_print >= self.interval_s:
+            self._last_print = now
+            print(self.line(work_done, extra, elapsed=now - self.start), file=self.stream or sys.stdout, flush=True)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ import torch.nn.functional as F
 
 from .networks import BACKBONES, Tutor, normalise, upsample_bilinear, use_bf16
 from .plots import save_curves
-from .progress import Progress, format_duration
+from .progress import BudgetProgress, Progress, format_duration
 from .tutor import CHECKPOINT_FORMAT, TutorModel, half_precision, save_checkpoint_atomically, training_metadata
 from .tutor_eval import annotation_segmenter, rendered_test_set, score_masks
 from .tutor_data import (Augmentations, TutorSampler, centernet_targets, empty_platforms, load_backgrounds,
@@ -80,13 +79,12 @@ def train(sampler: TutorSampler, minutes: float, samples: int, batch_size: int =
     network = Tutor(backbone).to(memory_format=torch.channels_last)
     optimiser = torch.optim.AdamW(network.parameters(), lr=lr, weight_decay=1e-4)
     budget_s = minutes * 60
-    start = time.monotonic()
     rng = np.random.default_rng(seed + 1)
     step, seen, history = 0, 0, []
-    progress = Progress("train tutor", budget_s, "s", interval_s=15, show_rate=False)
     network.train()
     bf16 = use_bf16()  # where the CPU computes bf16; emulated it is 10x slower than fp32
-    while (elapsed := time.monotonic() - start) < budget_s:
+    progress = BudgetProgress("train tutor", budget_s, "images", interval_s=15)
+    while (elapsed := progress.elapsed()) < budget_s:
         for group in optimiser.param_groups:  # cosine decay over the time budget
             group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * min(1.0, elapsed / budget_s)))
         index = rng.integers(0, samples, batch_size)
@@ -101,10 +99,8 @@ def train(sampler: TutorSampler, minutes: float, samples: int, batch_size: int =
         step += 1
         seen += batch_size
         history.append((elapsed, loss.item()))
-        done = time.monotonic() - start  # after the step: the time before it made the first line's rate and ETA absurd
-        progress.update(done, extra=f"step {step}  loss {np.mean([h[1] for h in history[-20:]]):.3f}  "
-                                    f"{seen / done:.1f} img/s")
-    log(f"trained {step} steps, {seen} images in {format_duration(time.monotonic() - start)}")
+        progress.update(seen, extra=f"step {step}  loss {np.mean([h[1] for h in history[-20:]]):.3f}")
+    log(f"trained {step} steps, {seen} images in {format_duration(progress.elapsed())}")
     return network.eval(), {"steps": step, "images_seen": seen, "history": history}
 
 

@@ -280,4 +280,4 @@ def test_training_shows_progress_whose_eta_stays_inside_the_time_budget(capsys):
     assert stats["steps"] >= 1 and lines
     # the first line comes after one step: timed before that step, it once said "ETA 451h19m" for a 50-minute budget
     assert all(eta_seconds(line) <= 3 for line in lines if "ETA" in line), lines
-    assert "ETA" in lines[0] and "img/s" in lines[0]
+    assert "ETA" in lines[0] and "images/s" in lines[0]
