@@ -657,9 +657,11 @@ def paired_section(pairs: list[dict]) -> list[str]:
     groups: dict[str, list[dict]] = {}
     for pair in pairs:
         groups.setdefault(pair["defaults_setup"], []).append(pair)
+    # a pair's two arms share a machine; pairs on different machines have different defaults' figures
+    machines = sorted({p["machine"] for p in pairs})
     for defaults_setup, group in groups.items():
         lines += ["| change | seed | test set | images | defaults mIoU | changed mIoU | difference (at the detection "
-                  "scale) | seconds, defaults / changed |", "|---|---|---|---|---|---|---|---|"]
+                  "scale) | seconds, defaults / changed | machine |", "|---|---|---|---|---|---|---|---|---|"]
         for pair in group:
             for name, rows in pair["rows"].items():
                 for mine, theirs in zip(rows["defaults"], rows["tried"]):
@@ -668,10 +670,10 @@ def paired_section(pairs: list[dict]) -> list[str]:
                     change = f"{difference:+.1f}" + (f" ({scaled[1] - scaled[0]:+.1f})" if None not in scaled else "")
                     lines.append(f"| {pair['setup']} | {pair['seed']} | {name} | {mine['images']} | "
                                  f"{both_sizes(mine)} | {both_sizes(theirs)} | {change} | "
-                                 f"{mine['seconds']:.0f} / {theirs['seconds']:.0f} |")
+                                 f"{mine['seconds']:.0f} / {theirs['seconds']:.0f} | "
+                                 f"M{machines.index(pair['machine']) + 1} |")
         lines += ["", f"The defaults of the rows above: {defaults_setup}.", ""]
-    machines = sorted({p["machine"] for p in pairs})
-    lines += [f"Machine: {'; '.join(machines)}.", ""]
+    lines += ["Machines: " + "; ".join(f"M{i + 1} {machine}" for i, machine in enumerate(machines)) + ".", ""]
     return lines
 
 
@@ -683,7 +685,7 @@ def with_images(row: dict) -> str:
 # Every run before 2026-12-17 afternoon was on one machine, whose results did not name its bf16
 EARLIER_MACHINE = "x86_64 2-thread CPU (with bf16 in hardware: AMX)"
 # report section heading -> the phase whose results it shows
-SECTION_PHASES = {"## Detection scale": "scales", "## Instances": "instances", "## Where the child errs": "errors",
+SECTION_PHASES = {"## Quick learning": "quick", "## Detection scale": "scales", "## Instances": "instances", "## Where the child errs": "errors",
                   "## No forgetting: ": "forget", "## Design choices": "choices", "## Table IV: ": "table4"}
 
 
@@ -702,7 +704,8 @@ def write_report(results: dict) -> None:
              f"{results['date']}" + (f" (the newest phase run; quick learning run {results['quick_date']})"
                                       if str(results.get("quick_date", results["date"]))[:10] != results["date"]
                                       else "") + f". Training at {TRAIN_SIZE[0]}x{TRAIN_SIZE[1]}, batch {BATCH}, "
-             f"{'bf16 autocast' if results.get('bf16', True) else 'fp32'} + channels_last; the clock counts training and waits for synthesis, never evaluation.", "",
+             "bf16 autocast on a machine with bf16 in hardware (fp32 elsewhere) + channels_last; the clock counts "
+             "training and waits for synthesis, never evaluation.", "",
              f"Teaching: the shipped tutor annotated {results['teaching']['annotated']} single-item images "
              "(turntable views of the 8 rendered items, platform composites of the photos of the 16 other novel "
              f"items at their real size as a camera of {TEACH_PIXELS_PER_METRE:g} px/m sees them, times "

@@ -113,7 +113,7 @@ def test_the_paired_section_gives_each_marks_difference():
     table = [line for line in lines if line.startswith("| learning_rate 0.02")]
     assert len(table) == 2
     assert "| +2.5 (-1.0) |" in table[0] and "| -1.0 (+2.0) |" in table[1]
-    assert "| 20 / 20 |" in table[0] and "Machine: test machine." in lines[-2]
+    assert "| 20 / 20 | M1 |" in table[0] and "Machines: M1 test machine." in lines[-2]
     assert "The defaults of the rows above: the defaults." in lines
 
 
@@ -128,6 +128,17 @@ def test_the_paired_section_puts_each_pair_under_the_defaults_it_was_run_against
     rows = [i for i, line in enumerate(lines) if line.startswith("| lr ") or line.startswith("| jitter")]
     assert rows[0] < old < rows[1] < rows[2] < new  # the kept change's pair under the defaults it was run against
     assert sum(line.startswith("| change |") for line in lines) == 2
+
+
+def test_the_paired_section_names_each_pairs_machine():
+    # pairs run on two machines stand in one table: their defaults' figures differ by machine
+    def pair(setup, machine):
+        row = {"images": 100, "seconds": 20.0, "miou": 40.0, "novel_miou": 35.0}
+        return {"setup": setup, "seed": 0, "marks": [100], "defaults_setup": "d", "machine": machine,
+                "rows": {"toy": {"defaults": [row], "tried": [dict(row, miou=41.0)]}}}
+    lines = child_learning.paired_section([pair("lr 0.02", "fast one"), pair("size 384", "a slow one")])
+    assert lines[-2] == "Machines: M1 a slow one; M2 fast one."
+    assert [line.rsplit("|", 2)[-2].strip() for line in lines if line.startswith(("| lr", "| size"))] == ["M2", "M1"]
 
 
 def test_the_scene_scales_phase_needs_the_rendered_tote(capsys):
