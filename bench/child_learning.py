@@ -685,8 +685,9 @@ def with_images(row: dict) -> str:
 # Every run before 2026-12-17 afternoon was on one machine, whose results did not name its bf16
 EARLIER_MACHINE = "x86_64 2-thread CPU (with bf16 in hardware: AMX)"
 # report section heading -> the phase whose results it shows
-SECTION_PHASES = {"## Quick learning": "quick", "## Detection scale": "scales", "## Instances": "instances", "## Where the child errs": "errors",
-                  "## No forgetting: ": "forget", "## Design choices": "choices", "## Table IV: ": "table4"}
+SECTION_PHASES = {"## Quick learning": "quick", "## Detection scale": "scales", "## Instances": "instances",
+                  "## Where the child errs": "errors", "## No forgetting: ": "forget", "## Design choices": "choices",
+                  "## Table IV: ": "table4"}
 
 
 def earlier_quick_runs(results: dict) -> list[dict]:

@@ -128,6 +128,8 @@ def main(argv=None) -> None:
     options = parser.parse_args(argv)
     if options.head_channels < 1:
         parser.error(f"--head-channels must be positive, got {options.head_channels}")
+    if not options.minutes > 0:  # refused before the minutes of loading (and NaN too)
+        parser.error(f"--minutes must be positive, got {options.minutes}")
     config = pretraining_config(options.backbone, options.head_channels)
     if options.tutor.lower() == "auto":
         tutor_backbone = load_checkpoint(SHIPPED_TUTOR, TUTOR_FORMAT)["architecture"]["backbone"]

@@ -128,6 +128,10 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--curve", type=Path, help="training-curve PNG (default: next to --out)")
     options = parser.parse_args(argv)
+    # refused before the minutes of drawing samples (and NaN too)
+    if not options.minutes > 0 or options.samples < 1:
+        parser.error(f"--minutes must be positive and --samples at least 1, got {options.minutes} and "
+                     f"{options.samples}")
     torch.set_num_threads(max(1, torch.get_num_threads()))
 
     split = load_split(options.data)

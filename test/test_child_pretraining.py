@@ -153,6 +153,10 @@ def test_pretrain_child_makes_a_start_of_another_shape_from_the_tutor_that_fits_
     with pytest.raises(SystemExit):
         main(["--data", str(DATA), "--minutes", "0.05", "--head-channels", "0", "--out", str(out)])
     assert "--head-channels must be positive" in capsys.readouterr().err
+    for minutes in ("0", "-1", "nan"):
+        with pytest.raises(SystemExit):
+            main(["--data", str(DATA), "--minutes", minutes, "--out", str(out)])
+        assert "--minutes must be positive" in capsys.readouterr().err
     assert not out.exists()
 
     main(["--data", str(DATA), "--minutes", "0.05", "--backbone", "resnet18", "--head-channels", "128",

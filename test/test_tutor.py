@@ -270,6 +270,17 @@ def test_training_checkpoint_is_fp16_with_its_provenance_and_loads(tmp_path):
     assert TutorModel.load(tmp_path / "tutor.pt").input_size == (64, 48)
 
 
+@pytest.mark.parametrize("arguments", [["--minutes", "0"], ["--minutes", "nan"], ["--samples", "0"]])
+def test_train_tutor_refuses_an_empty_budget_before_drawing_samples(arguments, tmp_path, capsys):
+    from quickseg_ros.tutor_training import main
+
+    # a missing data folder shows it is refused before anything is loaded
+    with pytest.raises(SystemExit):
+        main(["--data", str(tmp_path / "no data"), "--out", str(tmp_path / "tutor.pt"), *arguments])
+    assert "--minutes must be positive and --samples at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "tutor.pt").exists()
+
+
 def test_training_shows_progress_whose_eta_stays_inside_the_time_budget(capsys):
     from quickseg_ros.tutor_training import train
 
