@@ -91,7 +91,7 @@ def pretrain(images: dict[str, list[tuple[np.ndarray, np.ndarray]]], bases: Sequ
     with ClutterWorkers(bases, ClutterConfig(size=config.train_size), workers=1, seed=seed, views=views) as workers:
         progress = BudgetProgress(f"pretraining the child on {len(labels)} known items", 60 * minutes, "images",
                                   interval_s=2.0)
-        while (elapsed := progress.elapsed()) < 60 * minutes:
+        while (elapsed := progress.elapsed()) < progress.budget_s:
             batch, targets, _ = mixer.batch(config.batch_size, lambda: workers.get(timeout=60))
             history.append((elapsed, trainer.train_step(batch, targets)))
             progress.update(trainer.state.images_seen, f"loss {np.mean([v for _, v in history[-50:]]):.3f}")

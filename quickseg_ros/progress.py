@@ -16,15 +16,27 @@ def format_duration(seconds: float) -> str:
     return f"{seconds}s"
 
 
-class Progress:
+class _PrintedAtIntervals:
+    """A progress line printed at most every ``interval_s`` (or when forced), to ``stream``."""
+
+    def __init__(self, interval_s: float, stream: Optional[TextIO], last_print: Optional[float]):
+        self.interval_s, self.stream = interval_s, stream  # None: sys.stdout as it is when printing
+        self._last_print = last_print  # None: the first update prints
+
+    def _print(self, now: float, force: bool, line) -> None:
+        if force or self._last_print is None or now - self._last_print >= self.interval_s:
+            self._last_print = now
+            print(line(), file=self.stream or sys.stdout, flush=True)
+
+
+class Progress(_PrintedAtIntervals):
     def __init__(self, phase: str, total: Optional[float], unit: str = "items", interval_s: float = 2.0,
                  stream: Optional[TextIO] = None, show_rate: bool = True):
         """``show_rate=False`` where done counts seconds of the caller's own clock, whose rate says nothing
         (a run to a wall-clock budget takes BudgetProgress, which reads the clock itself)."""
+        super().__init__(interval_s, stream, last_print=0.0)
         self.phase, self.total, self.unit, self.show_rate = phase, total, unit, show_rate
-        self.interval_s, self.stream = interval_s, stream  # None: sys.stdout as it is when printing
         self.start = time.monotonic()
-        self._last_print = 0.0
         self.done = 0.0
 
     def line(self, extra: str = "") -> str:
@@ -47,13 +59,10 @@ class Progress:
 
     def update(self, done: float, extra: str = "", force: bool = False) -> None:
         self.done = done
-        now = time.monotonic()
-        if force or now - self._last_print >= self.interval_s:
-            self._last_print = now
-            print(self.line(extra), file=self.stream or sys.stdout, flush=True)
+        self._print(time.monotonic(), force, lambda: self.line(extra))
 
 
-class BudgetProgress:
+class BudgetProgress(_PrintedAtIntervals):
     """Progress through a wall-clock budget (a training run for N minutes): the time used and
     left, the work done and its rate. It reads its own clock at each update, so a line printed
     after the first step cannot take that step's time for zero (a caller's clock read before the
@@ -63,10 +72,9 @@ class BudgetProgress:
                  stream: Optional[TextIO] = None):
         if not budget_s > 0:
             raise ValueError(f"a time budget must be positive, got {budget_s} s")
+        super().__init__(interval_s, stream, last_print=None)
         self.phase, self.budget_s, self.work_unit = phase, float(budget_s), work_unit
-        self.interval_s, self.stream = interval_s, stream  # None: sys.stdout as it is when printing
         self.start = time.monotonic()
-        self._last_print = None
 
     def elapsed(self) -> float:
         return time.monotonic() - self.start
@@ -85,6 +93,4 @@ class BudgetProgress:
 
     def update(self, work_done: float, extra: str = "", force: bool = False) -> None:
         now = time.monotonic()
-        if force or self._last_print is None or now - self._last_print >= self.interval_s:
-            self._last_print = now
-            print(self.line(work_done, extra, elapsed=now - self.start), file=self.stream or sys.stdout, flush=True)
+        self._print(now, force, lambda: self.line(work_done, extra, elapsed=now - self.start))
