@@ -88,6 +88,7 @@ QUICK_SETUP = (f"child {BACKBONE_NAMES.get(CHILD_DEFAULTS.backbone, CHILD_DEFAUL
                + f" started from {SHIPPED_START.name} (backbone + head pretrained on the known items), "
                + ("all stages learning" if not CHILD_DEFAULTS.frozen_stages else f"stem + "
                   f"{CHILD_DEFAULTS.frozen_stages} backbone stage{'s' * (CHILD_DEFAULTS.frozen_stages > 1)} frozen")
+               + (", AdamW" if CHILD_DEFAULTS.optimizer == "adamw" else "")
                + f", lr {DEFAULT_LR:g}, clutter 3+4+5, taught the tutor's masks refined by GrabCut "
                f"(band {RefineConfig().band} px"
                + (f", tutor probability above {MASK_THRESHOLD:g}" if MASK_THRESHOLD != 0.5 else "")
@@ -119,7 +120,7 @@ CLUTTER_LEVELS = {"none": (), "3": (3,), "3+4": (3, 4), "3+4+5": (3, 4, 5)}
 # reported side by side: the baseline's runs show the noise.
 # The table was made with a ResNet-18 child (the default until 2026-12-18, fourteenth): its
 # rows keep that shape, and its starts are the tutor and the ResNet-18 child start.
-CHOICE_BASELINE = {"frozen_stages": 1, "backbone": "resnet18", "head_channels": 128}
+CHOICE_BASELINE = {"frozen_stages": 1, "backbone": "resnet18", "head_channels": 128, "optimizer": "sgd"}
 RESNET18_START = SHIPPED_STARTS[("resnet18", 128)]
 CHOICES = [  # (title, ChildConfig fields, start checkpoint[, ClutterConfig fields])
     ("baseline", {}, SHIPPED_TUTOR),
@@ -970,7 +971,8 @@ def write_report(results: dict) -> None:
                   "Each test set's own child (its items only; started from "
                   f"{table.get('start', 'the tutor backbone of tutor.pt')}) and a PSPNet on the same stream: "
                   "ResNet-50 dilated with pyramid pooling 1/2/3/6, from scratch (no pretrained ResNet-50 exists "
-                  "here), its BN learning. mIoU at the training size. Rows measured "
+                  "here), its BN learning; both with SGD (momentum 0.9, weight decay 1e-4) at the paper's two "
+                  "learning rates. mIoU at the training size. Rows measured "
                   + ", ".join(sorted({r.get("date", "before 2026-12-17") for r in table["rows"]}))
                   + f"; the last column is an earlier child (the ResNet-18 child of 2026-12-16, on the "
                   f"{EARLIER_MACHINE}) started from the tutor's backbone instead.", "",
@@ -1412,8 +1414,9 @@ def main(argv=None) -> int:
                     for clutter in CLUTTER_LEVELS:
                         if (name, network, lr, clutter) in done:
                             continue
+                        # the paper's table: SGD at its two learning rates, for the child too
                         (row,), _, _ = run(network, lr, clutter, [60 * args.table_minutes], taught, labels, bases,
-                                           {name: scenes}, seed=2)
+                                           {name: scenes}, seed=2, child_options={"optimizer": "sgd"})
                         rows.append({"cell": name, "network": network, "lr": lr, "clutter": clutter,
                                      "date": time.strftime("%Y-%m-%d"), **cell_row(row, name, novel_items)})
                         results["table4"] = {"minutes": args.table_minutes, "rows": rows,

@@ -9,7 +9,8 @@ child_trainer:
     width: 320
     height: 240
     batch_size: 4
-    learning_rate: 0.02       # 0.01 for the ResNet-18 child (bench/HISTORY.md)
+    optimizer: adamw          # or sgd, the paper's (momentum 0.9, weight decay 1e-4): learning_rate 0.02 with it
+    learning_rate: 0.001      # AdamW's; SGD's 0.02 (0.01 for the ResNet-18 child) (bench/HISTORY.md)
     lr_step_iterations: 2000
     lr_gamma: 0.5
     lr_warmup_iterations: 0    # the learning rate ramped up over these first steps; 0 = none

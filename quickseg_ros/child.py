@@ -42,6 +42,9 @@ def shipped_start(backbone: str, head_channels: int) -> Path:
     return path
 
 
+OPTIMIZERS = {"sgd", "adamw"}
+
+
 @dataclass
 class ChildConfig:
     # ResNet-18 at half width (32-256 channels) with a head of 64 channels, started from a start
@@ -53,10 +56,16 @@ class ChildConfig:
     head_channels: int = 64
     train_size: tuple[int, int] = (320, 240)  # width, height of training images
     batch_size: int = 4
-    # 0.02 for the half-width child: paired on the rendered tote at 10000 images (about 10
-    # minutes here) it led 0.01 on three seeds, +2.3 / +1.9 / +1.7 mIoU at the detection scale;
-    # the ResNet-18 child had lost with it (bench/HISTORY.md, 2026-12-19)
-    learning_rate: float = 0.02
+    # "adamw" (Adam with decoupled weight decay: each parameter's step scaled by its own
+    # gradient's size) or "sgd", the paper's (momentum, weight decay); both follow the step policy
+    # and warmup below. AdamW at lr 0.001 against SGD at its best rate (0.02), paired on the same
+    # stream on the fp32 AVX2 machine: the rendered tote at its detection scale +3.1 / +1.9 mIoU
+    # (seed 0) and +1.8 / +3.2 (seed 1) at 5000 / 10000 images, the novel piles +3.6 / +1.6 at
+    # 2000 / 5000, in the same time; lr 0.0005 +0.8 / +2.7 and +2.6 / -1.0, 0.002 -5.6 / -0.2
+    # (bench/HISTORY.md, 2026-12-22). SGD wants learning_rate 0.02 for the half-width child
+    # (it led 0.01 on three seeds, 2026-12-19) and 0.01 for the ResNet-18 one.
+    optimizer: str = "adamw"
+    learning_rate: float = 0.001
     momentum: float = 0.9
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
@@ -117,6 +126,8 @@ class ChildConfig:
     precise_bn_batches: int = 10
 
     def __post_init__(self):
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {sorted(OPTIMIZERS)}, got {self.optimizer!r}")
         if not 0.0 < self.hard_pixel_fraction <= 1.0:
             raise ValueError(f"hard_pixel_fraction must be in (0, 1], got {self.hard_pixel_fraction}")
         if not (0.0 <= self.iou_loss_weight <= 100.0):  # also refuses NaN
@@ -278,9 +289,14 @@ class ChildTrainer:
     def _num_classes(labels: dict[int, str]) -> int:
         return max(labels, default=0) + 1
 
-    def _make_optimizer(self) -> torch.optim.SGD:
-        return torch.optim.SGD([p for p in self.model.parameters() if p.requires_grad], lr=self.config.learning_rate,
-                               momentum=self.config.momentum, weight_decay=self.config.weight_decay)
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        learning = [p for p in self.model.parameters() if p.requires_grad]
+        if self.config.optimizer == "adamw":
+            # fused: one kernel over all parameters, a step as cheap as SGD's here (4 against 16 ms)
+            return torch.optim.AdamW(learning, lr=self.config.learning_rate, weight_decay=self.config.weight_decay,
+                                     fused=True)
+        return torch.optim.SGD(learning, lr=self.config.learning_rate, momentum=self.config.momentum,
+                               weight_decay=self.config.weight_decay)
 
     def _start_from(self, path: Path) -> None:
         """Start from a child start pretrained on known items (backbone and head), or from a
@@ -324,7 +340,7 @@ class ChildTrainer:
         return self.config.learning_rate * self.config.lr_gamma ** steps * warmup
 
     def train_step(self, images: np.ndarray, labels: np.ndarray) -> float:
-        """One SGD step on (N, H, W, 3) uint8 RGB images and (N, H, W) class-id labels."""
+        """One optimiser step on (N, H, W, 3) uint8 RGB images and (N, H, W) class-id labels."""
         if not self.model.training:  # an evaluation in between (ChildModel) left it in eval mode:
             self.model.train()         # the head's BN must go on learning from batch statistics
         for group in self.optimizer.param_groups:
@@ -423,10 +439,10 @@ class ChildTrainer:
         index = torch.as_tensor(rows)
         classifier.weight[index, :, 0, 0] = weight.to(classifier.weight.dtype)
         classifier.bias[index] = bias.to(classifier.bias.dtype)
-        for param in (classifier.weight, classifier.bias):  # the rows' old momentum pointed elsewhere
-            buffer = self.optimizer.state.get(param, {}).get("momentum_buffer")
-            if buffer is not None:
-                buffer[index] = 0
+        for param in (classifier.weight, classifier.bias):  # the rows' old momenta pointed elsewhere
+            for buffer in self.optimizer.state.get(param, {}).values():  # SGD's momentum, Adam's moments
+                if torch.is_tensor(buffer) and buffer.shape == param.shape:
+                    buffer[index] = 0
         self.state.fitted_classes.update(rows)
         return rows
 
@@ -459,6 +475,7 @@ class ChildTrainer:
         payload = load_checkpoint(path, CHILD_FORMAT)
         try:
             stored = {k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()}
+            stored.setdefault("optimizer", "sgd")  # written before the choice existed: SGD's state
             config = ChildConfig(**{**stored, "bf16": bf16})
             trainer = cls(config, {int(k): str(v) for k, v in payload["labels"].items()})
             trainer.model.load_state_dict(payload["state_dict"], strict=True)

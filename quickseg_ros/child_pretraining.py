@@ -61,8 +61,10 @@ def pretraining_config(backbone: str = ChildConfig.backbone,
     made: from scratch or from the tutor's backbone, which knows item from background only (a
     cell's child, started from this start, freezes the stem and first stage:
     ChildConfig.frozen_stages). Another backbone or head width makes a start for a child of
-    that shape."""
-    return ChildConfig(backbone=backbone, head_channels=head_channels, frozen_stages=0)
+    that shape. SGD at lr 0.01, as the shipped starts were trained (the cell's child's defaults
+    have moved since)."""
+    return ChildConfig(backbone=backbone, head_channels=head_channels, frozen_stages=0, optimizer="sgd",
+                       learning_rate=0.01)
 
 
 def training_bases(data_root: Path, size) -> list[np.ndarray]:

@@ -22,6 +22,8 @@ def test_the_start_is_pretrained_with_every_backbone_stage_learning():
     # the shipped start was made so; a cell's child freezes the stem and first stage of it
     config = pretraining_config()
     assert config.frozen_stages == 0 and ChildConfig().frozen_stages == 1
+    # and with SGD at lr 0.01, the defaults of its day, whatever a cell's child now trains with
+    assert (config.optimizer, config.learning_rate) == ("sgd", 0.01)
 
     def convolutions(trainer, part):
         return [m.weight for m in part(trainer.model.backbone).modules() if isinstance(m, torch.nn.Conv2d)]

@@ -13,7 +13,7 @@ from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
 TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
-                   learning_rate=0.05, lr_step_iterations=10_000, frozen_stages=0, bf16=False)
+                   optimizer="sgd", learning_rate=0.05, lr_step_iterations=10_000, frozen_stages=0, bf16=False)
 COLOURS = {1: (220, 30, 30), 2: (30, 30, 220), 3: (30, 200, 30)}
 
 
@@ -615,3 +615,58 @@ def test_a_coarser_loss_stride_learns_from_each_cells_class_shares():
     for _ in range(120):
         trainer.train_step(*toy_batch(rng, [1, 2]))
     assert miou(trainer, rng, [1, 2]) > 0.6
+
+
+def test_adamw_learns_grows_a_class_with_its_moments_kept_and_resumes_exactly(tmp_path):
+    with pytest.raises(ValueError, match="optimizer must be one of \\['adamw', 'sgd'\\], got 'adam'"):
+        replace(TINY, optimizer="adam")
+    torch.manual_seed(2)
+    rng = np.random.default_rng(2)
+    trainer = ChildTrainer(replace(TINY, optimizer="adamw", learning_rate=0.003), {1: "red", 2: "blue"})
+    assert isinstance(trainer.optimizer, torch.optim.AdamW)
+    for _ in range(80):
+        trainer.train_step(*toy_batch(rng, [1, 2]))
+    assert miou(trainer, rng, [1, 2]) > 0.6
+    moments = {key: trainer.optimizer.state[trainer.model.classifier.weight][key].clone()
+               for key in ("exp_avg", "exp_avg_sq")}
+    trainer.set_labels({1: "red", 2: "blue", 3: "green"})
+    grown = trainer.optimizer.state[trainer.model.classifier.weight]
+    for key, old in moments.items():  # the old rows' moments kept, the new row's zero
+        assert torch.equal(grown[key][:3], old) and not grown[key][3].any()
+    for _ in range(80):
+        trainer.train_step(*toy_batch(rng, [1, 2, 3]))
+    assert 3 in trainer.state.fitted_classes and miou(trainer, rng, [3]) > 0.5
+    resumed = ChildTrainer.resume(trainer.save(tmp_path), bf16=TINY.bf16)
+    assert isinstance(resumed.optimizer, torch.optim.AdamW)
+    batch = toy_batch(rng, [1, 2, 3])
+    assert trainer.train_step(*batch) == pytest.approx(resumed.train_step(*batch), abs=1e-6)
+    for a, b in zip(trainer.model.parameters(), resumed.model.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
+    # a row that trained (pushed down) before its class first showed: its fit clears its moments,
+    # which pointed the other way; the learnt rows' stay
+    waiting = ChildTrainer(replace(TINY, optimizer="adamw", learning_rate=0.003), {1: "red", 2: "blue", 3: "green"})
+    for _ in range(3):
+        waiting.train_step(*toy_batch(rng, [1, 2]))
+    state = waiting.optimizer.state[waiting.model.classifier.weight]
+    assert state["exp_avg"][3].any() and state["exp_avg_sq"][3].any()
+    learnt = state["exp_avg"][:3].clone()
+    images, labels = toy_batch(rng, [3])
+    x = normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last)
+    assert waiting._fit_new_classes(x, torch.from_numpy(labels)) == [3]
+    assert not state["exp_avg"][3].any() and not state["exp_avg_sq"][3].any()
+    assert torch.equal(state["exp_avg"][:3], learnt)
+
+
+def test_a_checkpoint_written_before_the_optimiser_choice_resumes_with_sgd(tmp_path):
+    torch.manual_seed(3)
+    rng = np.random.default_rng(3)
+    trainer = ChildTrainer(TINY, {1: "red", 2: "blue"})  # SGD, as every child was until 2026-12-22
+    for _ in range(3):
+        trainer.train_step(*toy_batch(rng, [1, 2]))
+    payload = torch.load(trainer.save(tmp_path), weights_only=True)
+    del payload["config"]["optimizer"]
+    save_checkpoint_atomically(payload, tmp_path / "older.pt")
+    resumed = ChildTrainer.resume(tmp_path / "older.pt", bf16=TINY.bf16)
+    assert isinstance(resumed.optimizer, torch.optim.SGD) and resumed.config.optimizer == "sgd"
+    batch = toy_batch(rng, [1, 2])
+    assert trainer.train_step(*batch) == pytest.approx(resumed.train_step(*batch), abs=1e-6)

@@ -365,7 +365,7 @@ def test_the_mask_threshold_is_configured_at_start_and_one_outside_0_1_is_refuse
                 Parameter("store_dir", value=str(tmp_path / "bad")), Parameter("mask_threshold", value=value)])
 
 
-def test_the_trainers_precision_is_configured_at_start_and_an_unknown_one_is_refused(ros, tmp_path, monkeypatch):
+def test_the_trainers_precision_and_optimiser_are_set_at_start_and_unknown_ones_refused(ros, tmp_path, monkeypatch):
     from quickseg_ros.nodes.child_trainer import ChildTrainerNode
     monkeypatch.setenv("QUICKSEG_BF16", "0")  # as on a CPU without bf16 in hardware
     common = [Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("store_dir", value="none"),
@@ -373,8 +373,14 @@ def test_the_trainers_precision_is_configured_at_start_and_an_unknown_one_is_ref
     auto = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=common))
     assert auto.config.bf16 is None and not auto.trainer.bf16
     forced = ros.add(ChildTrainerNode(context=ros.context, namespace="forced", parameter_overrides=[
-        *common, Parameter("checkpoint_dir", value=str(tmp_path / "other")), Parameter("precision", value="bf16")]))
+        *common, Parameter("checkpoint_dir", value=str(tmp_path / "other")), Parameter("precision", value="bf16"),
+        Parameter("optimizer", value="sgd"), Parameter("learning_rate", value=0.02)]))
     assert forced.trainer.bf16
+    assert isinstance(forced.trainer.optimizer, torch.optim.SGD) and forced.trainer.optimizer.defaults["lr"] == 0.02
     with pytest.raises(ValueError, match="precision must be one of auto, bf16, fp32"):
         ChildTrainerNode(context=ros.context, namespace="bad", parameter_overrides=[
             *common, Parameter("precision", value="half")])
+    assert auto.config.optimizer == "adamw" and isinstance(auto.trainer.optimizer, torch.optim.AdamW)
+    with pytest.raises(ValueError, match="optimizer must be one of \\['adamw', 'sgd'\\], got 'adam'"):
+        ChildTrainerNode(context=ros.context, namespace="bad", parameter_overrides=[
+            *common, Parameter("optimizer", value="adam")])

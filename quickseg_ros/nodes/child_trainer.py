@@ -82,9 +82,12 @@ class ChildTrainerNode(Node):
                                       "Channels of the paper's head (the start checkpoint's)")),
             train_size=(int(declare(self, "width", ChildConfig.train_size[0], "Training width")),
                         int(declare(self, "height", ChildConfig.train_size[1], "Training height"))),
-            batch_size=int(declare(self, "batch_size", ChildConfig.batch_size, "Images per SGD step")),
+            batch_size=int(declare(self, "batch_size", ChildConfig.batch_size, "Images per training step")),
             learning_rate=float(declare(self, "learning_rate", ChildConfig.learning_rate,
-                                        "SGD learning rate (step policy)")),
+                                        "Learning rate (step policy)")),
+            optimizer=declare(self, "optimizer", ChildConfig.optimizer, "adamw, or sgd (the paper's: momentum "
+                                                                        "0.9, weight decay 1e-4; set learning_rate "
+                                                                        "0.02 with it)"),
             lr_step_iterations=int(declare(self, "lr_step_iterations", ChildConfig.lr_step_iterations,
                                            "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", ChildConfig.lr_gamma, "Learning-rate factor at each drop")),
@@ -99,7 +102,7 @@ class ChildTrainerNode(Node):
                                           "Weight of the Lovasz-softmax (per-class IoU) loss added to the "
                                           "cross entropy; 0 = cross entropy alone")),
             fit_new_classes=bool(declare(self, "fit_new_classes", True, "Fit a class's classifier row the first "
-                                         "time the class shows in a batch, instead of leaving it to SGD")),
+                                         "time the class shows in a batch, instead of leaving it to the optimiser")),
             loss_stride=int(declare(self, "loss_stride", ChildConfig.loss_stride, "The loss at 1/this of the "
                                     "labels' size (1, 2 or 4 = the head's own grid, against each cell's class "
                                     "shares): a cheaper step")),
