@@ -55,9 +55,17 @@ def save_checkpoint_atomically(payload: dict, path: Path) -> None:
 
 
 def half_precision(state_dict: dict, drop_prefix: str | None = None) -> dict:
-    """Weights for shipping: floating tensors in fp16 (half the size), ``drop_prefix`` keys left out."""
-    return {k: v.detach().half() if v.is_floating_point() else v.detach() for k, v in state_dict.items()
-            if drop_prefix is None or not k.startswith(drop_prefix)}
+    """Weights for shipping: floating tensors in fp16 (half the size), ``drop_prefix`` keys left out.
+    A tensor with a value beyond fp16's range (a batch norm's running variance can reach 1e5)
+    stays fp32: in fp16 it would become inf, and every output through it NaN."""
+    limit = torch.finfo(torch.float16).max
+
+    def shipped(value: torch.Tensor) -> torch.Tensor:
+        value = value.detach()
+        if not value.is_floating_point():
+            return value
+        return value.float() if bool((value.abs() > limit).any()) else value.half()
+    return {k: shipped(v) for k, v in state_dict.items() if drop_prefix is None or not k.startswith(drop_prefix)}
 
 
 def training_metadata(training_data: dict, history, **counts) -> dict:

@@ -1,4 +1,5 @@
 """The child's start pretrained on known items: its data, its checkpoint, the shipped one."""
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -9,12 +10,12 @@ from conftest import eta_seconds
 from quickseg_ros.child import SHIPPED_START, SHIPPED_STARTS, START_FORMAT, ChildConfig, ChildTrainer, shipped_start
 from quickseg_ros.child_pretraining import (HELD_OUT_BACKGROUNDS, known_item_images, pretrain, pretraining_config,
                                             start_payload, training_bases)
-from quickseg_ros.tutor import SHIPPED_TUTOR, CheckpointError, load_checkpoint, save_checkpoint_atomically
+from quickseg_ros.tutor import (SHIPPED_TUTOR, CheckpointError, half_precision, load_checkpoint,
+                                save_checkpoint_atomically)
 from quickseg_ros.tutor_data import load_split
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-TINY = ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48), batch_size=4,
-                   frozen_stages=0, bf16=False)
+TINY = replace(pretraining_config("resnet18_half", 16), train_size=(64, 48), batch_size=4, bf16=False)
 needs_data = pytest.mark.skipif(not (DATA / "arc2017").is_dir(), reason="../shared/data is not here")
 
 
@@ -89,6 +90,19 @@ def test_start_keeps_backbone_and_head_and_a_new_child_gets_a_classifier_of_its_
     with pytest.raises(CheckpointError, match="16 head channels, the child 32"):
         ChildTrainer(ChildConfig(backbone="resnet18_half", head_channels=32), {1: "a"},
                      start_checkpoint=tmp_path / "start.pt")
+
+
+def test_shipped_weights_are_halved_unless_a_value_is_beyond_fp16s_range():
+    # a batch norm's running variance of 1.8e5 had become inf in fp16: every output through it NaN
+    state = {"conv.weight": torch.tensor([0.5, -2.0]), "norm.running_var": torch.tensor([1.0, 1.8e5]),
+             "norm.num_batches_tracked": torch.tensor(7), "classifier.weight": torch.ones(2)}
+    shipped = half_precision(state, drop_prefix="classifier.")
+    assert set(shipped) == {"conv.weight", "norm.running_var", "norm.num_batches_tracked"}
+    assert shipped["conv.weight"].dtype == torch.float16 and torch.equal(shipped["conv.weight"].float(),
+                                                                         state["conv.weight"])
+    assert shipped["norm.running_var"].dtype == torch.float32 and torch.equal(shipped["norm.running_var"],
+                                                                              state["norm.running_var"])
+    assert shipped["norm.num_batches_tracked"].dtype == torch.int64
 
 
 @pytest.mark.parametrize("backbone, head_channels", sorted(SHIPPED_STARTS))
