@@ -61,9 +61,9 @@ class ChildConfig:
     # and warmup below. AdamW at lr 0.001 against SGD at its best rate (0.02), paired on the same
     # stream on the fp32 AVX2 machine: the rendered tote at its detection scale +3.1 / +1.9 mIoU
     # (seed 0) and +1.8 / +3.2 (seed 1) at 5000 / 10000 images, the novel piles +3.6 / +1.6 and
-    # +1.6 / +2.7 at 2000 / 5000, in about the same time; lr 0.0005 +0.8 / +2.7 and +2.6 / -1.0, 0.002 -5.6 / -0.2
-    # (bench/HISTORY.md, 2026-12-22). SGD wants learning_rate 0.02 for the half-width child
-    # (it led 0.01 on three seeds, 2026-12-19) and 0.01 for the ResNet-18 one.
+    # +1.6 / +2.7 at 2000 / 5000, in about the same time; lr 0.0005 +0.8 / +2.7 and +2.6 / -1.0,
+    # 0.002 -5.6 / -0.2 (bench/HISTORY.md, 2026-12-22). SGD wants learning_rate 0.02 for the
+    # half-width child (it led 0.01 on three seeds, 2026-12-19) and 0.01 for the ResNet-18 one.
     optimizer: str = "adamw"
     learning_rate: float = 0.001
     momentum: float = 0.9

@@ -620,9 +620,10 @@ def test_a_coarser_loss_stride_learns_from_each_cells_class_shares():
 def test_adamw_learns_grows_a_class_with_its_moments_kept_and_resumes_exactly(tmp_path):
     with pytest.raises(ValueError, match="optimizer must be one of \\['adamw', 'sgd'\\], got 'adam'"):
         replace(TINY, optimizer="adam")
+    adamw = replace(TINY, optimizer="adamw", learning_rate=0.003)
     torch.manual_seed(2)
     rng = np.random.default_rng(2)
-    trainer = ChildTrainer(replace(TINY, optimizer="adamw", learning_rate=0.003), {1: "red", 2: "blue"})
+    trainer = ChildTrainer(adamw, {1: "red", 2: "blue"})
     assert isinstance(trainer.optimizer, torch.optim.AdamW)
     for _ in range(80):
         trainer.train_step(*toy_batch(rng, [1, 2]))
@@ -644,7 +645,7 @@ def test_adamw_learns_grows_a_class_with_its_moments_kept_and_resumes_exactly(tm
         assert torch.allclose(a, b, atol=1e-6)
     # a row that trained (pushed down) before its class first showed: its fit clears its moments,
     # which pointed the other way; the learnt rows' stay
-    waiting = ChildTrainer(replace(TINY, optimizer="adamw", learning_rate=0.003), {1: "red", 2: "blue", 3: "green"})
+    waiting = ChildTrainer(adamw, {1: "red", 2: "blue", 3: "green"})
     for _ in range(3):
         waiting.train_step(*toy_batch(rng, [1, 2]))
     state = waiting.optimizer.state[waiting.model.classifier.weight]
