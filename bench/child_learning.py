@@ -359,13 +359,15 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
             if (seen if by_images else clock) >= pending[0]:
                 if network == "child":
                     trainer.refresh_batchnorm()  # as the product's trainer does before a checkpoint
-                scores = evaluate(trainer.model, labels, test_sets, size)
+                # the child's checkpoints carry its inference network (the weights' average, if set)
+                evaluated = trainer.inference_network() if network == "child" else trainer.model
+                scores = evaluate(evaluated, labels, test_sets, size)
                 mark = pending.pop(0)
                 rows.append({"seconds": clock if by_images else mark, "images": seen, "images_per_s": seen / clock,
                              **scores})
                 if detection_sizes:
                     rows[-1]["at_detection_size"] = {
-                        name: {**evaluate(trainer.model, labels, {name: test_sets[name]}, sized)[name],
+                        name: {**evaluate(evaluated, labels, {name: test_sets[name]}, sized)[name],
                                "size": list(sized)} for name, sized in detection_sizes.items()}
                 print(f"  at {rows[-1]['seconds'] / 60:.1f} min: "
                       + "  ".join(f"{k} mIoU {v['miou']:.1f}" for k, v in scores.items()), flush=True)

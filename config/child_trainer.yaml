@@ -21,6 +21,7 @@ child_trainer:
     fit_new_classes: true     # a new class's classifier row fitted on the first batch it shows in
     loss_stride: 4            # the loss at 1/this of the labels' size; 4 = the head's grid, soft targets (cheaper)
     precise_bn_batches: 10    # the head's BN statistics recomputed from the last batches before checkpoints; 0 = as trained
+    weight_average_iterations: 0  # checkpoints from a moving average of the weights over about this many steps; 0 = none
     checkpoint_interval_s: 60.0
     keep_checkpoints: 5
     save_timeout_s: 60.0       # how long save_checkpoint waits for the loop's next write

@@ -7,6 +7,7 @@ optimiser state and the counters, so a trainer restarted from one goes on where 
 """
 from __future__ import annotations
 
+import copy
 import threading
 import time
 from collections import OrderedDict, deque
@@ -43,6 +44,20 @@ def shipped_start(backbone: str, head_channels: int) -> Path:
 
 
 OPTIMIZERS = {"sgd", "adamw"}
+# the learning rates measured for each optimiser (bench/HISTORY.md, 2026-12-19 and 2026-12-22)
+MEASURED_RATES = {"adamw": (0.0005, 0.002), "sgd": (0.01, 0.04)}
+
+
+def learning_rate_doubt(config: "ChildConfig") -> Optional[str]:
+    """A warning when the learning rate is far outside what was measured for its optimiser (a
+    cell's file that sets SGD's 0.02 and leaves the optimiser at AdamW trains at 20x its rate),
+    else None. Not an error: a rate is the cell's to choose."""
+    low, high = MEASURED_RATES[config.optimizer]
+    if low / 3 <= config.learning_rate <= high * 3:
+        return None
+    others = ", ".join(f"{name} {a:g}-{b:g}" for name, (a, b) in sorted(MEASURED_RATES.items()))
+    return (f"learning_rate {config.learning_rate:g} with optimizer {config.optimizer}: the rates measured are "
+            f"{others}; is it the other optimiser's rate?")
 
 
 @dataclass
@@ -124,6 +139,14 @@ class ChildConfig:
     # 5000 (bench/HISTORY.md, 2026-12-21); a refresh of 10 batches took 0.3 s on the 2-core
     # AVX-512 machine in bf16.
     precise_bn_batches: int = 10
+    # checkpoints and evaluations from an exponential moving average of the weights over about
+    # this many last iterations (each step moves the average 1/this of the way to the weights;
+    # fewer in the first steps); 0 = the weights as trained. Training is untouched: the average
+    # is a second copy that only inference reads, its head's batch norm recomputed for it
+    # (precise_bn_batches). A new class's row enters the average as fitted, so it is not held back.
+    # Off: paired with AdamW on the tote (seed 0, 5000 / 10000 images) 250 steps gave -0.3 / +0.8
+    # and 1000 steps -2.4 / -0.9, inside the noise or worse (bench/HISTORY.md, 2026-12-22).
+    weight_average_iterations: int = 0
 
     def __post_init__(self):
         if self.optimizer not in OPTIMIZERS:
@@ -138,6 +161,8 @@ class ChildConfig:
             raise ValueError(f"lr_warmup_iterations must be >= 0, got {self.lr_warmup_iterations}")
         if not 0 <= self.precise_bn_batches <= 1000:
             raise ValueError(f"precise_bn_batches must be in 0..1000, got {self.precise_bn_batches}")
+        if not 0 <= self.weight_average_iterations <= 100_000:
+            raise ValueError(f"weight_average_iterations must be in 0..100000, got {self.weight_average_iterations}")
         if self.fit_min_pixels < 1:
             raise ValueError(f"fit_min_pixels must be at least 1, got {self.fit_min_pixels}")
         if self.loss_stride not in (1, 2, 4) or any(side % self.loss_stride for side in self.train_size):
@@ -275,6 +300,31 @@ class ChildTrainer:
         # the last batches trained on (copies of the images as given), for refresh_batchnorm
         self._recent_batches: deque = deque(maxlen=max(1, config.precise_bn_batches))
         self._refreshed_at: Optional[int] = None  # the iteration of the last refresh
+        # the moving average of the weights that inference reads (weight_average_iterations)
+        self._averaged: Optional[Segmenter] = self._copy_for_averaging() if config.weight_average_iterations else None
+
+    def _copy_for_averaging(self) -> Segmenter:
+        averaged = copy.deepcopy(self.model).eval()
+        for param in averaged.parameters():
+            param.requires_grad_(False)
+        return averaged
+
+    def inference_network(self) -> Segmenter:
+        """The network that checkpoints and evaluations use: the weights' moving average
+        (ChildConfig.weight_average_iterations), else the training network itself."""
+        return self._averaged if self._averaged is not None else self.model
+
+    @torch.no_grad()
+    def _update_average(self) -> None:
+        # looked up at each step: moving a module (.to, a grown classifier) can replace its tensors
+        live = dict(self.model.named_parameters()) | dict(self.model.named_buffers())
+        averaged = dict(self._averaged.named_parameters()) | dict(self._averaged.named_buffers())
+        # the floating tensors: weights and batch-norm statistics (not its counters, which only
+        # the statistics' recomputation reads)
+        names = [name for name, tensor in live.items() if tensor.is_floating_point()]
+        # until the horizon the plain mean of every step's weights, so the start weighs no more than a step
+        horizon = min(self.config.weight_average_iterations, self.state.iteration)
+        torch._foreach_lerp_([averaged[k] for k in names], [live[k] for k in names], 1.0 / max(1.0, horizon))
 
     def enable_distributed(self) -> None:
         """Replicate training across the processes of the default torch.distributed group
@@ -327,7 +377,15 @@ class ChildTrainer:
                 raise ValueError(f"class id {class_id} is '{known}' here but '{label}' in the new table")
         self.state.labels.update(labels)
         grown = self._num_classes(self.state.labels) > self.model.num_classes
+        old_rows = self.model.num_classes
         self.model.grow_classes(self._num_classes(self.state.labels), self.optimizer)
+        if grown and self._averaged is not None:  # the new rows enter the average as they start
+            self._averaged.grow_classes(self.model.num_classes)
+            with torch.no_grad():
+                for averaged, live in ((self._averaged.classifier.weight, self.model.classifier.weight),
+                                       (self._averaged.classifier.bias, self.model.classifier.bias)):
+                    averaged[old_rows:] = live[old_rows:]
+            self._averaged.classifier.requires_grad_(False)
         if grown and self._distributed:  # DDP registers parameters when wrapping: wrap the grown model again
             self.enable_distributed()
         return new_ids
@@ -363,6 +421,8 @@ class ChildTrainer:
         self.optimizer.step()
         self.state.iteration += 1
         self.state.images_seen += len(images)
+        if self._averaged is not None:
+            self._update_average()
         if self.config.precise_bn_batches:
             self._recent_batches.append(np.array(images, copy=True))
         return float(loss.detach())
@@ -377,8 +437,9 @@ class ChildTrainer:
         if not self.config.precise_bn_batches or not self._recent_batches \
                 or self._refreshed_at == self.state.iteration:
             return False
-        self.model.train()  # the frozen backbone's BN stays in eval mode (Segmenter.train)
-        learning = [m for m in self.model.modules() if isinstance(m, torch.nn.BatchNorm2d) and m.training]
+        network = self.inference_network()
+        network.train()  # the frozen backbone's BN stays in eval mode (Segmenter.train)
+        learning = [m for m in network.modules() if isinstance(m, torch.nn.BatchNorm2d) and m.training]
         momenta = [m.momentum for m in learning]
         for norm in learning:
             norm.reset_running_stats()
@@ -387,10 +448,12 @@ class ChildTrainer:
             for images in self._recent_batches:
                 x = normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last)
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-                    self.model.logits(x)
+                    network.logits(x)
         finally:
             for norm, momentum in zip(learning, momenta):
                 norm.momentum = momentum
+            if network is self._averaged:
+                network.eval()
         self._refreshed_at = self.state.iteration
         return True
 
@@ -439,6 +502,9 @@ class ChildTrainer:
         index = torch.as_tensor(rows)
         classifier.weight[index, :, 0, 0] = weight.to(classifier.weight.dtype)
         classifier.bias[index] = bias.to(classifier.bias.dtype)
+        if self._averaged is not None:  # the average takes the fitted rows as they are
+            self._averaged.classifier.weight[index] = classifier.weight[index]
+            self._averaged.classifier.bias[index] = classifier.bias[index]
         for param in (classifier.weight, classifier.bias):  # the rows' old momenta pointed elsewhere
             for buffer in self.optimizer.state.get(param, {}).values():  # SGD's momentum, Adam's moments
                 if torch.is_tensor(buffer) and buffer.shape == param.shape:
@@ -456,7 +522,10 @@ class ChildTrainer:
             "labels": {int(k): v for k, v in self.state.labels.items()},
             "iteration": self.state.iteration, "images_seen": self.state.images_seen,
             "fitted_classes": sorted(self.state.fitted_classes),
-            "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            # what inference loads: the weights' average where there is one, the training
+            # network's own weights beside it to train on from
+            "state_dict": self.inference_network().state_dict(), "optimizer": self.optimizer.state_dict(),
+            **({"training_state_dict": self.model.state_dict()} if self._averaged is not None else {}),
             "created": time.time(),
         }
 
@@ -478,7 +547,9 @@ class ChildTrainer:
             stored.setdefault("optimizer", "sgd")  # written before the choice existed: SGD's state
             config = ChildConfig(**{**stored, "bf16": bf16})
             trainer = cls(config, {int(k): str(v) for k, v in payload["labels"].items()})
-            trainer.model.load_state_dict(payload["state_dict"], strict=True)
+            trainer.model.load_state_dict(payload.get("training_state_dict", payload["state_dict"]), strict=True)
+            if trainer._averaged is not None:
+                trainer._averaged.load_state_dict(payload["state_dict"], strict=True)
             trainer.optimizer.load_state_dict(payload["optimizer"])
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "

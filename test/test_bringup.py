@@ -92,7 +92,7 @@ def test_parameter_files_hold_the_nodes_defaults_and_the_trainer_defaults_are_th
     assert (trainer["width"], trainer["height"]) == library.train_size
     for name in ("backbone", "head_channels", "batch_size", "learning_rate", "lr_step_iterations", "lr_gamma",
                  "lr_warmup_iterations", "frozen_stages", "hard_pixel_fraction", "iou_loss_weight",
-                 "fit_new_classes", "loss_stride", "optimizer"):
+                 "fit_new_classes", "loss_stride", "optimizer", "precise_bn_batches", "weight_average_iterations"):
         assert trainer[name] == getattr(library, name), name
     assert trainer["precision"] == "auto" and library.bf16 is None  # both: bf16 where the CPU has it
 

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from quickseg_ros.child import (EDGE_RADIUS, ChildConfig, ChildModel, ChildTrainer, ScaledDetectors, apparent_size_ratio,
-                                class_probabilities, detection_input_size, follow_edges, scale_at_distance)
+                                class_probabilities, detection_input_size, follow_edges, learning_rate_doubt,
+                                scale_at_distance)
 from quickseg_ros.networks import BF16_ENV, Tutor, normalise
 from quickseg_ros.tutor import CHECKPOINT_FORMAT, CheckpointError, save_checkpoint_atomically
 
@@ -671,3 +672,72 @@ def test_a_checkpoint_written_before_the_optimiser_choice_resumes_with_sgd(tmp_p
     assert isinstance(resumed.optimizer, torch.optim.SGD) and resumed.config.optimizer == "sgd"
     batch = toy_batch(rng, [1, 2])
     assert trainer.train_step(*batch) == pytest.approx(resumed.train_step(*batch), abs=1e-6)
+
+
+def test_the_weights_average_is_what_inference_reads_and_leaves_training_alone(tmp_path):
+    with pytest.raises(ValueError, match="weight_average_iterations must be in 0..100000, got -1"):
+        replace(TINY, weight_average_iterations=-1)
+    torch.manual_seed(4)
+    averaging = ChildTrainer(replace(TINY, weight_average_iterations=4), {1: "red", 2: "blue"})
+    torch.manual_seed(4)
+    plain = ChildTrainer(TINY, {1: "red", 2: "blue"})
+    assert plain.inference_network() is plain.model
+    rng_a, rng_b = np.random.default_rng(4), np.random.default_rng(4)
+    head_weight = "head.merge.0.weight"
+    steps = []  # the training network's head weight after each step
+    for _ in range(7):
+        assert averaging.train_step(*toy_batch(rng_a, [1, 2])) == plain.train_step(*toy_batch(rng_b, [1, 2]))
+        steps.append(averaging.model.state_dict()[head_weight].clone())
+    for a, b in zip(averaging.model.parameters(), plain.model.parameters()):
+        assert torch.equal(a, b), "training is the same step for step"
+    # the plain mean of the first 4 steps' weights, then each step 1/4 of the way to the weights
+    expected = torch.stack(steps[:4]).mean(0)
+    for weights in steps[4:]:
+        expected += (weights - expected) / 4
+    averaged = averaging.inference_network()
+    assert averaged is not averaging.model and not averaged.training
+    assert torch.allclose(averaged.state_dict()[head_weight], expected, atol=1e-6)
+    assert not torch.allclose(expected, steps[-1], atol=1e-3)
+    frozen = "backbone.stem.0.weight"  # frozen_stages 0 in TINY: the stem learns; a frozen layer stays itself
+    assert not torch.equal(averaged.state_dict()[frozen], averaging.model.state_dict()[frozen])
+    # a new class's row enters the average as it starts, then as fitted on its first batch
+    averaging.set_labels({1: "red", 2: "blue", 3: "green"})
+    assert torch.equal(averaged.classifier.weight[3], averaging.model.classifier.weight[3])
+    assert averaged.classifier.weight.shape[0] == 4 and not averaged.classifier.weight.requires_grad
+    images, labels = toy_batch(rng_a, [3])
+    x = normalise(torch.from_numpy(images)).contiguous(memory_format=torch.channels_last)
+    assert averaging._fit_new_classes(x, torch.from_numpy(labels)) == [3]
+    assert torch.equal(averaged.classifier.weight[3], averaging.model.classifier.weight[3])
+    assert torch.equal(averaged.classifier.bias[3], averaging.model.classifier.bias[3])
+    for _ in range(3):
+        averaging.train_step(*toy_batch(rng_a, [1, 2, 3]))
+    # the checkpoint: the average for inference (its head's batch norm recomputed for it), the
+    # training network's weights to resume from
+    path = averaging.save(tmp_path)
+    payload = torch.load(path, weights_only=True)
+    for name, value in averaged.state_dict().items():
+        assert torch.equal(payload["state_dict"][name], value)
+    for name, value in averaging.model.state_dict().items():
+        assert torch.equal(payload["training_state_dict"][name], value)
+    loaded = ChildModel.load(path)
+    image = toy_batch(rng_a, [1, 2, 3], 1)[0][0]
+    # an evaluation of the live average moves its grown classifier to channels_last (new tensors):
+    # the steps after it must still average into the network inference reads
+    assert np.allclose(loaded.probabilities(image), ChildModel(averaged, averaging.state.labels, (64, 48))
+                       .probabilities(image), atol=1e-4)
+    resumed = ChildTrainer.resume(path, bf16=TINY.bf16)
+    batch = toy_batch(rng_a, [1, 2, 3])
+    assert averaging.train_step(*batch) == pytest.approx(resumed.train_step(*batch), abs=1e-6)
+    for mine, theirs in ((averaging.model, resumed.model), (averaged, resumed.inference_network())):
+        for a, b in zip(mine.state_dict().values(), theirs.state_dict().values()):
+            assert torch.allclose(a.float(), b.float(), atol=1e-6)
+
+
+def test_a_learning_rate_far_from_its_optimisers_measured_ones_is_doubted():
+    assert learning_rate_doubt(ChildConfig()) is None  # AdamW at 0.001
+    assert learning_rate_doubt(ChildConfig(optimizer="sgd", learning_rate=0.02)) is None
+    assert learning_rate_doubt(ChildConfig(optimizer="adamw", learning_rate=0.0002)) is None  # within 3x of 0.0005
+    assert learning_rate_doubt(ChildConfig(optimizer="adamw", learning_rate=0.02)) == (
+        "learning_rate 0.02 with optimizer adamw: the rates measured are adamw 0.0005-0.002, sgd 0.01-0.04; "
+        "is it the other optimiser's rate?")
+    assert "with optimizer sgd" in learning_rate_doubt(ChildConfig(optimizer="sgd", learning_rate=0.001))

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings, strategies as st
+from rcl_interfaces.msg import Log
 from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
 from conftest import call_service, wait_until
@@ -370,6 +372,10 @@ def test_the_trainers_precision_and_optimiser_are_set_at_start_and_unknown_ones_
     monkeypatch.setenv("QUICKSEG_BF16", "0")  # as on a CPU without bf16 in hardware
     common = [Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("store_dir", value="none"),
               Parameter("width", value=64), Parameter("height", value=48)]
+    warnings = []  # the trainers' warnings about their learning rate, from /rosout (transient local: none missed)
+    rosout = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node("rosout_listener").create_subscription(
+        Log, "/rosout", lambda m: warnings.append(m) if "learning_rate" in m.msg else None, rosout)
     auto = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=common))
     assert auto.config.bf16 is None and not auto.trainer.bf16
     forced = ros.add(ChildTrainerNode(context=ros.context, namespace="forced", parameter_overrides=[
@@ -384,3 +390,13 @@ def test_the_trainers_precision_and_optimiser_are_set_at_start_and_unknown_ones_
     with pytest.raises(ValueError, match="optimizer must be one of \\['adamw', 'sgd'\\], got 'adam'"):
         ChildTrainerNode(context=ros.context, namespace="bad", parameter_overrides=[
             *common, Parameter("optimizer", value="adam")])
+    # a rate far from its optimiser's measured ones is said on /rosout, as a warning; the node runs
+    doubtful = ros.add(ChildTrainerNode(context=ros.context, namespace="doubtful", parameter_overrides=[
+        *common, Parameter("checkpoint_dir", value=str(tmp_path / "third")), Parameter("learning_rate", value=0.02)]))
+    assert isinstance(doubtful.trainer.optimizer, torch.optim.AdamW)
+    assert wait_until(lambda: any("doubtful" in m.name for m in warnings), timeout=10), [m.msg for m in warnings]
+    (warning,) = [m for m in warnings if "doubtful" in m.name]
+    assert warning.level == Log.WARN and warning.msg == (
+        "learning_rate 0.02 with optimizer adamw: the rates measured are adamw 0.0005-0.002, sgd 0.01-0.04; "
+        "is it the other optimiser's rate?")
+    assert len(warnings) == 1, "the defaults and SGD at 0.02 are not doubted"

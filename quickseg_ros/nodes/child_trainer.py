@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
 
-from ..child import ChildConfig, ChildModel, ChildTrainer, shipped_start
+from ..child import ChildConfig, ChildModel, ChildTrainer, learning_rate_doubt, shipped_start
 from ..child_eval import Confusion
 from ..clutter import Scene
 from ..image_conversion import ImageConversionError, image_msg_to_array
@@ -108,7 +108,14 @@ class ChildTrainerNode(Node):
                                     "shares): a cheaper step")),
             precise_bn_batches=int(declare(self, "precise_bn_batches", ChildConfig.precise_bn_batches,
                                            "The head's BN statistics recomputed from the last this many "
-                                           "batches before each checkpoint and validation; 0 = as trained")))
+                                           "batches before each checkpoint and validation; 0 = as trained")),
+            weight_average_iterations=int(declare(self, "weight_average_iterations",
+                                                  ChildConfig.weight_average_iterations,
+                                                  "Checkpoints and validation from a moving average of the "
+                                                  "weights over about this many last steps; 0 = as trained")))
+        doubt = learning_rate_doubt(self.config)
+        if doubt:
+            self.get_logger().warning(doubt)
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
@@ -325,7 +332,7 @@ class ChildTrainerNode(Node):
         if not scenes:
             return
         self.trainer.refresh_batchnorm()  # what the checkpoints carry: validation measures them
-        model = ChildModel(self.trainer.model, self.trainer.state.labels, self.config.train_size)
+        model = ChildModel(self.trainer.inference_network(), self.trainer.state.labels, self.config.train_size)
         confusion = Confusion(self.trainer.model.num_classes)
         present = set()
         for scene in scenes:
