@@ -1207,7 +1207,11 @@ def main(argv=None) -> int:
     taught, counts = teaching_set(tutor, needed={item for items, _, _ in cells.values() for item in items})
     print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
     phases = args.phases.split(",")
-    for phase in phases:  # which machine each phase's results come from (the report names others)
+    # the machine of the quick curve about to be kept as "before" (the newest phase's may be another)
+    previous_quick_machine = results.get("machines", {}).get("quick", previous_machine)
+    # which machine each phase's results come from (the report names others); the quick phase
+    # measures its children's instances too
+    for phase in phases + (["instances"] if "quick" in phases else []):
         results.setdefault("machines", {})[phase] = results["machine"]
     trains = bool(set(phases) & {"quick", "forget", "table4", "choices", "pspnet_quick"})
     if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
@@ -1296,8 +1300,8 @@ def main(argv=None) -> int:
             setup = results.get("quick_setup", EARLIER_QUICK_SETUP)
             if setup == QUICK_SETUP:
                 setup += f" (the same defaults, their previous run, {results.get('quick_date', 'an earlier day')})"
-            if previous_machine and previous_machine != results["machine"]:
-                setup += f", on another machine: {previous_machine}"
+            if previous_quick_machine and previous_quick_machine != results["machine"]:
+                setup += f", on another machine: {previous_quick_machine}"
             results["quick_before"] = [{"setup": setup, "rows": results.pop("quick")},
                                        *earlier_quick_runs(results)][:6]
         results["quick_date"] = time.strftime("%Y-%m-%d %H:%M")
