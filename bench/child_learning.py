@@ -643,6 +643,21 @@ def scene_scales_section(runs: list[dict]) -> list[str]:
     return lines
 
 
+def new_pair(results: dict, setup: str, seed: int, marks: list[int]) -> dict:
+    """The `paired` phase's record of a change against today's defaults on this machine, appended
+    to ``results["paired"]``. The same change measured against other defaults (another day's, another
+    machine's) stays beside it; a run of the same pair again keeps the cells it does not run."""
+    def same(p: dict) -> bool:
+        return (p["setup"], p["seed"], p["marks"], p.get("defaults_setup"), p.get("machine")) == \
+            (setup, seed, marks, QUICK_SETUP, results["machine"])
+    earlier = results.get("paired", [])
+    pair = {"setup": setup, "seed": seed, "marks": marks, "defaults_setup": QUICK_SETUP,
+            "machine": results["machine"], "date": time.strftime("%Y-%m-%d %H:%M"),
+            "rows": {cell: rows for p in earlier if same(p) for cell, rows in p["rows"].items()}}
+    results["paired"] = [p for p in earlier if not same(p)] + [pair]
+    return pair
+
+
 def paired_section(pairs: list[dict]) -> list[str]:
     """The report's section of the `paired` phase: each change beside the defaults at equal
     images seen, the same stream and seed (no machine noise in the difference)."""
@@ -1220,11 +1235,7 @@ def main(argv=None) -> int:
     if "paired" in phases:  # the variant and the defaults at equal images seen, the same stream and seed
         setup = change_description(variant, child_variant, args.start)
         defaults = results.setdefault("paired_defaults", {})
-        results["paired"] = [p for p in results.get("paired", [])
-                             if (p["setup"], p["seed"], p["marks"]) != (setup, args.seed, paired_marks)]
-        pair = {"setup": setup, "seed": args.seed, "marks": paired_marks, "defaults_setup": QUICK_SETUP,
-                "machine": results["machine"], "date": time.strftime("%Y-%m-%d %H:%M"), "rows": {}}
-        results["paired"].append(pair)
+        pair = new_pair(results, setup, args.seed, paired_marks)
         for name, (items, scenes, _) in cells.items():
             # the defaults' run of this stream, seed and machine repeats bit for bit: run it once
             key = f"{QUICK_SETUP} | {name} | seed {args.seed} | {paired_marks} | {results['machine']}"

@@ -141,6 +141,24 @@ def test_the_paired_section_names_each_pairs_machine():
     assert [line.rsplit("|", 2)[-2].strip() for line in lines if line.startswith(("| lr", "| size"))] == ["M2", "M1"]
 
 
+def test_a_pair_run_against_new_defaults_keeps_the_same_change_against_the_old_ones():
+    # a change measured again after the defaults moved replaced its earlier pair (2026-12-22: the
+    # SGD defaults' lr_step_iterations 4000 went when it ran against AdamW's)
+    def pair(defaults_setup, machine, cells):
+        return {"setup": "lr_step_iterations 4000", "seed": 0, "marks": [100], "defaults_setup": defaults_setup,
+                "machine": machine, "rows": {cell: {"defaults": [], "tried": []} for cell in cells}}
+    before = [pair("old defaults", "m", ["toy"]), pair(child_learning.QUICK_SETUP, "other machine", ["toy"]),
+              pair(child_learning.QUICK_SETUP, "m", ["toy", "other cell"])]
+    results = {"machine": "m", "paired": [dict(p) for p in before]}
+    made = child_learning.new_pair(results, "lr_step_iterations 4000", 0, [100])
+    assert results["paired"][:2] == before[:2]  # other defaults, another machine: kept
+    assert results["paired"][2:] == [made] and len(results["paired"]) == 3  # the same pair: replaced once
+    assert set(made["rows"]) == {"toy", "other cell"}  # keeping the cells this run will not redo
+    assert (made["defaults_setup"], made["machine"], made["marks"]) == (child_learning.QUICK_SETUP, "m", [100])
+    other_seed = child_learning.new_pair(results, "lr_step_iterations 4000", 1, [100])
+    assert other_seed["rows"] == {} and len(results["paired"]) == 4
+
+
 def test_the_scene_scales_phase_needs_the_rendered_tote(capsys):
     assert "include rendered_tote in --cells" in refused(["--phases", "scene_scales", "--cells", "novel_clutter"],
                                                          capsys)
