@@ -36,6 +36,14 @@ from quickseg_ros.tutor_training import build_sampler, train  # noqa: E402
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5)  # the mask thresholds swept
 
 
+def kept_budget(budget: str, run_date: str | None) -> str:
+    """A row kept from the run before says when it was measured: the date it already names, or that
+    run's (a row kept twice used to gain a second, wrong date)."""
+    if "kept from " in budget:
+        return budget
+    return f"{budget}, kept from {run_date or 'the run before'}"
+
+
 def annotation_speed(model: TutorModel, images, repeats: int = 6, refine: RefineConfig | None = None) -> float:
     """ms per 640x480 image for mask + box (+ refinement) + fusion + gate, five cameras' frames per batch."""
     annotator = Annotator(model, refine=refine)
@@ -92,7 +100,7 @@ def main() -> None:
                      f"{options.backbone}, {options.minutes_per_row:g} min, {stats['images_seen']} images", accepted)
     speed_ms = unrefined_speed_ms = float("nan")
     shipped_errors = (None, None)
-    known_rows = []
+    known_rows, known_date = [], time.strftime("%Y-%m-%d")
     known_views = rendered_test_set(options.data, split="known")
     if SHIPPED_TUTOR.exists():
         shipped = TutorModel.load(SHIPPED_TUTOR)
@@ -108,10 +116,10 @@ def main() -> None:
                  annotation_segmenter(shipped, unrefined, refine=None), "same", unrefined)
         if options.rows == "shipped":  # the sweeps as the last run left them
             measured = {r[0] for r in rows}
-            kept = f"kept from {before.get('date', 'the run before')}"
-            rows += [(r[0], f"{r[1]}, {kept}", *r[2:]) for r in before.get("rows", [])
+            rows += [(r[0], kept_budget(r[1], before.get("date")), *r[2:]) for r in before.get("rows", [])
                      if r[0].startswith("shipped tutor, ") and r[0] not in measured]
             known_rows = [tuple(r) for r in before.get("known_rows", [])]
+            known_date = before.get("known_date", before.get("date", "the run before"))
         else:
             evaluate("shipped tutor, its mask as it is, threshold 0.5",
                      annotation_segmenter(shipped, [], refine=None, mask_threshold=0.5), "same")
@@ -166,7 +174,7 @@ def main() -> None:
                   f"refinement; the annotator's default {MASK_THRESHOLD:g}) on the {len(known_views)} rendered "
                   "views of the 4 *known* rendered items, which the tutor learnt from, refined as by default: "
                   "the tutor is surer of them, and there the sweep goes the other way"
-                  + (f" ({before.get('date', 'the run before')})" if options.rows == "shipped" else "") + ".", "",
+                  + (f" ({known_date})" if options.rows == "shipped" else "") + ".", "",
                   "| mask threshold | known items' views, mask mIoU | box mIoU |", "|---|---|---|"]
         lines += [f"| {t:g} | {m:.1f} | {b:.1f} |" for t, m, b in known_rows]
         lines += [""]
@@ -200,7 +208,7 @@ def main() -> None:
     options.out.write_text("\n".join(lines))
     (options.out.with_suffix(".json")).write_text(json.dumps({"rows": rows, "annotation_ms": speed_ms,
                                                                "unrefined_annotation_ms": unrefined_speed_ms,
-                                                               "known_rows": known_rows,
+                                                               "known_rows": known_rows, "known_date": known_date,
                                                                "date": time.strftime("%Y-%m-%d")}, indent=1))
     print(f"wrote {options.out}")
 
