@@ -695,11 +695,25 @@ def paired_section(pairs: list[dict]) -> list[str]:
     return lines
 
 
+def long_run_lines(run: dict, quick: dict, quick_instances: dict) -> list[str]:
+    """The report's lines on a long run (the long phase): every mark of its own, beside the quick
+    curve's at the same minute where it has one."""
+    lines = [f"{run['verdict']}: {run['setup']}, same stream and seed (in brackets the novel items only; after "
+             "the slash at the cell's detection scale):", "",
+             "| test set | minutes | mIoU, images | the quick curve's at that minute |", "|---|---|---|---|"]
+    lines += side_by_side(run["rows"], quick, with_images, with_images)
+    return lines + [""] + variant_instance_lines(run.get("instances", {}), quick_instances)
+
+
 def with_images(row: dict) -> str:
     """both_sizes and the images the run had seen by then (the machine's speed varies)."""
     return f"{both_sizes(row)}, {row['images']}"
 
 
+# What --phases may name; "long" trains the defaults (or a --variant) to the --quick-minutes marks
+# as a curve of its own beside the quick one, e.g. 10,20,40,60: does more time close the gap?
+PHASES = ("quick", "instances", "scales", "errors", "forget", "table4", "choices", "pspnet_quick", "paired",
+          "scene_scales", "long")
 # Every run before 2026-12-17 afternoon was on one machine, whose results did not name its bf16
 EARLIER_MACHINE = "x86_64 2-thread CPU (with bf16 in hardware: AMX)"
 # report section heading -> the phase whose results it shows
@@ -771,6 +785,9 @@ def write_report(results: dict) -> None:
             lines += side_by_side(quick, before["rows"], with_images, with_images)
             lines.append("")
         for variant in results.get("quick_variants", []):  # a whole quick curve of a setting tried, not kept
+            if variant.get("verdict"):  # the long phase
+                lines += long_run_lines(variant, quick, results.get("instances", {}))
+                continue
             verdict = f"Tried and kept ({variant['kept']})" if variant.get("kept") else "Tried and not kept"
             lines += [f"{verdict}: {variant['setup']}, same stream and seed (its images seen beside; "
                       "in brackets the novel items only; after the slash at the cell's detection scale, where it "
@@ -1112,8 +1129,7 @@ def quick_child_description(results: dict, name: str) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--phases", default="quick,forget,table4",
-                        help="any of quick, instances, scales, errors, forget, table4, choices, pspnet_quick, "
-                             "paired, scene_scales; 'report' rewrites child.md from child.json")
+                        help="any of " + ", ".join(PHASES) + "; 'report' rewrites child.md from child.json")
     parser.add_argument("--quick-minutes", default="2,5,10,20")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
     parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
@@ -1166,6 +1182,17 @@ def main(argv=None) -> int:
         paired_marks = sorted({int(m) for m in args.paired_images.split(",")})
     except ValueError:
         parser.error(f"--paired-images {args.paired_images!r}: not a comma-separated list of image counts")
+    unknown = [p for p in args.phases.split(",") if p not in PHASES] if args.phases != "report" else []
+    if unknown:  # refused here, not after minutes of teaching that lead to nothing
+        parser.error(f"--phases: unknown phase(s) {', '.join(unknown)}; known: {', '.join(PHASES)} (or 'report')")
+    if {"long", "quick"} <= set(args.phases.split(",")):
+        parser.error("--phases long,quick: run them one after the other (each trains its own children)")
+    try:
+        quick_marks = [60 * float(m) for m in args.quick_minutes.split(",")]
+    except ValueError:
+        quick_marks = []
+    if not quick_marks or min(quick_marks) <= 0 or quick_marks != sorted(set(quick_marks)):
+        parser.error(f"--quick-minutes {args.quick_minutes!r}: not increasing positive minutes, e.g. 2,5,10,20")
     if "paired" in args.phases.split(",") and not (variant or child_variant or args.start):
         parser.error("--phases paired: name what to pair with the defaults (--variant or --start)")
     if "scene_scales" in args.phases.split(",") and "rendered_tote" not in args.cells.split(","):
@@ -1228,7 +1255,7 @@ def main(argv=None) -> int:
     # measures its children's instances too
     for phase in phases + (["instances"] if "quick" in phases else []):
         results.setdefault("machines", {})[phase] = results["machine"]
-    trains = bool(set(phases) & {"quick", "forget", "table4", "choices", "pspnet_quick"})
+    trains = bool(set(phases) & {"quick", "long", "forget", "table4", "choices", "pspnet_quick"})
     if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
         # the report's teaching figures: those of the newest children, counting every item where they can
         results["teaching"] = counts
@@ -1280,13 +1307,18 @@ def main(argv=None) -> int:
                                         "rows": rows})
         write_report(results)
         phases = [p for p in phases if p != "scene_scales"]
-    if "quick" in phases and (variant or child_variant or args.start):
-        marks = [60 * float(m) for m in args.quick_minutes.split(",")]
-        setup = f"{QUICK_SETUP}, {change_description(variant, child_variant, args.start)}"
+    changed = bool(variant or child_variant or args.start)
+    if "long" in phases or ("quick" in phases and changed):
+        marks = quick_marks
+        setup = f"{QUICK_SETUP}, {change_description(variant, child_variant, args.start)}" if changed else QUICK_SETUP
+        if "long" in phases:
+            setup += f", trained to {marks[-1] / 60:g} minutes (`--phases long`)"
         # the same setting run again on other cells adds to its rows; on the same cells it replaces them
         earlier = [v for v in results.get("quick_variants", []) if v["setup"] == setup]
         results["quick_variants"] = [v for v in results.get("quick_variants", []) if v["setup"] != setup]
         tried = earlier[-1] if earlier else {"setup": setup, "rows": {}}
+        if "long" in phases:
+            tried["verdict"] = "Trained longer"
         results["quick_variants"].append(tried)
         for name, (items, scenes, _) in cells.items():
             rows, _, trainer = run("child", DEFAULT_LR, "3+4+5", marks, taught, class_table(items), bases,
@@ -1304,9 +1336,9 @@ def main(argv=None) -> int:
                              ways=("mosaic", "connected_components"))
             tried["instances"][name]["detection_scale"] = scale
             write_report(results)
-        phases = [p for p in phases if p not in ("quick", "instances")]
+        phases = [p for p in phases if p not in ("quick", "instances", "long")]
     if "quick" in phases:
-        marks = [60 * float(m) for m in args.quick_minutes.split(",")]
+        marks = quick_marks
         if results.get("quick"):  # keep the earlier curve beside the new one (the run-to-run spread)
             setup = results.get("quick_setup", EARLIER_QUICK_SETUP)
             if setup == QUICK_SETUP:
@@ -1330,7 +1362,7 @@ def main(argv=None) -> int:
         save_quick_curves(results)
         write_report(results)
     if "pspnet_quick" in phases:  # Table IV's baseline at the quick phase's budget, same stream and seed
-        marks = [60 * float(m) for m in args.quick_minutes.split(",")]
+        marks = quick_marks
         results.setdefault("pspnet_quick", {})
         for name, (items, scenes, _) in cells.items():
             rows, _, _ = run("pspnet", 0.01, "3+4+5", marks, taught, class_table(items), bases, {name: scenes})

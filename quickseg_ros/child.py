@@ -85,6 +85,11 @@ class ChildConfig:
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
     lr_gamma: float = 0.5
+    # The step policy counts from the last new class's arrival, not from the first step: a cell
+    # trains for hours, and halving every 2000 steps from the start left an item taught an hour
+    # in (about 22000 steps here) a rate of 1/2000 of the configured one. False: the paper's
+    # policy over the whole run.
+    lr_restart_on_new_class: bool = True
     # the learning rate ramped up linearly over this many first iterations (0 = none): a large
     # rate's first steps can knock a pretrained start off. Measured and not kept: lr 0.02 with
     # 100 warmup steps was within the noise of lr 0.01 on the rendered tote (bench/HISTORY.md)
@@ -174,6 +179,8 @@ class ChildConfig:
 class TrainerState:
     iteration: int = 0
     images_seen: int = 0
+    # the iteration the step policy counts from: the newest class's arrival (ChildConfig.lr_restart_on_new_class)
+    schedule_start: int = 0
     version: int = 0  # of the newest checkpoint written
     labels: dict[int, str] = field(default_factory=dict)  # class id -> label
     # class ids (0 = background) whose classifier rows have learnt: every other row waits for
@@ -376,6 +383,8 @@ class ChildTrainer:
             if known is not None and known != label:
                 raise ValueError(f"class id {class_id} is '{known}' here but '{label}' in the new table")
         self.state.labels.update(labels)
+        if new_ids and self.config.lr_restart_on_new_class:
+            self.state.schedule_start = self.state.iteration
         grown = self._num_classes(self.state.labels) > self.model.num_classes
         old_rows = self.model.num_classes
         self.model.grow_classes(self._num_classes(self.state.labels), self.optimizer)
@@ -392,7 +401,7 @@ class ChildTrainer:
 
     # ---------------------------------------------------------------- training
     def learning_rate(self) -> float:
-        steps = self.state.iteration // max(1, self.config.lr_step_iterations)
+        steps = (self.state.iteration - self.state.schedule_start) // max(1, self.config.lr_step_iterations)
         warmup = min(1.0, (self.state.iteration + 1) / self.config.lr_warmup_iterations) \
             if self.config.lr_warmup_iterations else 1.0
         return self.config.learning_rate * self.config.lr_gamma ** steps * warmup
@@ -521,6 +530,7 @@ class ChildTrainer:
             "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()},
             "labels": {int(k): v for k, v in self.state.labels.items()},
             "iteration": self.state.iteration, "images_seen": self.state.images_seen,
+            "schedule_start": self.state.schedule_start,
             "fitted_classes": sorted(self.state.fitted_classes),
             # what inference loads: the weights' average where there is one, the training
             # network's own weights beside it to train on from
@@ -555,6 +565,7 @@ class ChildTrainer:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
                                   f"{str(error).splitlines()[0]}") from None
         trainer.state.iteration, trainer.state.images_seen = int(payload["iteration"]), int(payload["images_seen"])
+        trainer.state.schedule_start = int(payload.get("schedule_start", 0))  # older checkpoints: from the first step
         trainer.state.version = int(payload["version"])
         # a checkpoint from before the fit's time: every row it holds has trained
         fitted = payload.get("fitted_classes", range(trainer.model.num_classes))

@@ -220,3 +220,30 @@ def test_the_error_analysis_leaves_out_instances_lying_on_a_side_never_taught(tm
     unseen = [i for scene in scenes for i in scene.unseen_side_up]
     assert 0 < len(unseen) < sum(len(scene.instance_items) for scene in scenes) / 4
     assert all(set(scene.unseen_side_up) <= set(scene.instance_items) for scene in scenes)
+
+
+@pytest.mark.parametrize("phases,reason", [("quik", "unknown phase(s) quik"),
+                                           ("quick,forgt", "unknown phase(s) forgt"),
+                                           ("long,quick", "run them one after the other")])
+def test_a_phase_that_does_not_exist_or_clashes_is_refused_before_any_teaching(phases, reason, capsys):
+    # a misspelt phase used to teach every item for minutes and then run nothing
+    message = refused(["--phases", phases], capsys)
+    assert "--phases" in message and reason in message
+
+
+@pytest.mark.parametrize("minutes", ["ten", "10,5", "0,10", "5,5"])
+def test_quick_minutes_must_be_increasing_positive_minutes(minutes, capsys):
+    assert "--quick-minutes" in refused(["--phases", "long", "--quick-minutes", minutes], capsys)
+
+
+def test_the_long_phase_reports_every_mark_of_its_own_beside_the_quick_curve():
+    # the quick curve's table lists only the quick marks: a run to 60 minutes would lose 40 and 60
+    row = {"seconds": 0, "images": 0, "images_per_s": 0.0, "miou": 50.0, "per_item": {}, "novel_miou": 40.0}
+    quick = {"rendered_tote": [{**row, "seconds": 600, "images": 14000, "miou": 51.0}]}
+    long = {"verdict": "Trained longer", "setup": "the defaults, trained to 60 minutes",
+            "rows": {"rendered_tote": [{**row, "seconds": 600, "images": 14500, "miou": 52.0},
+                                       {**row, "seconds": 3600, "images": 88000, "miou": 55.0}]}}
+    lines = child_learning.long_run_lines(long, quick, {})
+    assert lines[0].startswith("Trained longer: the defaults, trained to 60 minutes")
+    assert "| rendered_tote | 10 | 52.0 (40.0), 14500 | 51.0 (40.0), 14000 |" in lines
+    assert "| rendered_tote | 60 | 55.0 (40.0), 88000 | - |" in lines

@@ -184,6 +184,34 @@ def test_the_learning_rate_ramps_up_over_the_warmup_then_drops_by_steps():
         replace(TINY, lr_warmup_iterations=-1)
 
 
+def test_the_step_policy_counts_from_the_newest_items_arrival(tmp_path):
+    # an online cell trains for hours: counted from the first step, an item taught an hour in
+    # learnt at a vanishing rate
+    config = replace(TINY, learning_rate=0.1, lr_step_iterations=6, lr_gamma=0.5)
+    trainer = ChildTrainer(config, {1: "red"})
+    trainer.state.iteration = 13
+    assert trainer.learning_rate() == pytest.approx(0.025)
+    trainer.set_labels({1: "red"})  # more views of a known item: no restart
+    assert trainer.learning_rate() == pytest.approx(0.025)
+    trainer.set_labels({1: "red", 2: "blue"})
+    assert trainer.state.schedule_start == 13 and trainer.learning_rate() == pytest.approx(0.1)
+    trainer.state.iteration = 19
+    assert trainer.learning_rate() == pytest.approx(0.05)
+    path = trainer.save(tmp_path)
+    resumed = ChildTrainer.resume(path)
+    assert resumed.state.schedule_start == 13 and resumed.learning_rate() == pytest.approx(0.05)
+    # a checkpoint written before the restart existed counts from the first step, as it trained
+    payload = torch.load(path, weights_only=True)
+    del payload["schedule_start"]
+    save_checkpoint_atomically(payload, path)
+    assert ChildTrainer.resume(path).learning_rate() == pytest.approx(0.1 * 0.5 ** 3)
+    # the paper's policy over the whole run, when asked for
+    paper = ChildTrainer(replace(config, lr_restart_on_new_class=False), {1: "red"})
+    paper.state.iteration = 13
+    paper.set_labels({1: "red", 2: "blue"})
+    assert paper.state.schedule_start == 0 and paper.learning_rate() == pytest.approx(0.025)
+
+
 def test_resumed_trainer_continues_exactly(tmp_path):
     torch.manual_seed(1)
     rng = np.random.default_rng(1)
