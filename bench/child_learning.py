@@ -1182,10 +1182,11 @@ def main(argv=None) -> int:
         paired_marks = sorted({int(m) for m in args.paired_images.split(",")})
     except ValueError:
         parser.error(f"--paired-images {args.paired_images!r}: not a comma-separated list of image counts")
-    unknown = [p for p in args.phases.split(",") if p not in PHASES] if args.phases != "report" else []
+    phases = args.phases.split(",")
+    unknown = [p for p in phases if p not in PHASES] if args.phases != "report" else []
     if unknown:  # refused here, not after minutes of teaching that lead to nothing
         parser.error(f"--phases: unknown phase(s) {', '.join(unknown)}; known: {', '.join(PHASES)} (or 'report')")
-    if {"long", "quick"} <= set(args.phases.split(",")):
+    if {"long", "quick"} <= set(phases):
         parser.error("--phases long,quick: run them one after the other (each trains its own children)")
     try:
         quick_marks = [60 * float(m) for m in args.quick_minutes.split(",")]
@@ -1193,9 +1194,9 @@ def main(argv=None) -> int:
         quick_marks = []
     if not quick_marks or min(quick_marks) <= 0 or quick_marks != sorted(set(quick_marks)):
         parser.error(f"--quick-minutes {args.quick_minutes!r}: not increasing positive minutes, e.g. 2,5,10,20")
-    if "paired" in args.phases.split(",") and not (variant or child_variant or args.start):
+    if "paired" in phases and not (variant or child_variant or args.start):
         parser.error("--phases paired: name what to pair with the defaults (--variant or --start)")
-    if "scene_scales" in args.phases.split(",") and "rendered_tote" not in args.cells.split(","):
+    if "scene_scales" in phases and "rendered_tote" not in args.cells.split(","):
         parser.error("--phases scene_scales measures the rendered tote (its scenes' camera distances): "
                      "include rendered_tote in --cells")
     if paired_marks[0] < 1:
@@ -1248,7 +1249,6 @@ def main(argv=None) -> int:
     print("teaching: the tutor labels every single-item image ...", flush=True)
     taught, counts = teaching_set(tutor, needed={item for items, _, _ in cells.values() for item in items})
     print(f"  {counts['accepted']} of {counts['annotated']} accepted, {len(taught)} items", flush=True)
-    phases = args.phases.split(",")
     # the machine of the quick curve about to be kept as "before" (the newest phase's may be another)
     previous_quick_machine = results.get("machines", {}).get("quick", previous_machine)
     # which machine each phase's results come from (the report names others); the quick phase
