@@ -5,9 +5,10 @@ no forgetting when an item arrives late, instance AP50 against connected compone
 throughput and detection latency. Writes bench/results/child.md, child.json and PNGs.
 
     python bench/child_learning.py [--phases quick,instances,scales,errors,forget,table4,choices,pspnet_quick,paired,
-                                             scene_scales]
+                                             scene_scales,long,late]
                                    [--quick-minutes 2,5,10,20]
                                    [--table-minutes 1.5] [--table-resume] [--forget-minutes 4] [--forget-after 4,8]
+                                   [--late-images 36000] [--late-after 2000,5000] [--late-arms ...] [--late-resume]
                                    [--choice-minutes 4] [--choice-rows all]
                                    [--cells rendered_tote,novel_clutter] [--variant FIELD=YAML] [--start CHECKPOINT]
                                    [--paired-images 5000,10000] [--seed 0]
@@ -30,7 +31,11 @@ the defaults and one change (--variant or --start) on the same stream and seed t
 numbers of images (--paired-images): their difference repeats bit for bit, whatever the
 machine's speed. The `scene_scales` phase trains the defaults to the last of --paired-images and
 runs that child on the rendered tote at one detection scale for all its scenes, and at each
-scene's from its camera's distance (the detection request's camera_distance_m).
+scene's from its camera's distance (the detection request's camera_distance_m). The `late`
+phase (not run by default: about 35 minutes per test set) teaches an item after --late-images
+images of training and trains on twice from there, the step policy counted from its arrival
+and from the first step, on the same stream: what the learning rate's restart buys the late
+item and costs the old ones.
 """
 from __future__ import annotations
 
@@ -232,10 +237,10 @@ class PSPNetTrainer:
         return float(loss.detach())
 
 
-def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
+def evaluate(model, labels, test_sets, size=TRAIN_SIZE, left_out=()) -> dict:
     """Each test set's scores as the product's ChildModel labels (smoothed, following the
     image's edges), under "without_edges" its mIoU smoothed only, under "unsmoothed" with
-    neither (the same network pass: paired comparisons)."""
+    neither (the same network pass: paired comparisons); ``left_out``: semantic_scores's."""
     scores = {}
     model.eval()  # the trainer's next step puts it back in training mode
     for name, scenes in test_sets.items():
@@ -247,7 +252,8 @@ def evaluate(model, labels, test_sets, size=TRAIN_SIZE) -> dict:
             image_logits, stride = logits[id(image)]
             return class_probabilities(image_logits, image.shape[:2], sigma, stride, edges_of=image,
                                        edge_radius=edge_radius).argmax(axis=0).astype(np.uint16)
-        scores[name] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA, EDGE_RADIUS), labels)
+        scores[name] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA, EDGE_RADIUS), labels,
+                                       left_out)
         if EDGE_RADIUS:
             scores[name]["without_edges"] = semantic_scores(scenes, lambda image: predict(image, SMOOTHING_SIGMA, 0),
                                                             labels)["miou"]
@@ -295,7 +301,8 @@ def clutter_config(grids: tuple[int, ...], size: tuple[int, int], clutter_option
 def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], taught, labels: dict[int, str],
         bases, test_sets, seed: int = 0, arrivals: dict[float, str] | None = None, keep_model: bool = False,
         child_options: dict | None = None, start: Path | None = SHIPPED_START, clutter_options: dict | None = None,
-        detection_sizes: dict[str, tuple[int, int]] | None = None, marks_images: list[int] | None = None):
+        detection_sizes: dict[str, tuple[int, int]] | None = None, marks_images: list[int] | None = None,
+        trainer: ChildTrainer | None = None, left_out: tuple[str, ...] = ()):
     """Train one network on the 1:3 stream for max(marks_s) seconds of its own clock, evaluate
     at every mark (and again at ``detection_sizes``: test set -> the child's input size there,
     under "at_detection_size"). ``marks_images``: the marks in images seen instead of seconds
@@ -303,7 +310,10 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
     speed. ``arrivals``: second -> label taught only then (classes grow in place).
     ``child_options``: ChildConfig fields that differ from the bench's (backbone, train_size, ...);
     ``start``: the checkpoint a new child starts from (the product's default, a tutor, or none);
-    ``clutter_options``: ClutterConfig fields that differ from the defaults."""
+    ``clutter_options``: ClutterConfig fields that differ from the defaults. ``trainer``: a child
+    to train on (a resumed checkpoint) instead of a new one; the labels it lacks and ``arrivals``
+    does not hold back are taught at the start, as a new item is to a trainer that runs on.
+    ``left_out``: labels whose true pixels each item's score is also given without (evaluate's)."""
     torch.manual_seed(seed)  # a new classifier's rows: each run draws the same, whatever ran before it
     arrivals = dict(arrivals or {})
     late = set(arrivals.values())
@@ -311,7 +321,10 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
     start_labels = {c: l for c, l in labels.items() if l not in late}
     options = {"learning_rate": learning_rate, "train_size": TRAIN_SIZE, "batch_size": BATCH, **(child_options or {})}
     size = tuple(options["train_size"])
-    if network == "child":
+    if trainer is not None:
+        size = tuple(trainer.config.train_size)
+        trainer.set_labels(start_labels)
+    elif network == "child":
         trainer = ChildTrainer(ChildConfig(**options), start_labels,
                                start_checkpoint=start)
     else:
@@ -361,13 +374,13 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
                     trainer.refresh_batchnorm()  # as the product's trainer does before a checkpoint
                 # the child's checkpoints carry its inference network (the weights' average, if set)
                 evaluated = trainer.inference_network() if network == "child" else trainer.model
-                scores = evaluate(evaluated, labels, test_sets, size)
+                scores = evaluate(evaluated, labels, test_sets, size, left_out)
                 mark = pending.pop(0)
                 rows.append({"seconds": clock if by_images else mark, "images": seen, "images_per_s": seen / clock,
                              **scores})
                 if detection_sizes:
                     rows[-1]["at_detection_size"] = {
-                        name: {**evaluate(evaluated, labels, {name: test_sets[name]}, sized)[name],
+                        name: {**evaluate(evaluated, labels, {name: test_sets[name]}, sized, left_out)[name],
                                "size": list(sized)} for name, sized in detection_sizes.items()}
                 print(f"  at {rows[-1]['seconds'] / 60:.1f} min: "
                       + "  ".join(f"{k} mIoU {v['miou']:.1f}" for k, v in scores.items()), flush=True)
@@ -375,6 +388,120 @@ def run(network: str, learning_rate: float, clutter: str, marks_s: list[float], 
         if workers is not None:
             workers.close()
     return rows, losses, (trainer if keep_model else None)
+
+
+def old_and_late(scores: dict, late: str) -> dict:
+    """A test set's scores as the old items' mIoU (all their pixels' truth counted, and under
+    "old_alone" with the late item's true pixels left out: before it is taught the child must
+    give them to old items, which then gain when it is) and the late item's IoU."""
+    per_item, alone = scores["per_item"], scores.get("per_item_without_left_out")
+    out = {"old": float(np.nanmean([v for k, v in per_item.items() if k != late])),
+           "late": per_item.get(late, float("nan"))}
+    if alone is not None:
+        out["old_alone"] = float(np.nanmean(list(alone.values())))
+    return out
+
+
+# The late phase's arms: key -> (its name in the report, the ChildConfig fields of its step
+# policy, the steps the policy has counted at the arrival: None = the prefix's own; 22000 is
+# about an hour into a session here). The first three are the policies before the floor.
+NO_FLOOR = {"lr_min_fraction": 0.0}
+LATE_ARMS = {"arrival": ("from its arrival", {"lr_restart_on_new_class": True, **NO_FLOOR}, None),
+             "first_step": ("from the first step", {"lr_restart_on_new_class": False, **NO_FLOOR}, None),
+             "hour": ("from the first step, as 22000 steps in", {"lr_restart_on_new_class": False, **NO_FLOOR},
+                      22000),
+             "defaults_hour": ("the defaults (from the first step, the floor), as 22000 steps in",
+                               {"lr_restart_on_new_class": CHILD_DEFAULTS.lr_restart_on_new_class,
+                                "lr_min_fraction": CHILD_DEFAULTS.lr_min_fraction}, 22000)}
+
+
+def late_arrival(taught, labels: dict[int, str], bases, scenes, name: str, late: str, arrival: int,
+                 after: list[int], folder: Path, detection_sizes: dict[str, tuple[int, int]] | None = None,
+                 child_options: dict | None = None, arms=tuple(LATE_ARMS), earlier: dict | None = None) -> dict:
+    """An item taught late in a long session, under each of ``arms`` (LATE_ARMS): the defaults
+    trained on every other item to ``arrival`` images, checkpointed in ``folder``, and the
+    checkpoint trained on once per arm with the late item, on the same stream and seed, to
+    ``after`` more images. The arms differ in the learning rate alone. ``earlier``: this
+    function's result for the same cell and arrival, whose checkpoint is still in ``folder``:
+    its prefix is reused and the arms it measured are kept (not run again)."""
+    def scored(row: dict) -> dict:
+        out = {"images": row["images"], "seconds": row["seconds"]}
+        for key, scores in (("", row[name]), ("detection_", row.get("at_detection_size", {}).get(name))):
+            if scores is not None:
+                out.update({key + k: v for k, v in old_and_late(scores, late).items()})
+        return out
+    checkpoints = sorted(folder.glob("child_*.pt"))
+    if earlier and len(checkpoints) == 1 and earlier["arrival"]["images"] == arrival:
+        path, result = checkpoints[0], {**earlier, "arms": dict(earlier["arms"])}
+    else:
+        # arrivals at no second of the run: the late item waits for the arms
+        (at_arrival,), _, trainer = run("child", DEFAULT_LR, "3+4+5", [], taught, labels, bases, {name: scenes},
+                                        seed=1, arrivals={float("inf"): late}, keep_model=True,
+                                        child_options=child_options, detection_sizes=detection_sizes,
+                                        marks_images=[arrival], left_out=(late,))
+        folder.mkdir(parents=True, exist_ok=True)
+        for old in checkpoints:
+            old.unlink()
+        path = trainer.save(folder)
+        result = {"arrival": scored(at_arrival), "arrival_step": trainer.state.iteration,
+                  "configured_rate": trainer.config.learning_rate, "arms": {}}
+    for key in arms:
+        title, policy, counted = LATE_ARMS[key]
+        if title in result["arms"]:
+            continue
+        trainer = ChildTrainer.resume(path)
+        for field_name, value in policy.items():
+            setattr(trainer.config, field_name, value)
+        if counted is not None:  # the policy's count as it would stand after that many steps
+            trainer.state.schedule_start = trainer.state.iteration - counted
+        trainer.set_labels(labels)  # the late item arrives: its rate is the arm's
+        rate = trainer.learning_rate()
+        rows, _, _ = run("child", DEFAULT_LR, "3+4+5", [], taught, labels, bases, {name: scenes}, seed=2,
+                         trainer=trainer, detection_sizes=detection_sizes, left_out=(late,),
+                         marks_images=[trainer.state.images_seen + m for m in after])
+        result["arms"][title] = {"learning_rate": rate, "rows": [scored(r) for r in rows]}
+    return result
+
+
+def late_arrival_lines(late: dict) -> list[str]:
+    """The report's section on the late-arrival phase: each arm's learning rate, the old items'
+    change and the late item's IoU at every mark."""
+    lines = [f"## An item taught late in a long session: `{late['late_item']}` after {late['arrival_images']} "
+             f"images ({late['date']})", "",
+             "The defaults trained on every other item to the arrival, then the same checkpoint trained on once "
+             "per row with the late item, on the same stream and seed, the rows differing in the learning rate "
+             "alone: the step policy (halving every `lr_step_iterations`) with no floor, counted from the late "
+             "item's arrival (`lr_restart_on_new_class: true`), from the trainer's first step (`false`), and from "
+             "the first step as it would stand 22000 steps (an hour here) into a session; and the defaults (from "
+             "the first step, never below `lr_min_fraction` of the rate) as 22000 steps in. At the training size; "
+             "after the slash at the cell's detection scale. The old items "
+             "also with the late item's true pixels left out: before it is taught the child must give them to "
+             "old items, which then gain when it is.", "",
+             "| test set | step policy counted | learning rate after the arrival | images after the arrival | "
+             "old items mIoU (change) | the same, the late item's pixels left out | late item IoU |",
+             "|---|---|---|---|---|---|---|"]
+
+    def both(row: dict, key: str, base: dict | None = None) -> str:
+        values = []
+        for prefix in ("", "detection_"):
+            value = row.get(prefix + key)
+            if value is None:
+                continue
+            text = "-" if value != value else f"{value:.1f}"
+            if base is not None and value == value:
+                text += f" ({value - base[prefix + key]:+.1f})"
+            values.append(text)
+        return " / ".join(values)
+    for name, cell in late["cells"].items():
+        arrival = cell["arrival"]
+        lines.append(f"| {name} | - | {cell['configured_rate']:g} configured | 0 | {both(arrival, 'old')} | "
+                     f"{both(arrival, 'old_alone')} | {both(arrival, 'late')} |")
+        for arm, result in cell["arms"].items():
+            for row in result["rows"]:
+                lines.append(f"| {name} | {arm} | {result['learning_rate']:.3g} | "
+                             f"{row['images'] - arrival['images']} | {both(row, 'old', arrival)} | "
+                             f"{both(row, 'old_alone', arrival)} | {both(row, 'late')} |")
+    return lines + [""]
 
 
 # ------------------------------------------------------------------ phases
@@ -713,7 +840,7 @@ def with_images(row: dict) -> str:
 # What --phases may name; "long" trains the defaults (or a --variant) to the --quick-minutes marks
 # as a curve of its own beside the quick one, e.g. 10,20,40,60: does more time close the gap?
 PHASES = ("quick", "instances", "scales", "errors", "forget", "table4", "choices", "pspnet_quick", "paired",
-          "scene_scales", "long")
+          "scene_scales", "long", "late")
 # Every run before 2026-12-17 afternoon was on one machine, whose results did not name its bf16
 EARLIER_MACHINE = "x86_64 2-thread CPU (with bf16 in hardware: AMX)"
 # report section heading -> the phase whose results it shows
@@ -972,14 +1099,22 @@ def write_report(results: dict) -> None:
     forget = results.get("forget")
     if forget:
         lines += [f"## No forgetting: `{forget['late_item']}` taught after {forget['arrival_s'] / 60:g} min", "",
-                  "| test set | minutes | old items mIoU | late item IoU |", "|---|---|---|---|"]
+                  "| test set | minutes | old items mIoU | the same, the late item's pixels left out | "
+                  "late item IoU |", "|---|---|---|---|---|"]
         for name, f in forget["cells"].items():
             for row in f["rows"]:
                 late = f"{row['late']:.1f}" if row["late"] == row["late"] else "-"
-                lines.append(f"| {name} | {row['seconds'] / 60:.1f} | {row['old']:.1f} | {late} |")
+                alone = f"{row['old_alone']:.1f}" if "old_alone" in row else "not measured"
+                lines.append(f"| {name} | {row['seconds'] / 60:.1f} | {row['old']:.1f} | {alone} | {late} |")
         lines += ["", "Change of the old items' mIoU from the arrival to the end: "
-                  + ", ".join(f"{n} {f['change']:+.1f}" for n, f in forget["cells"].items())
-                  + " points (target: no drop beyond 2 points).", ""]
+                  + ", ".join(f"{n} {f['change']:+.1f}" + (f" ({f['change_alone']:+.1f} with the late item's "
+                                                           "pixels left out)" if "change_alone" in f else "")
+                              for n, f in forget["cells"].items())
+                  + " points (target: no drop beyond 2 points). Before the late item is taught the child must "
+                  "give its pixels to the old items, which count against them; left out, the change is the old "
+                  "items' own.", ""]
+    if results.get("late"):
+        lines += late_arrival_lines(results["late"])
     choices = results.get("choices")
     if choices:
         lines += [f"## Design choices: one change from a baseline per row, {choices['minutes']:g} min each, "
@@ -1133,6 +1268,16 @@ def main(argv=None) -> int:
     parser.add_argument("--quick-minutes", default="2,5,10,20")
     parser.add_argument("--forget-minutes", type=float, default=4.0, help="training before the late item")
     parser.add_argument("--forget-after", default="4", help="minutes after the late item's arrival to measure at")
+    parser.add_argument("--late-images", type=int, default=36000,
+                        help="with --phases late: images of training before the late item (36000: about 25 "
+                             "minutes, 9000 steps, on the 2-core AVX2 machine)")
+    parser.add_argument("--late-after", default="2000,5000",
+                        help="with --phases late: the marks, in images seen after the late item's arrival")
+    parser.add_argument("--late-arms", default=",".join(LATE_ARMS),
+                        help="with --phases late: the arms, any of " + ", ".join(LATE_ARMS))
+    parser.add_argument("--late-resume", action="store_true",
+                        help="with --phases late: reuse each cell's checkpoint at the arrival and the arms "
+                             "already measured from it (same --late-images); run only the missing arms")
     parser.add_argument("--table-minutes", type=float, default=1.5)
     parser.add_argument("--table-resume", action="store_true",
                         help="keep Table IV rows already in child.json (same budget) and run only the missing ones")
@@ -1199,6 +1344,17 @@ def main(argv=None) -> int:
     if "scene_scales" in phases and "rendered_tote" not in args.cells.split(","):
         parser.error("--phases scene_scales measures the rendered tote (its scenes' camera distances): "
                      "include rendered_tote in --cells")
+    try:
+        late_marks = [int(m) for m in args.late_after.split(",")]
+    except ValueError:
+        late_marks = []
+    if not late_marks or min(late_marks) <= 0 or late_marks != sorted(set(late_marks)):
+        parser.error(f"--late-after {args.late_after!r}: not increasing positive image counts, e.g. 2000,5000")
+    late_arms = args.late_arms.split(",")
+    if not set(late_arms) <= set(LATE_ARMS):
+        parser.error(f"--late-arms {args.late_arms!r}: arms are any of {', '.join(LATE_ARMS)}")
+    if args.late_images < 1:
+        parser.error(f"--late-images {args.late_images}: must be a positive number of images")
     if paired_marks[0] < 1:
         parser.error(f"--paired-images {args.paired_images!r}: marks must be positive")
     if args.start is not None:
@@ -1255,7 +1411,7 @@ def main(argv=None) -> int:
     # measures its children's instances too
     for phase in phases + (["instances"] if "quick" in phases else []):
         results.setdefault("machines", {})[phase] = results["machine"]
-    trains = bool(set(phases) & {"quick", "long", "forget", "table4", "choices", "pspnet_quick"})
+    trains = bool(set(phases) & {"quick", "long", "forget", "late", "table4", "choices", "pspnet_quick"})
     if trains and (len(taught) == len(set(rendered) | set(novel)) or "teaching" not in results):
         # the report's teaching figures: those of the newest children, counting every item where they can
         results["teaching"] = counts
@@ -1425,11 +1581,24 @@ def main(argv=None) -> int:
             labels = class_table(order)
             marks = [arrival - 1] + [arrival + 60 * float(m) for m in args.forget_after.split(",")]
             rows, _, _ = run("child", DEFAULT_LR, "3+4+5", marks, taught, labels, bases,
-                             {name: scenes}, seed=1, arrivals={arrival: late})
-            table = [{"seconds": r["seconds"],
-                      "old": float(np.nanmean([v for k, v in r[name]["per_item"].items() if k != late])),
-                      "late": r[name]["per_item"].get(late, float("nan"))} for r in rows]
-            results["forget"]["cells"][name] = {"rows": table, "change": table[-1]["old"] - table[0]["old"]}
+                             {name: scenes}, seed=1, arrivals={arrival: late}, left_out=(late,))
+            table = [{"seconds": r["seconds"], **old_and_late(r[name], late)} for r in rows]
+            results["forget"]["cells"][name] = {"rows": table, "change": table[-1]["old"] - table[0]["old"],
+                                                "change_alone": table[-1]["old_alone"] - table[0]["old_alone"]}
+            write_report(results)
+    if "late" in phases:
+        late = "expo_eraser"  # in both test sets, as in the forget phase
+        earlier = results.get("late", {})
+        same = earlier.get("arrival_images") == args.late_images
+        results["late"] = {"late_item": late, "arrival_images": args.late_images, "date": time.strftime("%Y-%m-%d"),
+                           "cells": earlier.get("cells", {}) if same else {}}
+        for name, (items, scenes, _) in cells.items():
+            labels = class_table([i for i in items if i != late] + [late])  # the late item gets the next id
+            kept = results["late"]["cells"].get(name) if args.late_resume else None
+            results["late"]["cells"][name] = late_arrival(taught, labels, bases, scenes, name, late,
+                                                          args.late_images, late_marks, CHILD_DIR / "late" / name,
+                                                          detection_sizes=detection_sizes_of(name), arms=late_arms,
+                                                          earlier=kept)
             write_report(results)
     if "choices" in phases:
         name = "rendered_tote"  # the modality the cell sees

@@ -13,7 +13,8 @@ child_trainer:
     learning_rate: 0.001      # AdamW's; SGD's 0.02 (0.01 for the ResNet-18 child) (bench/HISTORY.md)
     lr_step_iterations: 2000
     lr_gamma: 0.5
-    lr_restart_on_new_class: true  # the step policy counts from the newest item's arrival, not the first step
+    lr_min_fraction: 0.0625    # the step policy's floor (1/16 of learning_rate): an item taught hours in still learns
+    lr_restart_on_new_class: false  # true: the full rate again at each new item (costs the old items, bench/HISTORY.md)
     lr_warmup_iterations: 0    # the learning rate ramped up over these first steps; 0 = none
     frozen_stages: 1          # stem + this many stages frozen: cheaper steps (bench/HISTORY.md)
     precision: auto           # bf16 where the CPU computes it (AVX512-BF16, AMX), else fp32; or bf16 / fp32

@@ -85,11 +85,17 @@ class ChildConfig:
     weight_decay: float = 1e-4
     lr_step_iterations: int = 2000  # step policy: lr x lr_gamma every this many iterations
     lr_gamma: float = 0.5
-    # The step policy counts from the last new class's arrival, not from the first step: a cell
-    # trains for hours, and halving every 2000 steps from the start left an item taught an hour
-    # in (about 22000 steps here) a rate of 1/2000 of the configured one. False: the paper's
-    # policy over the whole run.
-    lr_restart_on_new_class: bool = True
+    # A cell trains for hours: halving every 2000 steps from the first left an item taught an
+    # hour in (about 22000 steps here) 1/2048 of the rate, and it learnt little (the rendered
+    # tote: 29.5 IoU 5000 images after its arrival). The step policy never goes below this
+    # fraction of learning_rate: with the floor at 1/16 the late item reached 62.6 / 57.8 and the
+    # old items moved +1.0 / +0.5 (the tote / the piles, its pixels left out; bench/HISTORY.md,
+    # `child_learning.py --phases late`). 0 = the paper's policy.
+    lr_min_fraction: float = 0.0625
+    # The step policy counted from the newest class's arrival instead of the first step: the full
+    # rate again at every new item. Measured and not kept (on from 2026-12-22 noon to evening):
+    # 9000 steps in, the old items -3.5 / -2.9 after 5000 images, the late item 55.5 / 65.9.
+    lr_restart_on_new_class: bool = False
     # the learning rate ramped up linearly over this many first iterations (0 = none): a large
     # rate's first steps can knock a pretrained start off. Measured and not kept: lr 0.02 with
     # 100 warmup steps was within the noise of lr 0.01 on the rendered tote (bench/HISTORY.md)
@@ -162,6 +168,8 @@ class ChildConfig:
             raise ValueError(f"iou_loss_weight must be in [0, 100], got {self.iou_loss_weight}")
         if not 1 <= self.iou_loss_stride <= 16:
             raise ValueError(f"iou_loss_stride must be in 1..16, got {self.iou_loss_stride}")
+        if not 0.0 <= self.lr_min_fraction <= 1.0:  # also refuses NaN
+            raise ValueError(f"lr_min_fraction must be in [0, 1], got {self.lr_min_fraction}")
         if self.lr_warmup_iterations < 0:
             raise ValueError(f"lr_warmup_iterations must be >= 0, got {self.lr_warmup_iterations}")
         if not 0 <= self.precise_bn_batches <= 1000:
@@ -404,7 +412,8 @@ class ChildTrainer:
         steps = (self.state.iteration - self.state.schedule_start) // max(1, self.config.lr_step_iterations)
         warmup = min(1.0, (self.state.iteration + 1) / self.config.lr_warmup_iterations) \
             if self.config.lr_warmup_iterations else 1.0
-        return self.config.learning_rate * self.config.lr_gamma ** steps * warmup
+        stepped = max(self.config.lr_gamma ** steps, self.config.lr_min_fraction)
+        return self.config.learning_rate * stepped * warmup
 
     def train_step(self, images: np.ndarray, labels: np.ndarray) -> float:
         """One optimiser step on (N, H, W, 3) uint8 RGB images and (N, H, W) class-id labels."""

@@ -66,6 +66,13 @@ class Confusion:
         index = truth.astype(np.int64).ravel() * n + np.minimum(predicted.astype(np.int64).ravel(), n - 1)
         self.matrix += np.bincount(index, minlength=n * n).reshape(n, n)
 
+    def without_truth(self, classes: Iterable[int]) -> "Confusion":
+        """The matrix with the pixels whose truth is one of ``classes`` not counted."""
+        rest = Confusion(len(self.matrix))
+        rest.matrix = self.matrix.copy()
+        rest.matrix[list(classes)] = 0
+        return rest
+
     def iou(self) -> np.ndarray:
         tp = np.diag(self.matrix).astype(np.float64)
         union = self.matrix.sum(0) + self.matrix.sum(1) - tp
@@ -79,9 +86,11 @@ class Confusion:
 
 
 def semantic_scores(scenes: Sequence[InstanceScene], predict: Callable[[np.ndarray], np.ndarray],
-                    labels: dict[int, str]) -> dict:
+                    labels: dict[int, str], left_out: Iterable[str] = ()) -> dict:
     """``predict``: RGB image -> uint16 class map. Returns mIoU over the items in the scenes and
-    each item's IoU, in percent."""
+    each item's IoU, in percent. With ``left_out`` (labels), also "per_item_without_left_out":
+    every other item's IoU with the left-out items' true pixels not counted, so that an item the
+    child was not taught yet, whose pixels it must give to others, does not count against them."""
     class_of_label = {label: class_id for class_id, label in labels.items()}
     confusion = Confusion(max(labels, default=0) + 1)
     present: set[int] = set()
@@ -90,8 +99,14 @@ def semantic_scores(scenes: Sequence[InstanceScene], predict: Callable[[np.ndarr
         present.update(int(c) for c in np.unique(truth) if c)
         confusion.add(truth, predict(scene.image))
     ious = confusion.iou()
-    return {"miou": confusion.mean_iou(sorted(present)),
-            "per_item": {labels[c]: 100.0 * float(ious[c]) for c in sorted(present)}}
+    scores = {"miou": confusion.mean_iou(sorted(present)),
+              "per_item": {labels[c]: 100.0 * float(ious[c]) for c in sorted(present)}}
+    left_out_ids = {class_of_label[label] for label in left_out if label in class_of_label}
+    if left_out_ids:
+        rest = confusion.without_truth(left_out_ids).iou()
+        scores["per_item_without_left_out"] = {labels[c]: 100.0 * float(rest[c])
+                                               for c in sorted(present - left_out_ids)}
+    return scores
 
 
 @dataclass(frozen=True)

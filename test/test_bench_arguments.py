@@ -67,11 +67,8 @@ def test_the_paired_phase_needs_a_change_to_pair(capsys):
                                          "--paired-images", "ten"], capsys)
 
 
-def test_a_run_marked_in_images_repeats_bit_for_bit():
-    # what makes the paired phase's differences the change's alone: the same stream and seed,
-    # the same images seen, the same mIoU, however fast the machine ran
-    import numpy as np
-
+def toy_cell():
+    """Two coloured boxes taught from three views each, one test scene holding both."""
     from quickseg_ros.child_eval import InstanceScene
 
     rng = np.random.default_rng(0)
@@ -91,7 +88,13 @@ def test_a_run_marked_in_images_repeats_bit_for_bit():
     scene_image[40:100, 40:120], instances[40:100, 40:120] = (200, 30, 30), 1
     scene_image[120:200, 160:260], instances[120:200, 160:260] = (30, 30, 200), 2
     scenes = {"toy": [InstanceScene(scene_image, instances, {1: "red_box", 2: "blue_box"})]}
-    labels = {1: "red_box", 2: "blue_box"}
+    return taught, bases, scenes, {1: "red_box", 2: "blue_box"}
+
+
+def test_a_run_marked_in_images_repeats_bit_for_bit():
+    # what makes the paired phase's differences the change's alone: the same stream and seed,
+    # the same images seen, the same mIoU, however fast the machine ran
+    taught, bases, scenes, labels = toy_cell()
 
     def rows():
         out, _, _ = child_learning.run("child", 0.01, "3", [], taught, labels, bases, scenes, marks_images=[8, 16])
@@ -236,6 +239,12 @@ def test_quick_minutes_must_be_increasing_positive_minutes(minutes, capsys):
     assert "--quick-minutes" in refused(["--phases", "long", "--quick-minutes", minutes], capsys)
 
 
+@pytest.mark.parametrize("args", [["--late-after", "many"], ["--late-after", "5000,2000"],
+                                  ["--late-after", "0"], ["--late-images", "0"], ["--late-arms", "restart"]])
+def test_the_late_phases_marks_must_be_increasing_positive_image_counts(args, capsys):
+    assert args[0] in refused(["--phases", "late", *args], capsys)
+
+
 def test_the_long_phase_reports_every_mark_of_its_own_beside_the_quick_curve():
     # the quick curve's table lists only the quick marks: a run to 60 minutes would lose 40 and 60
     row = {"seconds": 0, "images": 0, "images_per_s": 0.0, "miou": 50.0, "per_item": {}, "novel_miou": 40.0}
@@ -247,3 +256,57 @@ def test_the_long_phase_reports_every_mark_of_its_own_beside_the_quick_curve():
     assert lines[0].startswith("Trained longer: the defaults, trained to 60 minutes")
     assert "| rendered_tote | 10 | 52.0 (40.0), 14500 | 51.0 (40.0), 14000 |" in lines
     assert "| rendered_tote | 60 | 55.0 (40.0), 88000 | - |" in lines
+
+
+def test_the_late_phase_trains_one_checkpoint_on_twice_differing_in_the_learning_rate_alone(tmp_path):
+    # the item taught late: the step policy counted from its arrival against from the first step
+    taught, bases, scenes, labels = toy_cell()
+    config = child_learning.ChildConfig(lr_step_iterations=1, lr_gamma=0.5)
+    cell = child_learning.late_arrival(taught, labels, bases, scenes["toy"], "toy", "blue_box", 8, [4, 8],
+                                       tmp_path, child_options={"lr_step_iterations": 1, "lr_gamma": 0.5},
+                                       arms=("arrival", "first_step"))
+    assert cell["arrival"]["images"] == 8 and cell["arrival_step"] == 2  # batches of 4
+    assert cell["arrival"]["late"] == 0.0  # in the scene, never taught yet
+    # its pixels went to the old item, which its own score leaves out
+    assert cell["arrival"]["old_alone"] > cell["arrival"]["old"]
+    restarted, first_step = cell["arms"]["from its arrival"], cell["arms"]["from the first step"]
+    assert restarted["learning_rate"] == pytest.approx(config.learning_rate)
+    assert first_step["learning_rate"] == pytest.approx(config.learning_rate * 0.5 ** 2)
+    for arm in (restarted, first_step):
+        assert [row["images"] for row in arm["rows"]] == [12, 16]
+        assert all(row["late"] == row["late"] for row in arm["rows"])  # scored once taught
+    assert set(cell["arms"]) == {"from its arrival", "from the first step"}
+    # resumed: the checkpoint at the arrival is reused, the arms measured kept, the missing one run
+    checkpoint = next(tmp_path.glob("child_*.pt"))
+    written = checkpoint.stat().st_mtime_ns
+    more = child_learning.late_arrival(taught, labels, bases, scenes["toy"], "toy", "blue_box", 8, [4, 8],
+                                       tmp_path, earlier=cell)
+    assert checkpoint.stat().st_mtime_ns == written and more["arrival"] == cell["arrival"]
+    assert {k: v for k, v in more["arms"].items() if k in cell["arms"]} == cell["arms"]
+    hour = more["arms"]["from the first step, as 22000 steps in"]
+    assert hour["learning_rate"] == pytest.approx(0.0) and [r["images"] for r in hour["rows"]] == [12, 16]
+    floored = more["arms"]["the defaults (from the first step, the floor), as 22000 steps in"]
+    assert floored["learning_rate"] == pytest.approx(config.learning_rate * config.lr_min_fraction)
+    late = {"late_item": "blue_box", "arrival_images": 8, "date": "2026-12-22", "cells": {"toy": cell}}
+    lines = child_learning.late_arrival_lines(late)
+    assert lines[0].startswith("## An item taught late in a long session: `blue_box` after 8 images")
+    assert sum(line.startswith("| toy | from its arrival | 0.001 | ") for line in lines) == 2
+    assert sum(line.startswith("| toy | from the first step | 0.00025 | 8 | ") for line in lines) == 1
+
+
+def test_an_item_left_out_is_not_counted_against_the_others():
+    from quickseg_ros.child_eval import InstanceScene, semantic_scores
+
+    instances = np.zeros((4, 10), np.uint16)
+    instances[:, :4], instances[:, 4:7] = 1, 2  # red 16 pixels, blue 12, background 12
+    predicted = np.zeros((4, 10), np.uint16)
+    predicted[:, :6] = 1  # red over red and half the blue
+    predicted[:, 9] = 1  # and 4 pixels of background
+    scene = InstanceScene(np.zeros((4, 10, 3), np.uint8), instances, {1: "red_box", 2: "blue_box"})
+    labels = {1: "red_box", 2: "blue_box"}
+    plain = semantic_scores([scene], lambda image: predicted, labels)
+    assert plain["per_item"] == pytest.approx({"red_box": 100 * 16 / 28, "blue_box": 0.0})
+    assert "per_item_without_left_out" not in plain
+    alone = semantic_scores([scene], lambda image: predicted, labels, left_out=("blue_box",))
+    assert alone["per_item"] == plain["per_item"]
+    assert alone["per_item_without_left_out"] == pytest.approx({"red_box": 100 * 16 / 20})

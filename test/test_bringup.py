@@ -91,7 +91,7 @@ def test_parameter_files_hold_the_nodes_defaults_and_the_trainer_defaults_are_th
     library = ChildConfig()
     assert (trainer["width"], trainer["height"]) == library.train_size
     for name in ("backbone", "head_channels", "batch_size", "learning_rate", "lr_step_iterations", "lr_gamma",
-                 "lr_restart_on_new_class",
+                 "lr_restart_on_new_class", "lr_min_fraction",
                  "lr_warmup_iterations", "frozen_stages", "hard_pixel_fraction", "iou_loss_weight",
                  "fit_new_classes", "loss_stride", "optimizer", "precise_bn_batches", "weight_average_iterations"):
         assert trainer[name] == getattr(library, name), name

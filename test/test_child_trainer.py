@@ -184,10 +184,29 @@ def test_the_learning_rate_ramps_up_over_the_warmup_then_drops_by_steps():
         replace(TINY, lr_warmup_iterations=-1)
 
 
-def test_the_step_policy_counts_from_the_newest_items_arrival(tmp_path):
-    # an online cell trains for hours: counted from the first step, an item taught an hour in
-    # learnt at a vanishing rate
-    config = replace(TINY, learning_rate=0.1, lr_step_iterations=6, lr_gamma=0.5)
+def test_the_step_policy_has_a_floor_so_that_an_item_taught_hours_in_still_learns():
+    # an online cell trains for hours: halving from the first step, an item taught an hour in
+    # learnt at 1/2048 of the rate
+    config = replace(TINY, learning_rate=0.1, lr_step_iterations=6, lr_gamma=0.5, lr_min_fraction=0.125)
+    trainer = ChildTrainer(config, {1: "red"})
+    for iteration, rate in ((5, 0.1), (6, 0.05), (13, 0.025), (18, 0.0125), (24, 0.0125), (6000, 0.0125)):
+        trainer.state.iteration = iteration
+        assert trainer.learning_rate() == pytest.approx(rate), iteration
+    trainer.set_labels({1: "red", 2: "blue"})  # a new item: the count goes on (the restart is off)
+    assert trainer.state.schedule_start == 0 and trainer.learning_rate() == pytest.approx(0.0125)
+    paper = ChildTrainer(replace(config, lr_min_fraction=0.0), {1: "red"})  # the paper's: no floor
+    paper.state.iteration = 24
+    assert paper.learning_rate() == pytest.approx(0.1 / 16)
+    assert ChildConfig().lr_min_fraction == 0.0625 and not ChildConfig().lr_restart_on_new_class
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="lr_min_fraction"):
+            ChildConfig(lr_min_fraction=bad)
+
+
+def test_the_step_policy_may_count_from_the_newest_items_arrival(tmp_path):
+    # lr_restart_on_new_class (off): the full rate again at every new item
+    config = replace(TINY, learning_rate=0.1, lr_step_iterations=6, lr_gamma=0.5, lr_min_fraction=0.0,
+                     lr_restart_on_new_class=True)
     trainer = ChildTrainer(config, {1: "red"})
     trainer.state.iteration = 13
     assert trainer.learning_rate() == pytest.approx(0.025)
@@ -205,11 +224,11 @@ def test_the_step_policy_counts_from_the_newest_items_arrival(tmp_path):
     del payload["schedule_start"]
     save_checkpoint_atomically(payload, path)
     assert ChildTrainer.resume(path).learning_rate() == pytest.approx(0.1 * 0.5 ** 3)
-    # the paper's policy over the whole run, when asked for
-    paper = ChildTrainer(replace(config, lr_restart_on_new_class=False), {1: "red"})
-    paper.state.iteration = 13
-    paper.set_labels({1: "red", 2: "blue"})
-    assert paper.state.schedule_start == 0 and paper.learning_rate() == pytest.approx(0.025)
+    # off: the count from the first step
+    counted = ChildTrainer(replace(config, lr_restart_on_new_class=False), {1: "red"})
+    counted.state.iteration = 13
+    counted.set_labels({1: "red", 2: "blue"})
+    assert counted.state.schedule_start == 0 and counted.learning_rate() == pytest.approx(0.025)
 
 
 def test_resumed_trainer_continues_exactly(tmp_path):

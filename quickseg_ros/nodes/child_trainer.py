@@ -91,6 +91,8 @@ class ChildTrainerNode(Node):
             lr_step_iterations=int(declare(self, "lr_step_iterations", ChildConfig.lr_step_iterations,
                                            "Steps between learning-rate drops")),
             lr_gamma=float(declare(self, "lr_gamma", ChildConfig.lr_gamma, "Learning-rate factor at each drop")),
+            lr_min_fraction=float(declare(self, "lr_min_fraction", ChildConfig.lr_min_fraction,
+                                          "The step policy's floor, a fraction of learning_rate; 0 = none")),
             lr_restart_on_new_class=bool(declare(self, "lr_restart_on_new_class", ChildConfig.lr_restart_on_new_class,
                                                  "The step policy counts from the newest item's arrival")),
             lr_warmup_iterations=int(declare(self, "lr_warmup_iterations", ChildConfig.lr_warmup_iterations,
