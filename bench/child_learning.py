@@ -32,10 +32,10 @@ numbers of images (--paired-images): their difference repeats bit for bit, whate
 machine's speed. The `scene_scales` phase trains the defaults to the last of --paired-images and
 runs that child on the rendered tote at one detection scale for all its scenes, and at each
 scene's from its camera's distance (the detection request's camera_distance_m). The `late`
-phase (not run by default: about 35 minutes per test set) teaches an item after --late-images
-images of training and trains on twice from there, the step policy counted from its arrival
-and from the first step, on the same stream: what the learning rate's restart buys the late
-item and costs the old ones.
+phase (not run by default: about 30 minutes per test set, then 4 per arm) teaches an item after
+--late-images images of training and trains that checkpoint on once per step policy
+(--late-arms: counted from its arrival, from the first step, as an hour in, the defaults' floor),
+on the same stream: what each policy's rate buys the late item and costs the old ones.
 """
 from __future__ import annotations
 
