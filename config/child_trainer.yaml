@@ -4,6 +4,9 @@ child_trainer:
     checkpoint_dir: ""         # empty = $QUICKSEG_HOME/checkpoints
     store_dir: ""              # empty = $QUICKSEG_HOME/store; "none" = live annotated_images only
     start_checkpoint: ""       # a new child starts from this child start or tutor; empty = the shipped start of this shape
+    # backbone, head_channels, width, height, optimizer, frozen_stages, weight_average_iterations:
+    # the network, which a resumed child keeps from its checkpoint (with a warning); the training
+    # settings apply to a resumed child as to a new one
     backbone: resnet18_half    # ResNet-18 at half width; resnet18 (with head_channels 128) has a shipped start too
     head_channels: 64
     width: 320

@@ -11,7 +11,7 @@ import copy
 import threading
 import time
 from collections import OrderedDict, deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Callable, Generic, Optional, TypeVar
 
@@ -162,6 +162,16 @@ class ChildConfig:
     def __post_init__(self):
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {sorted(OPTIMIZERS)}, got {self.optimizer!r}")
+        # the comparisons written so that NaN fails them
+        if not (0.0 < self.learning_rate < 10.0) or not (0.0 < self.lr_gamma <= 1.0):
+            raise ValueError(f"learning_rate must be in (0, 10) and lr_gamma in (0, 1], "
+                             f"got {self.learning_rate} and {self.lr_gamma}")
+        if self.batch_size < 1 or self.lr_step_iterations < 1:
+            raise ValueError(f"batch_size and lr_step_iterations must be at least 1, "
+                             f"got {self.batch_size} and {self.lr_step_iterations}")
+        if not (0.0 <= self.momentum < 1.0) or not (0.0 <= self.weight_decay < 1.0):
+            raise ValueError(f"momentum and weight_decay must be in [0, 1), "
+                             f"got {self.momentum} and {self.weight_decay}")
         if not 0.0 < self.hard_pixel_fraction <= 1.0:
             raise ValueError(f"hard_pixel_fraction must be in (0, 1], got {self.hard_pixel_fraction}")
         if not (0.0 <= self.iou_loss_weight <= 100.0):  # also refuses NaN
@@ -296,6 +306,12 @@ def fit_classifier_rows(features: torch.Tensor, targets: torch.Tensor, weight: t
         optimizer.step(closure)
     return fitted_weight.detach(), fitted_bias.detach()
 
+
+# What a resumed trainer keeps from its checkpoint whatever it is asked: the network's shape,
+# the optimiser state's, and the training size that the detection scale was chosen for. Every
+# other setting says how training goes on from here (ChildTrainer.retune).
+FIXED_BY_CHECKPOINT = ("backbone", "head_channels", "train_size", "optimizer", "frozen_stages",
+                       "weight_average_iterations", "start_head")
 
 class ChildTrainer:
     def __init__(self, config: Optional[ChildConfig] = None, labels: Optional[dict[int, str]] = None,
@@ -580,6 +596,35 @@ class ChildTrainer:
         fitted = payload.get("fitted_classes", range(trainer.model.num_classes))
         trainer.state.fitted_classes = {int(k) for k in fitted}
         return trainer
+
+    def retune(self, **settings) -> dict[str, tuple]:
+        """Train on with new training settings (ChildConfig fields: rates, step policy, losses,
+        batch), as a restarted cell's parameters ask where its checkpoint stored others. The
+        fields that the network and the optimiser's state fix (FIXED_BY_CHECKPOINT) are refused,
+        and bf16, which resume() decides. Returns {field: (old, new)} for each setting that changed."""
+        trainable = {f.name for f in fields(ChildConfig)} - {"bf16"}
+        unknown = sorted(set(settings) - trainable)
+        fixed = sorted(set(settings) & set(FIXED_BY_CHECKPOINT))
+        if unknown:
+            raise ValueError(f"cannot retune {', '.join(unknown)}: no such training setting "
+                             f"(bf16 is chosen when resuming)")
+        if fixed:
+            raise ValueError(f"cannot retune {', '.join(fixed)}: the checkpoint's network and optimiser "
+                             f"state fix it; a new child can have another")
+        current = asdict(self.config)
+        changed = {k: (current[k], v) for k, v in settings.items() if current[k] != v}
+        if not changed:
+            return changed
+        self.config = replace(self.config, **{k: new for k, (_, new) in changed.items()})  # checked again
+        for group in self.optimizer.param_groups:  # the optimiser's own copies of its settings
+            group["weight_decay"] = self.config.weight_decay
+            if "momentum" in group:  # SGD's
+                group["momentum"] = self.config.momentum
+        if "precise_bn_batches" in changed:
+            self._recent_batches = deque(self._recent_batches, maxlen=max(1, self.config.precise_bn_batches))
+        if "lr_restart_on_new_class" in changed and not self.config.lr_restart_on_new_class:
+            self.state.schedule_start = 0  # the count goes from the first step again, as it does with the restart off
+        return changed
 
 
 def apparent_size_ratio(teach_focal_px: float, teach_distance_m: float, focal_px: float, distance_m: float) -> float:

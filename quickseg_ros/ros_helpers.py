@@ -4,7 +4,7 @@ from __future__ import annotations
 import importlib
 import os
 import re
-from typing import Optional
+from typing import Callable, Optional, Sequence
 
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -169,6 +169,34 @@ def declare(node, name: str, default, description: str):
     from rcl_interfaces.msg import ParameterDescriptor
 
     return node.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+
+# Parameters that rclpy itself declares and handles (use_sim_time switches the node's clock)
+ROS_OWN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+
+
+def judge_parameter_changes(node, live: Sequence[str] = (), apply: Optional[Callable[[dict], Optional[str]]] = None
+                            ) -> None:
+    """Answer run-time changes of the node's parameters (`ros2 param set`, a parameter client):
+    rclpy accepts every declared one, but these nodes read theirs at start, so a change would be
+    taken and do nothing. Each is refused with that reason, except the ``live`` ones, which go to
+    ``apply({name: value})``: it returns None once they are taken (all of one request, or none),
+    else the reason they are refused. Call at the end of __init__, after the node's own sets."""
+    from rcl_interfaces.msg import SetParametersResult
+
+    judged = {name for name in node.list_parameters([], 0).names if name not in ROS_OWN_PARAMETERS}
+
+    def on_set(parameters) -> SetParametersResult:
+        changes = {p.name: p.value for p in parameters if p.name in judged}
+        start_only = sorted(set(changes) - set(live))
+        if start_only:
+            return SetParametersResult(successful=False, reason=(
+                f"{', '.join(start_only)}: read at start; restart {node.get_name()} with the new value"
+                + (f" (at run time it takes {', '.join(live)})" if live else "")))
+        reason = apply(changes) if changes and apply else None
+        return SetParametersResult(successful=reason is None, reason=reason or "")
+
+    node.add_on_set_parameters_callback(on_set)
 
 
 class Diagnostics:

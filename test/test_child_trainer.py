@@ -249,6 +249,47 @@ def test_resumed_trainer_continues_exactly(tmp_path):
     assert trainer.save(tmp_path).name == "child_000002.pt"
 
 
+
+def test_a_resumed_trainer_trains_on_with_new_training_settings_and_keeps_its_network(tmp_path):
+    # a cell restarted with a new rate or step policy gets them; what the checkpoint's weights
+    # and optimiser state fix (FIXED_BY_CHECKPOINT) is refused
+    rng = np.random.default_rng(2)
+    config = replace(TINY, learning_rate=0.1, lr_step_iterations=6, lr_gamma=0.5, lr_min_fraction=0.0,
+                     lr_restart_on_new_class=True, precise_bn_batches=3)
+    trainer = ChildTrainer(config, {1: "red"})
+    for _ in range(13):
+        trainer.train_step(*toy_batch(rng, [1]))
+    trainer.set_labels({1: "red", 2: "blue"})  # the restart: the count from step 13
+    resumed = ChildTrainer.resume(trainer.save(tmp_path), bf16=False)
+    assert resumed.state.schedule_start == 13 and resumed.learning_rate() == pytest.approx(0.1)
+    changed = resumed.retune(learning_rate=0.2, lr_min_fraction=0.125, lr_restart_on_new_class=False,
+                             weight_decay=0.01, momentum=0.5, precise_bn_batches=2, lr_gamma=0.5)
+    assert changed == {"learning_rate": (0.1, 0.2), "lr_min_fraction": (0.0, 0.125),
+                       "lr_restart_on_new_class": (True, False), "weight_decay": (1e-4, 0.01),
+                       "momentum": (0.9, 0.5), "precise_bn_batches": (3, 2)}  # lr_gamma was 0.5 already
+    # the restart off: the count from the first step again (13 steps: 0.5^2), then the floor at 1/8
+    assert resumed.state.schedule_start == 0 and resumed.learning_rate() == pytest.approx(0.2 * 0.25)
+    resumed.state.iteration = 30
+    assert resumed.learning_rate() == pytest.approx(0.2 * 0.125)
+    resumed.state.iteration = 13
+    resumed.train_step(*toy_batch(rng, [1, 2]))
+    group = resumed.optimizer.param_groups[0]
+    assert (group["lr"], group["weight_decay"], group["momentum"]) == (pytest.approx(0.05), 0.01, 0.5)
+    assert resumed._recent_batches.maxlen == 2 and len(resumed._recent_batches) == 1
+    assert resumed.retune(learning_rate=0.2) == {}
+    # the new settings are the next checkpoint's
+    again = ChildTrainer.resume(resumed.save(tmp_path), bf16=False)
+    assert (again.config.learning_rate, again.config.lr_min_fraction, again.config.lr_restart_on_new_class) == \
+        (0.2, 0.125, False)
+    for fixed in ({"backbone": "resnet18"}, {"train_size": (96, 72)}, {"optimizer": "adamw"}, {"frozen_stages": 2}):
+        with pytest.raises(ValueError, match=f"cannot retune {next(iter(fixed))}: the checkpoint"):
+            again.retune(**fixed)
+    with pytest.raises(ValueError, match="cannot retune bf16, learning_speed: no such training setting"):
+        again.retune(learning_speed=1.0, bf16=True)
+    with pytest.raises(ValueError, match="lr_min_fraction must be in"):
+        again.retune(lr_min_fraction=2.0)
+    assert again.config.lr_min_fraction == 0.125  # a refused setting changes nothing
+
 def test_wrong_labels_and_bad_checkpoints_are_refused(tmp_path):
     trainer = ChildTrainer(TINY, {1: "red"})
     with pytest.raises(ValueError, match="call set_labels first"):

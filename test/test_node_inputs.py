@@ -400,3 +400,110 @@ def test_the_trainers_precision_and_optimiser_are_set_at_start_and_unknown_ones_
         "learning_rate 0.02 with optimizer adamw: the rates measured are adamw 0.0005-0.002, sgd 0.01-0.04; "
         "is it the other optimiser's rate?")
     assert len(warnings) == 1, "the defaults and SGD at 0.02 are not doubted"
+
+
+def test_a_resumed_trainer_takes_the_nodes_training_parameters_and_keeps_its_network(ros, tmp_path, monkeypatch):
+    # a cell restarted with a new rate or step policy trains on with them (its checkpoint stored
+    # others); the parameters that describe its network say the checkpoint's after the warning
+    from quickseg_ros.nodes.child_trainer import ChildTrainerNode
+    monkeypatch.setenv("QUICKSEG_BF16", "0")
+    checkpoints = tmp_path / "checkpoints"
+    stored = ChildTrainer(ChildConfig(head_channels=16, train_size=(64, 48), optimizer="sgd", learning_rate=0.02,
+                                      lr_min_fraction=0.0, lr_restart_on_new_class=True, bf16=False), {1: "red"})
+    stored.state.iteration = 4500
+    stored.set_labels({1: "red", 2: "blue"})  # the restart: the count from step 4500
+    stored.save(checkpoints)
+    logs = []
+    rosout = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node("rosout_listener").create_subscription(
+        Log, "/rosout", lambda m: logs.append(m) if m.name.endswith("child_trainer") else None, rosout)
+    node = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("store_dir", value="none"),
+        Parameter("width", value=96), Parameter("height", value=48), Parameter("learning_rate", value=0.01),
+        Parameter("batch_size", value=2)]))
+    config = node.trainer.config
+    assert node.config is config and node.trainer.state.iteration == 4500
+    # as the parameters say: the rate, the batch, the defaults' step policy (no restart: the
+    # count from the first step, 4500 steps = two halvings, above the floor of 1/16)
+    assert (config.learning_rate, config.batch_size, config.lr_min_fraction, config.lr_restart_on_new_class) == \
+        (0.01, 2, ChildConfig.lr_min_fraction, False)
+    assert node.trainer.state.schedule_start == 0 and node.trainer.learning_rate() == pytest.approx(0.0025)
+    # the checkpoint's network, and the parameters set back to it
+    assert (config.head_channels, config.train_size, config.optimizer) == (16, (64, 48), "sgd")
+    assert isinstance(node.trainer.optimizer, torch.optim.SGD)
+    assert [node.get_parameter(n).value for n in ("head_channels", "width", "height", "optimizer", "backbone")] == \
+        [16, 64, 48, "sgd", "resnet18_half"]
+    assert wait_until(lambda: sum(m.level == Log.WARN for m in logs) >= 3, timeout=10), [m.msg for m in logs]
+    warned = sorted(m.msg.split(" ")[0] for m in logs if m.level == Log.WARN)
+    assert warned == ["head_channels", "optimizer", "width"], [m.msg for m in logs]  # SGD at 0.01 is not doubted
+    (head,) = [m.msg for m in logs if m.msg.startswith("head_channels")]
+    assert head == (f"head_channels stays 16, the resumed child's (the parameter said 64): its checkpoint fixes its "
+                    f"network; for another, move the checkpoints out of '{checkpoints}' and a new child starts")
+    told = [m.msg for m in logs if m.level == Log.INFO and "as the parameter says" in m.msg]
+    assert sorted(told) == ["batch_size: 2, as the parameter says (the checkpoint trained with 4)",
+                            "learning_rate: 0.01, as the parameter says (the checkpoint trained with 0.02)",
+                            "lr_min_fraction: 0.0625, as the parameter says (the checkpoint trained with 0.0)",
+                            "lr_restart_on_new_class: False, as the parameter says (the checkpoint trained with True)"]
+
+
+def set_remotely(ros, node_name: str, **values) -> list:
+    """``values`` set on the running node ``node_name`` through its parameter services, one request
+    per parameter (what `ros2 param set` sends); each parameter's SetParametersResult."""
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(ros.node(f"param_client_{len(ros.nodes)}"), node_name)
+    assert client.wait_for_services(timeout_sec=10)
+    results = []
+    for name, value in values.items():
+        future = client.set_parameters([Parameter(name, value=value)])
+        assert wait_until(future.done, timeout=10)
+        results += future.result().results
+    return results
+
+
+def test_the_trainers_training_parameters_apply_at_run_time_and_the_others_are_refused(ros, tmp_path, monkeypatch):
+    # `ros2 param set` on a running trainer: a new rate or step policy is taken between two
+    # steps; a bad value, or a parameter read at start, is refused with the reason
+    from quickseg_ros.nodes.child_trainer import TRAINING_PARAMETERS, ChildTrainerNode
+    monkeypatch.setenv("QUICKSEG_BF16", "0")
+    node = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("store_dir", value="none"),
+        Parameter("width", value=64), Parameter("height", value=48)]))
+    taken = set_remotely(ros, "child_trainer", learning_rate=0.0005, lr_min_fraction=0.25, batch_size=2)
+    assert [r.successful for r in taken] == [True, True, True], [r.reason for r in taken]
+    assert wait_until(lambda: node.trainer.config.batch_size == 2, timeout=10)
+    config = node.trainer.config
+    assert node.config is config and (config.learning_rate, config.lr_min_fraction) == (0.0005, 0.25)
+    assert node.trainer.learning_rate() == pytest.approx(0.0005)
+    bad, network, start_only = set_remotely(ros, "child_trainer", lr_min_fraction=2.0, backbone="resnet18",
+                                            checkpoint_interval_s=5.0)
+    assert not bad.successful and bad.reason == "lr_min_fraction must be in [0, 1], got 2.0"
+    assert not network.successful and network.reason == (
+        f"backbone: read at start; restart child_trainer with the new value (at run time it takes "
+        f"{', '.join(TRAINING_PARAMETERS)})")
+    assert not start_only.successful and start_only.reason.startswith("checkpoint_interval_s: read at start")
+    # refused: the parameters still say what runs
+    assert [node.get_parameter(n).value for n in ("lr_min_fraction", "backbone", "checkpoint_interval_s")] == \
+        [0.25, "resnet18_half", 60.0]
+    time.sleep(0.5)  # the loop has had its turns: nothing refused reached the trainer
+    assert node.trainer.config.lr_min_fraction == 0.25 and node.checkpoint_interval_s == 60.0
+    (clock,) = set_remotely(ros, "child_trainer", use_sim_time=True)  # rclpy's own: not judged
+    assert clock.successful
+
+
+def test_parameters_read_at_start_are_refused_at_run_time_by_every_node(ros, detection_server, annotator, tmp_path):
+    # rclpy would take them and nothing would change: the parameters would no longer say what runs
+    from quickseg_ros.nodes.camera_driver import CameraDriver
+    from quickseg_ros.nodes.clutter_generator import ClutterGenerator
+    from quickseg_ros.nodes.platform_stepper import PlatformStepper
+    ros.add(PlatformStepper(context=ros.context))
+    ros.add(CameraDriver(context=ros.context, parameter_overrides=[Parameter("rate_hz", value=1.0)]))
+    ros.add(ClutterGenerator(context=ros.context, parameter_overrides=[
+        Parameter("store_dir", value=str(tmp_path / "store")), Parameter("rate_hz", value=1.0)]))
+    for node_name, name, value in (("platform_stepper", "revolution_s", 5.0), ("camera_driver", "rate_hz", 9.0),
+                                   ("detection_server", "detection_scale", 2.0),
+                                   ("tutor_annotator", "mask_threshold", 0.5),
+                                   ("clutter_generator", "min_visible_fraction", 0.5)):
+        (result,) = set_remotely(ros, node_name, **{name: value})
+        assert not result.successful and result.reason == \
+            f"{name}: read at start; restart {node_name} with the new value", node_name

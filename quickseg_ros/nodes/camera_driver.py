@@ -35,7 +35,8 @@ from ..calibration import CalibrationError, load_calibration
 from ..camera_sources import BagSource, FolderSource, Frame, OpenCVSource, RawFrame, SourceError
 from ..image_conversion import array_to_image_msg
 from ..recording import SAMPLE_RECORDING, RecordingError, load_recording
-from ..ros_helpers import Diagnostics, camera_info_msg, prepare_dds, reliable_qos, run_node, spin_until_shutdown
+from ..ros_helpers import (Diagnostics, camera_info_msg, judge_parameter_changes, prepare_dds, reliable_qos,
+                           run_node, spin_until_shutdown)
 
 SOURCE_TYPES = ("sample", "folder", "bag", "opencv")
 TRIGGERS = ("timer", "platform_step")
@@ -87,6 +88,7 @@ class CameraDriver(Node):
         self._last_stamp_ns = 0
         self._source = None
         self._source_error = ""
+        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
         self._worker = threading.Thread(target=self._run, name=f"{self.camera}_driver", daemon=True)
         self._worker.start()

@@ -16,6 +16,7 @@ import collections
 import math
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import UInt32
 from std_srvs.srv import Trigger
 
@@ -35,13 +37,19 @@ from ..image_conversion import ImageConversionError, image_msg_to_array
 from ..item_store import ItemStore
 from ..networks import cpu_has_bf16
 from ..paths import data_home
-from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
+from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos, run_node
 from ..tutor import CheckpointError
 from ..training_stream import BatchMixer
 from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_seconds
 
 
 PRECISIONS = {"auto": None, "bf16": True, "fp32": False}
+# The parameters that say how a resumed child trains on: they apply to it as to a new one
+# (ChildTrainer.retune). The others describe its network, which its checkpoint fixes.
+TRAINING_PARAMETERS = ("batch_size", "learning_rate", "lr_step_iterations", "lr_gamma", "lr_min_fraction",
+                       "lr_restart_on_new_class", "lr_warmup_iterations", "hard_pixel_fraction", "iou_loss_weight",
+                       "fit_new_classes", "loss_stride", "precise_bn_batches")
+NETWORK_PARAMETERS = ("backbone", "head_channels", "optimizer", "frozen_stages", "weight_average_iterations")
 
 
 def precision_choice(text: str) -> Optional[bool]:
@@ -117,9 +125,6 @@ class ChildTrainerNode(Node):
                                                   ChildConfig.weight_average_iterations,
                                                   "Checkpoints and validation from a moving average of the "
                                                   "weights over about this many last steps; 0 = as trained")))
-        doubt = learning_rate_doubt(self.config)
-        if doubt:
-            self.get_logger().warning(doubt)
         self.checkpoint_interval_s = float(declare(self, "checkpoint_interval_s", 60.0,
                                                    "Seconds of training between checkpoints"))
         self.keep_checkpoints = int(declare(self, "keep_checkpoints", 5, "Checkpoints kept on disk (newest)"))
@@ -148,9 +153,12 @@ class ChildTrainerNode(Node):
             self.trainer = ChildTrainer(self.config, {}, start_checkpoint=start_path)
             self.get_logger().info(f"new child ({self.config.backbone}) started from '{start_path.name}'")
         else:
-            self.config = self.trainer.config
             self.get_logger().info(f"resumed from '{resumed}': version {self.trainer.state.version}, iteration "
                                    f"{self.trainer.state.iteration}, classes {self.trainer.state.labels}")
+            self._train_on_as_asked(self.config)
+        doubt = learning_rate_doubt(self.config)  # the rate and optimiser it trains with, a resumed child's too
+        if doubt:
+            self.get_logger().warning(doubt)
         self.get_logger().info(f"training in {'bf16' if self.trainer.bf16 else 'fp32'} (precision "
                                f"{self.precision}; this CPU {'has' if cpu_has_bf16() else 'has no'} bf16 in hardware)")
         self.store = None if store_dir == "none" else ItemStore(Path(store_dir) if store_dir else
@@ -191,6 +199,9 @@ class ChildTrainerNode(Node):
         self.diagnostics = Diagnostics(self, self._health)
         if resumed is not None:
             self._announce(resumed)
+        # training parameters set at run time (`ros2 param set`), for the loop to take between steps
+        self._pending_settings: dict = {}
+        judge_parameter_changes(self, live=TRAINING_PARAMETERS, apply=self._retune_at_run_time)
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, name="child_trainer", daemon=True)
         self._worker.start()
@@ -290,6 +301,7 @@ class ChildTrainerNode(Node):
         started = time.monotonic()
         self._publish_credit()
         while not self._stop.is_set() and self.context.ok():
+            self._take_new_settings()
             if len(self.mixer) == 0:
                 self._stop.wait(0.2)
                 continue
@@ -412,6 +424,51 @@ class ChildTrainerNode(Node):
 
     def _publish_status(self) -> None:
         self._publish(self.status_pub, self._status_msg())
+
+    def _retune_at_run_time(self, changes: dict) -> Optional[str]:
+        """A run-time change of training parameters: checked as a new child's would be, then left
+        for the training loop (it takes them between two steps); the reason when refused."""
+        with self._lock:
+            wanted = {**self._pending_settings, **changes}
+            try:
+                replace(self.trainer.config, **wanted)
+            except ValueError as error:
+                return str(error)
+            self._pending_settings = wanted
+        return None
+
+    def _take_new_settings(self) -> None:
+        with self._lock:
+            settings, self._pending_settings = self._pending_settings, {}
+        if not settings:
+            return
+        try:
+            changed = self.trainer.retune(**settings)
+        except ValueError as error:  # checked when set: only a race of two requests gets here
+            self.get_logger().error(f"training settings not taken: {error}")
+            return
+        self.config = self.trainer.config
+        for name, (old, new) in changed.items():
+            self.get_logger().info(f"{name}: {new!r} from step {self.trainer.state.iteration} on (was {old!r})")
+
+    def _train_on_as_asked(self, asked: ChildConfig) -> None:
+        """A resumed child trains on with this node's training parameters (a cell restarted with
+        a new rate gets it); its network stays the checkpoint's, and a parameter asking for another
+        is reported and set back to what runs, so that the parameters tell the truth."""
+        for name, (stored, now) in self.trainer.retune(**{n: getattr(asked, n) for n in TRAINING_PARAMETERS}).items():
+            self.get_logger().info(f"{name}: {now!r}, as the parameter says (the checkpoint trained with {stored!r})")
+        self.config = self.trainer.config
+        kept = [Parameter(name, value=getattr(self.config, name)) for name in NETWORK_PARAMETERS
+                if getattr(self.config, name) != getattr(asked, name)]
+        kept += [Parameter(name, value=stored) for name, stored, wanted
+                 in zip(("width", "height"), self.config.train_size, asked.train_size) if stored != wanted]
+        for parameter in kept:
+            self.get_logger().warning(
+                f"{parameter.name} stays {parameter.value!r}, the resumed child's (the parameter said "
+                f"{self.get_parameter(parameter.name).value!r}): its checkpoint fixes its network; for "
+                f"another, move the checkpoints out of '{self.checkpoint_dir}' and a new child starts")
+        if kept:
+            self.set_parameters(kept)
 
     def _announce(self, path: Path) -> None:
         msg = self._status_msg()

@@ -27,7 +27,7 @@ from ..clutter import ClutterConfig, ClutterWorkers, ItemView
 from ..image_conversion import ImageConversionError
 from ..item_store import ItemStore
 from ..paths import PACKAGE_DIR, data_home
-from ..ros_helpers import Diagnostics, RateMeter, declare, reliable_qos, run_node
+from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, reliable_qos, run_node
 from ..tutor_data import read_rgb
 from .messages import annotated_image_arrays, record_key, stamp_seconds, training_scene_msg
 
@@ -105,6 +105,7 @@ class ClutterGenerator(Node):
         self.create_subscription(AnnotatedImage, "annotated_images", self._on_annotated, reliable_qos(50))
         self.create_subscription(UInt32, "child_trainer/scene_queue_free", self._on_credit, reliable_qos(10))
         self.create_timer(1.0 / self.rate_hz, self._publish_scene, callback_group=MutuallyExclusiveCallbackGroup())
+        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_store, name="store_poller", daemon=True)

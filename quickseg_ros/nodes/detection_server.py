@@ -38,7 +38,7 @@ from ..instance_detection import InstanceDetector, check_instance_split
 from ..memory import return_freed_memory
 from ..networks import weight_precision
 from ..paths import data_home
-from ..ros_helpers import Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node
+from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
 from .messages import instance_array_msg, rgb_from_msg
 
@@ -143,6 +143,7 @@ class DetectionServer(Node):
                                      callback_group=MutuallyExclusiveCallbackGroup())
         self.detections_pub = self.create_publisher(InstanceArray, "detections", reliable_qos(5))
         self.overlay_pub = self.create_publisher(Image, "detections/overlay", reliable_qos(5))
+        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
         self._loader = threading.Thread(target=self._load_loop, name="model_loader", daemon=True)
         self._loader.start()

@@ -12,7 +12,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import UInt32
 
-from ..ros_helpers import prepare_dds, reliable_qos, spin_until_shutdown
+from ..ros_helpers import judge_parameter_changes, prepare_dds, reliable_qos, spin_until_shutdown
 
 
 class PlatformStepper(Node):
@@ -31,6 +31,7 @@ class PlatformStepper(Node):
         self.publisher = self.create_publisher(UInt32, topic, reliable_qos(50))
         self.step = 0
         self.timer = self.create_timer(self.revolution_s / self.steps_per_revolution, self._tick)
+        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
 
     def _tick(self) -> None:
         if self.total_steps and self.step >= self.total_steps:

@@ -33,8 +33,8 @@ from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, nor
 from ..networks import weight_precision
 from ..paths import data_home
 from ..refinement import RefineConfig
-from ..ros_helpers import (Diagnostics, RateMeter, declare, latched_qos, reliable_qos, run_node,
-                           sensor_qos)
+from ..ros_helpers import (Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos,
+                           run_node, sensor_qos)
 from ..tutor import SHIPPED_TUTOR, TutorModel
 from .messages import annotated_image_msg, rgb_from_msg, stamp_seconds
 
@@ -118,6 +118,7 @@ class TutorAnnotator(Node):
         self.create_service(TeachItem, "teach_item", self._teach_item, callback_group=services)
         self.create_service(ListItems, "list_items", self._list_items, callback_group=services)
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos())
+        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
         self.create_timer(1.0, self._watch_cameras)
         self._stop = threading.Event()
