@@ -179,15 +179,21 @@ def judge_parameter_changes(node, live: Sequence[str] = (), apply: Optional[Call
                             ) -> None:
     """Answer run-time changes of the node's parameters (`ros2 param set`, a parameter client):
     rclpy accepts every declared one, but these nodes read theirs at start, so a change would be
-    taken and do nothing. Each is refused with that reason, except the ``live`` ones, which go to
+    taken and do nothing. Each change is refused with that reason (a set to the value a parameter
+    has already passes), except the ``live`` ones, which go to
     ``apply({name: value})``: it returns None once they are taken (all of one request, or none),
     else the reason they are refused. Call at the end of __init__, after the node's own sets."""
     from rcl_interfaces.msg import SetParametersResult
 
     judged = {name for name in node.list_parameters([], 0).names if name not in ROS_OWN_PARAMETERS}
 
+    def unchanged(parameter) -> bool:  # a file of parameters loaded again sets them all to what they are
+        now, new = node.get_parameter(parameter.name).value, parameter.value
+        listed = not isinstance(now, (str, bytes)) and hasattr(now, "__len__")
+        return list(now) == list(new) if listed and hasattr(new, "__len__") else now == new
+
     def on_set(parameters) -> SetParametersResult:
-        changes = {p.name: p.value for p in parameters if p.name in judged}
+        changes = {p.name: p.value for p in parameters if p.name in judged and not unchanged(p)}
         start_only = sorted(set(changes) - set(live))
         if start_only:
             return SetParametersResult(successful=False, reason=(

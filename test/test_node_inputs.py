@@ -507,3 +507,6 @@ def test_parameters_read_at_start_are_refused_at_run_time_by_every_node(ros, det
         (result,) = set_remotely(ros, node_name, **{name: value})
         assert not result.successful and result.reason == \
             f"{name}: read at start; restart {node_name} with the new value", node_name
+    # a parameters file loaded again sets each parameter to what it is: nothing to refuse
+    again = set_remotely(ros, "clutter_generator", min_visible_fraction=0.3, grid_sizes=[3, 4, 5], rate_hz=1.0)
+    assert all(r.successful for r in again), [r.reason for r in again]
