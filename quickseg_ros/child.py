@@ -313,6 +313,7 @@ def fit_classifier_rows(features: torch.Tensor, targets: torch.Tensor, weight: t
 FIXED_BY_CHECKPOINT = ("backbone", "head_channels", "train_size", "optimizer", "frozen_stages",
                        "weight_average_iterations", "start_head")
 
+
 class ChildTrainer:
     def __init__(self, config: Optional[ChildConfig] = None, labels: Optional[dict[int, str]] = None,
                  start_checkpoint: Optional[Path] = None):
@@ -606,8 +607,8 @@ class ChildTrainer:
         unknown = sorted(set(settings) - trainable)
         fixed = sorted(set(settings) & set(FIXED_BY_CHECKPOINT))
         if unknown:
-            raise ValueError(f"cannot retune {', '.join(unknown)}: no such training setting "
-                             f"(bf16 is chosen when resuming)")
+            raise ValueError(f"cannot retune {', '.join(unknown)}: no such training setting"
+                             + (" (bf16 is chosen when resuming)" if "bf16" in unknown else ""))
         if fixed:
             raise ValueError(f"cannot retune {', '.join(fixed)}: the checkpoint's network and optimiser "
                              f"state fix it; a new child can have another")

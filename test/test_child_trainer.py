@@ -284,8 +284,10 @@ def test_a_resumed_trainer_trains_on_with_new_training_settings_and_keeps_its_ne
     for fixed in ({"backbone": "resnet18"}, {"train_size": (96, 72)}, {"optimizer": "adamw"}, {"frozen_stages": 2}):
         with pytest.raises(ValueError, match=f"cannot retune {next(iter(fixed))}: the checkpoint"):
             again.retune(**fixed)
-    with pytest.raises(ValueError, match="cannot retune bf16, learning_speed: no such training setting"):
+    with pytest.raises(ValueError, match=r"cannot retune bf16, learning_speed: no such training setting \(bf16 is"):
         again.retune(learning_speed=1.0, bf16=True)
+    with pytest.raises(ValueError, match="cannot retune learning_speed: no such training setting$"):
+        again.retune(learning_speed=1.0)
     with pytest.raises(ValueError, match="lr_min_fraction must be in"):
         again.retune(lr_min_fraction=2.0)
     assert again.config.lr_min_fraction == 0.125  # a refused setting changes nothing
