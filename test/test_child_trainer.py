@@ -203,6 +203,19 @@ def test_the_step_policy_has_a_floor_so_that_an_item_taught_hours_in_still_learn
             ChildConfig(lr_min_fraction=bad)
 
 
+@pytest.mark.parametrize("field, bad, reason", [
+    ("learning_rate", 0.0, "learning_rate must be in"), ("learning_rate", float("nan"), "learning_rate must be in"),
+    ("learning_rate", 50.0, "learning_rate must be in"), ("lr_gamma", 1.5, "lr_gamma in"),
+    ("lr_gamma", 0.0, "lr_gamma in"), ("batch_size", 0, "batch_size and lr_step_iterations must be at least 1"),
+    ("lr_step_iterations", 0, "batch_size and lr_step_iterations must be at least 1"),
+    ("momentum", 1.0, "momentum and weight_decay must be in"), ("weight_decay", -1e-4, "momentum and weight_decay"),
+    ("weight_decay", float("nan"), "momentum and weight_decay")])
+def test_bad_training_settings_are_refused_with_the_reason(field, bad, reason):
+    # what a node's parameter file or a run-time `ros2 param set` may send
+    with pytest.raises(ValueError, match=reason):
+        ChildConfig(**{field: bad})
+
+
 def test_the_step_policy_may_count_from_the_newest_items_arrival(tmp_path):
     # lr_restart_on_new_class (off): the full rate again at every new item
     config = replace(TINY, learning_rate=0.1, lr_step_iterations=6, lr_gamma=0.5, lr_min_fraction=0.0,

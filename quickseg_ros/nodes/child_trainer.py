@@ -30,7 +30,8 @@ from std_srvs.srv import Trigger
 
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
 
-from ..child import ChildConfig, ChildModel, ChildTrainer, learning_rate_doubt, shipped_start
+from ..child import (FIXED_BY_CHECKPOINT, ChildConfig, ChildModel, ChildTrainer, learning_rate_doubt,
+                     shipped_start)
 from ..child_eval import Confusion
 from ..clutter import Scene
 from ..image_conversion import ImageConversionError, image_msg_to_array
@@ -49,7 +50,8 @@ PRECISIONS = {"auto": None, "bf16": True, "fp32": False}
 TRAINING_PARAMETERS = ("batch_size", "learning_rate", "lr_step_iterations", "lr_gamma", "lr_min_fraction",
                        "lr_restart_on_new_class", "lr_warmup_iterations", "hard_pixel_fraction", "iou_loss_weight",
                        "fit_new_classes", "loss_stride", "precise_bn_batches")
-NETWORK_PARAMETERS = ("backbone", "head_channels", "optimizer", "frozen_stages", "weight_average_iterations")
+# (train_size is the width and height parameters; start_head is no parameter)
+NETWORK_PARAMETERS = tuple(name for name in FIXED_BY_CHECKPOINT if name not in ("train_size", "start_head"))
 
 
 def precision_choice(text: str) -> Optional[bool]:
@@ -138,8 +140,8 @@ class ChildTrainerNode(Node):
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096, "Larger images are refused"))
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
-        if self.config.batch_size < 1 or self.checkpoint_interval_s <= 0 or self.keep_checkpoints < 1:
-            raise ValueError("batch_size >= 1, checkpoint_interval_s > 0 and keep_checkpoints >= 1 are required")
+        if self.checkpoint_interval_s <= 0 or self.keep_checkpoints < 1:  # batch_size: ChildConfig checks it
+            raise ValueError("checkpoint_interval_s > 0 and keep_checkpoints >= 1 are required")
         if not 0 < self.save_timeout_s <= 3600:  # also refuses NaN
             raise ValueError(f"save_timeout_s must be in (0, 3600], got {self.save_timeout_s}")
         if threads > 0:
