@@ -55,6 +55,7 @@ test: env
 bench: env
 	$(VENV)/bin/python bench/precision.py
 	$(VENV)/bin/python bench/item_store_load.py
+	$(VENV)/bin/python bench/compressed_images.py
 	$(VENV)/bin/python bench/synthesis_speed.py
 	$(VENV)/bin/python bench/tutor_table3.py
 	$(VENV)/bin/python bench/child_learning.py

@@ -2,7 +2,7 @@
 detection_server:
   ros__parameters:
     tutor_checkpoint: ""       # empty = the shipped tutor
-    checkpoint_dir: ""         # newest child_*.pt here is served at start; empty = $QUICKSEG_HOME/checkpoints
+    checkpoint_dir: ""         # newest child_NNNNNN.pt here is served at start; empty = $QUICKSEG_HOME/checkpoints
     camera: cam0               # latest frame for requests without an image; streaming input
     stream: false
     stream_rate_hz: 2.0

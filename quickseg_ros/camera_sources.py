@@ -12,13 +12,16 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 IMAGE_MSGTYPE = "sensor_msgs/msg/Image"
+# image_transport's compressed transport (JPEG or PNG), what a cell's recorder usually keeps
+COMPRESSED_MSGTYPE = "sensor_msgs/msg/CompressedImage"
+IMAGE_MSGTYPES = (IMAGE_MSGTYPE, COMPRESSED_MSGTYPE)
 
 _log = logging.getLogger(__name__)
 WarningCallback = Callable[[str], None]
@@ -40,12 +43,14 @@ class Frame:
 
 @dataclass
 class RawFrame:
-    """One serialized sensor_msgs/Image from a bag, kept as bytes so replay is bit-exact."""
+    """One serialized message from a bag, kept as bytes: a sensor_msgs/Image replays
+    bit-exact; a CompressedImage (``msgtype``) is decoded by whoever publishes it."""
 
     data: bytes
     timestamp_ns: int
     origin: str
     index: int
+    msgtype: str = IMAGE_MSGTYPE
 
 
 def _natural_key(path: Path) -> list:
@@ -62,14 +67,20 @@ def encoding_of(image: np.ndarray) -> Optional[str]:
 
 
 def decode_image_file(path: Path) -> np.ndarray:
-    """Decode an image file, raising ValueError for unreadable or truncated files.
+    """Decode an image file, raising ValueError for unreadable or truncated files."""
+    return decode_image_bytes(path.read_bytes(), "file")
+
+
+def decode_image_bytes(data: bytes, what: str = "image") -> np.ndarray:
+    """Decode an encoded image (JPEG, PNG, ...), raising ValueError for undecodable or
+    truncated data.
 
     OpenCV decodes a truncated JPEG into a picture with a grey bottom and only prints a
     warning, so JPEGs must also end with their end-of-image marker.
     """
-    data = path.read_bytes()
+    data = bytes(data)
     if not data:
-        raise ValueError("file is empty")
+        raise ValueError(f"{what} is empty")
     if data[:2] == b"\xff\xd8" and data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
         raise ValueError("JPEG is truncated (no end-of-image marker)")
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -135,9 +146,11 @@ class FolderSource:
 
 
 class BagSource:
-    """sensor_msgs/Image messages of one topic of a rosbag2 bag (sqlite3 or mcap)."""
+    """The image messages of one topic of a rosbag2 bag (sqlite3 or mcap): sensor_msgs/Image,
+    or CompressedImage as image_transport records it. ``topic``: the topic, or several to
+    take the first the bag has (a camera's raw topic, else its compressed one)."""
 
-    def __init__(self, path: str | Path, topic: str, loop: bool = False):
+    def __init__(self, path: str | Path, topic: str | Sequence[str], loop: bool = False):
         from rosbags.rosbag2 import Reader, ReaderError
 
         self.path = Path(path).expanduser()
@@ -148,16 +161,20 @@ class BagSource:
             self._reader.open()
         except (ReaderError, OSError, ValueError) as error:
             raise SourceError(f"cannot open bag '{self.path}': {error}") from None
-        connections = [c for c in self._reader.connections if c.topic == topic]
-        if not connections:
-            images = sorted({c.topic for c in self._reader.connections if c.msgtype == IMAGE_MSGTYPE})
+        wanted = [topic] if isinstance(topic, str) else list(topic)
+        present = {c.topic for c in self._reader.connections}
+        topic = next((t for t in wanted if t in present), None)
+        if topic is None:
+            images = sorted({c.topic for c in self._reader.connections if c.msgtype in IMAGE_MSGTYPES})
             self._reader.close()
-            raise SourceError(f"bag '{self.path}' has no topic '{topic}'; its image topics: "
-                              f"{', '.join(images) if images else 'none'}")
-        if connections[0].msgtype != IMAGE_MSGTYPE:
+            raise SourceError(f"bag '{self.path}' has no topic {' or '.join(repr(t) for t in wanted)}; its image "
+                              f"topics: {', '.join(images) if images else 'none'}")
+        connections = [c for c in self._reader.connections if c.topic == topic]
+        if connections[0].msgtype not in IMAGE_MSGTYPES:
             self._reader.close()
             raise SourceError(f"topic '{topic}' in bag '{self.path}' carries {connections[0].msgtype}, "
-                              f"not {IMAGE_MSGTYPE}")
+                              f"not {' or '.join(IMAGE_MSGTYPES)}")
+        self.msgtype = connections[0].msgtype
         self.topic = topic
         self.loop = loop
         self._connections = connections
@@ -178,7 +195,7 @@ class BagSource:
                     self.ended = True
                     return None
                 continue
-            frame = RawFrame(bytes(data), int(timestamp), f"{self.path}:{self.topic}", self._emitted)
+            frame = RawFrame(bytes(data), int(timestamp), f"{self.path}:{self.topic}", self._emitted, self.msgtype)
             self._emitted += 1
             return frame
         self.ended = True

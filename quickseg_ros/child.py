@@ -8,6 +8,7 @@ optimiser state and the counters, so a trainer restarted from one goes on where 
 from __future__ import annotations
 
 import copy
+import re
 import threading
 import time
 from collections import OrderedDict, deque
@@ -24,6 +25,7 @@ from .networks import Segmenter, bf16_forward, fold_batchnorm, normalise, use_bf
 from .tutor import CHECKPOINT_FORMAT as TUTOR_FORMAT, CheckpointError, load_checkpoint, save_checkpoint_atomically
 
 CHILD_FORMAT = "quickseg-child"
+CHECKPOINT_NAME = re.compile(r"child_\d{6,}\.pt")  # what save writes, and all a checkpoint folder is read for
 START_FORMAT = "quickseg-child-start"  # backbone + head pretrained on known items (child_pretraining.py)
 SHIPPED_START = Path(__file__).resolve().parent / "data" / "child_start.pt"  # for the default child
 # the shipped starts, by the child shape each fits (backbone, head channels)
@@ -41,6 +43,20 @@ def shipped_start(backbone: str, head_channels: int) -> Path:
                               f"(they fit: {shapes}); make one with pretrain_child --backbone {backbone} "
                               f"--head-channels {head_channels} and give it as start_checkpoint")
     return path
+
+
+def checkpoint_name(version: int) -> str:
+    """The file name of a child checkpoint's version (zero-padded: the names sort as the versions)."""
+    return f"child_{version:06d}.pt"
+
+
+def checkpoint_files(directory: Path) -> list[Path]:
+    """The child checkpoints in ``directory``, oldest first; other files (a cell's own
+    child_best.pt copy, a write's temporary file) are not theirs to load or prune."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    return sorted(p for p in directory.glob("child_*.pt") if CHECKPOINT_NAME.fullmatch(p.name))
 
 
 OPTIMIZERS = {"sgd", "adamw"}
@@ -569,7 +585,7 @@ class ChildTrainer:
         """Write the next version atomically as child_<version>.pt; returns its path."""
         self.refresh_batchnorm()
         self.state.version += 1
-        path = Path(directory) / f"child_{self.state.version:06d}.pt"
+        path = Path(directory) / checkpoint_name(self.state.version)
         save_checkpoint_atomically(self.checkpoint_payload(), path)
         return path
 

@@ -13,11 +13,8 @@ from quickseg_ros.ros_helpers import reliable_qos
 from rclpy.parameter import Parameter
 
 
-@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
-def test_record_then_play_reproduces_the_frames_bit_for_bit(ros, processes, image_folder, tmp_path, storage):
-    folder, frames = image_folder
-    bag = tmp_path / f"bag_{storage}"
-    recorder = processes.start("bag_record", "-o", str(bag), "-s", storage, "/cam1/image_raw", "/cam1/camera_info")
+def publish_the_folder_into(ros, processes, recorder, folder) -> str:
+    """cam1's driver publishes the folder's 12 frames at 20 Hz; the recorder's output once it is stopped."""
     cam = ros.add(CameraDriver("cam1_driver", context=ros.context, parameter_overrides=[
         Parameter("camera_name", value="cam1"), Parameter("source_type", value="folder"),
         Parameter("source", value=str(folder)), Parameter("rate_hz", value=20.0),
@@ -26,6 +23,15 @@ def test_record_then_play_reproduces_the_frames_bit_for_bit(ros, processes, imag
     wait_until(lambda: False, timeout=1.0)  # let the last frames reach the recorder
     output = processes.stop(recorder)
     assert recorder.returncode == 0, output
+    return output
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_record_then_play_reproduces_the_frames_bit_for_bit(ros, processes, image_folder, tmp_path, storage):
+    folder, frames = image_folder
+    bag = tmp_path / f"bag_{storage}"
+    recorder = processes.start("bag_record", "-o", str(bag), "-s", storage, "/cam1/image_raw", "/cam1/camera_info")
+    output = publish_the_folder_into(ros, processes, recorder, folder)
     assert f"wrote 24 messages to {bag}" in output, output
 
     # The bag holds every frame, exactly as published, with full type information.
@@ -57,6 +63,55 @@ def test_record_then_play_reproduces_the_frames_bit_for_bit(ros, processes, imag
     assert infos == [m.data for m in read_messages(bag, ["/cam1/camera_info"])]
 
 
+def test_a_bag_recorded_compressed_replays_through_a_camera_driver(ros, processes, image_folder, tmp_path):
+    import re
+
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import CompressedImage
+
+    from quickseg_ros.compressed_images import decode_compressed_image
+
+    folder, frames = image_folder
+    bag = tmp_path / "compressed_bag"
+    recorder = processes.start("bag_record", "-o", str(bag), "--compress", "png", "/cam1/image_raw",
+                               "/cam1/camera_info")
+    # a malformed frame (its data a tenth of what its size says) first: left out with an error, not recorded
+    sender = ros.node("bad_sender").create_publisher(Image, "/cam1/image_raw", qos_profile_sensor_data)
+    assert wait_until(lambda: sender.get_subscription_count() > 0, timeout=20)
+    wait_until(lambda: False, timeout=1.0)  # discovery is two-way: let the recorder match the sender too
+    for _ in range(3):
+        sender.publish(Image(encoding="rgb8", width=64, height=48, step=192, data=bytes(900)))
+        wait_until(lambda: False, timeout=0.1)
+    output = publish_the_folder_into(ros, processes, recorder, folder)
+    assert f"wrote 24 messages to {bag}" in output, output
+    assert re.search(r"left out [1-3] malformed frames \(/cam1/image_raw: [1-3]\)", output), output
+    assert "a frame of /cam1/image_raw left out of the bag: data holds 900 bytes" in output, output
+
+    # stored as image_transport's compressed topic, lossless: every frame decodes to its pixels
+    assert bag_topics(bag) == {"/cam1/image_raw/compressed": ("sensor_msgs/msg/CompressedImage", 12),
+                               "/cam1/camera_info": ("sensor_msgs/msg/CameraInfo", 12)}
+    stored = [deserialize_message(m.data, CompressedImage) for m in read_messages(bag, ["/cam1/image_raw/compressed"])]
+    for msg, expected in zip(stored, frames):
+        assert (msg.format, msg.header.frame_id) == ("rgb8; png compressed bgr8", "cam1_optical_frame")
+        np.testing.assert_array_equal(decode_compressed_image(msg.format, msg.data)[0], expected)
+    infos = [deserialize_message(m.data, CameraInfo) for m in read_messages(bag, ["/cam1/camera_info"])]
+    assert [m.header.stamp for m in stored] == [i.header.stamp for i in infos]  # the camera's stamps kept
+
+    # another camera's driver replays it as Images, with the recorded headers
+    replayed = []
+    every_frame = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)  # as the drivers publish
+    ros.node("replay_listener").create_subscription(Image, "/cam5/image_raw", replayed.append, every_frame)
+    replay = ros.add(CameraDriver("cam5_driver", context=ros.context, parameter_overrides=[
+        Parameter("camera_name", value="cam5"), Parameter("source_type", value="bag"), Parameter("source", value=str(bag)),
+        Parameter("bag_topic", value="/cam1/image_raw/compressed"), Parameter("restamp", value=False),
+        Parameter("rate_factor", value=4.0), Parameter("wait_for_subscribers_s", value=20.0)]))
+    assert wait_until(replay.finished.is_set, timeout=40)
+    assert wait_until(lambda: len(replayed) == 12, timeout=10), len(replayed)
+    for msg, original, expected in zip(replayed, stored, frames):
+        assert msg.encoding == "rgb8" and msg.header == original.header
+        np.testing.assert_array_equal(image_msg_to_array(msg), expected[:, :, ::-1])
+
+
 def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     existing = tmp_path / "exists"
     existing.mkdir()
@@ -66,6 +121,12 @@ def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     process = processes.start("bag_record", "-o", str(tmp_path / "new"), "-s", "zip", "/x")
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "invalid choice: 'zip'" in output
+    process = processes.start("bag_record", "-o", str(tmp_path / "new"), "--compress", "png", "--jpeg-quality", "0", "/x")
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 2 and "--jpeg-quality must be in 1..100, got 0" in output
+    process = processes.start("bag_record", "-o", str(tmp_path / "new"), "--compress", "webp", "/x")
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 2 and "invalid choice: 'webp'" in output
     process = processes.start("bag_play", str(tmp_path / "missing"))
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "does not exist" in output

@@ -138,6 +138,42 @@ def test_bag_source_replays_recorded_bytes_unchanged(ros, tmp_path):
     assert raw == recorded
 
 
+def test_a_compressed_bag_replays_decoded_with_its_headers_and_a_broken_frame_is_skipped(ros, tmp_path):
+    import cv2
+    from rcl_interfaces.msg import Log
+    from rclpy.qos import DurabilityPolicy
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import CompressedImage
+
+    bag = tmp_path / "compressed"  # what image_transport's compressed transport records: PNG here, lossless
+    with BagWriter(bag, "sqlite3") as writer:
+        writer.add_topic("/cam1/image_raw/compressed", "sensor_msgs/msg/CompressedImage")
+        for i in range(7):
+            data = cv2.imencode(".png", numbered_image(i))[1].tobytes()
+            if i == 3:  # a frame cut short (a recorder killed mid-write): skipped, not published wrong
+                data = cv2.imencode(".jpg", numbered_image(i))[1].tobytes()[:300]
+            msg = CompressedImage(format="bgr8; png compressed bgr8", data=data)
+            msg.header.frame_id, msg.header.stamp.sec = "recorded_frame", 100 + i
+            writer.write("/cam1/image_raw/compressed", (100 + i) * 10**9 // 20, serialize_message(msg))
+    logs = []
+    rosout = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node("rosout_listener").create_subscription(
+        Log, "/rosout", lambda m: logs.append(m.msg) if m.name == "cam1_driver" else None, rosout)
+    images = collect(ros, "cam1")
+    infos = collect(ros, "cam1", CameraInfo, "camera_info")
+    # no bag_topic: the bag has no /cam1/image_raw, so the driver takes /cam1/image_raw/compressed
+    cam = driver(ros, "cam1", source_type="bag", source=str(bag), restamp=False, wait_for_subscribers_s=10.0)
+    assert wait_until(lambda: cam.finished.is_set(), timeout=20)
+    assert wait_until(lambda: len(images) == 6 and len(infos) == 6, timeout=5)
+    assert cam.frames_published == 6
+    for msg, i in zip(images, (0, 1, 2, 4, 5, 6)):
+        assert (msg.encoding, msg.header.frame_id, msg.header.stamp.sec) == ("rgb8", "recorded_frame", 100 + i)
+        np.testing.assert_array_equal(image_msg_to_array(msg), numbered_image(i)[:, :, ::-1])
+    assert [stamp_ns(m) for m in infos] == [stamp_ns(m) for m in images]
+    assert wait_until(lambda: any("cannot publish frame 3" in m and "JPEG is truncated" in m for m in logs), timeout=5)
+    assert any("/cam1/image_raw/compressed (compressed, decoded to Image)" in m for m in logs)
+
+
 def test_missing_folder_is_reported_and_the_driver_waits_for_it(ros, processes, tmp_path):
     folder = tmp_path / "not_yet"
     images = collect(ros, "cam0")
@@ -163,7 +199,8 @@ def test_bag_without_the_topic_is_reported(processes, tmp_path):
     time.sleep(3.0)
     assert process.poll() is None, "the driver must keep running"
     output = processes.stop(process)
-    assert f"bag '{bag}' has no topic '/cam4/image_raw'; its image topics: /cam1/image_raw" in output
+    assert (f"bag '{bag}' has no topic '/cam4/image_raw' or '/cam4/image_raw/compressed'; its image topics: "
+            f"/cam1/image_raw") in output
 
 
 @pytest.mark.parametrize("params, message", [

@@ -5,7 +5,8 @@ import pytest
 
 from conftest import make_image_folder, numbered_image
 from quickseg_ros.bag_io import BagWriter
-from quickseg_ros.camera_sources import BagSource, FolderSource, OpenCVSource, SourceError, parse_camera_uri
+from quickseg_ros.camera_sources import (COMPRESSED_MSGTYPE, BagSource, FolderSource, OpenCVSource, SourceError,
+                                         parse_camera_uri)
 from quickseg_ros.recording import SAMPLE_RECORDING, RecordingError, load_recording
 
 
@@ -80,12 +81,33 @@ def test_bag_source_reports_missing_topics_and_wrong_types(tmp_path):
         writer.write("/chatter", 5, serialize_message(String(data="hi")))
     with pytest.raises(SourceError, match=r"has no topic '/cam9/image_raw'; its image topics: /cam0/image_raw"):
         BagSource(bag, "/cam9/image_raw")
-    with pytest.raises(SourceError, match="carries std_msgs/msg/String"):
+    with pytest.raises(SourceError, match="carries std_msgs/msg/String, not sensor_msgs/msg/Image or "
+                                          "sensor_msgs/msg/CompressedImage"):
         BagSource(bag, "/chatter")
     with pytest.raises(SourceError, match="does not exist"):
         BagSource(tmp_path / "nothing", "/cam0/image_raw")
     frames = drain(BagSource(bag, "/cam0/image_raw"))
     assert [f.timestamp_ns for f in frames] == [1000, 1001, 1002]
+
+
+def test_bag_source_takes_a_cameras_compressed_topic_when_it_has_no_raw_one(tmp_path):
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import CompressedImage
+
+    bag = tmp_path / "compressed"
+    with BagWriter(bag, "mcap") as writer:
+        writer.add_topic("/cam2/image_raw/compressed", COMPRESSED_MSGTYPE)
+        for i in range(3):
+            png = cv2.imencode(".png", numbered_image(i))[1].tobytes()
+            msg = CompressedImage(format="bgr8; png compressed bgr8", data=png)
+            writer.write("/cam2/image_raw/compressed", 2000 + i, serialize_message(msg))
+    source = BagSource(bag, ["/cam2/image_raw", "/cam2/image_raw/compressed"])
+    assert (source.topic, source.msgtype) == ("/cam2/image_raw/compressed", COMPRESSED_MSGTYPE)
+    frames = drain(source)
+    assert [(f.timestamp_ns, f.msgtype) for f in frames] == [(2000 + i, COMPRESSED_MSGTYPE) for i in range(3)]
+    with pytest.raises(SourceError, match=r"has no topic '/cam0/image_raw' or '/cam0/image_raw/compressed'; "
+                                          r"its image topics: /cam2/image_raw/compressed"):
+        BagSource(bag, ["/cam0/image_raw", "/cam0/image_raw/compressed"])
 
 
 def test_opencv_source_reads_a_video_file(tmp_path):

@@ -24,7 +24,7 @@ from std_srvs.srv import Trigger
 from conftest import RosGraph, call_service, wait_until
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
 from quickseg_msgs.srv import ListItems, TeachItem
-from quickseg_ros.child import SHIPPED_STARTS, START_FORMAT, ChildTrainer
+from quickseg_ros.child import SHIPPED_STARTS, START_FORMAT, ChildTrainer, checkpoint_files
 from quickseg_ros.image_conversion import array_to_image_msg
 from quickseg_ros.item_store import AnnotatedRecord, ItemStore
 from quickseg_ros.nodes.child_trainer import ChildTrainerNode
@@ -251,6 +251,10 @@ def test_a_save_requested_during_a_periodic_checkpoint_gets_a_write_of_its_own(r
     # A checkpoint every step, so each request lands while one is being written; such a request
     # used to be taken as served by that write (started before it) and answered "no checkpoint"
     fill_store(tmp_path / "store", labels=("windex",))
+    # a cell's own file in the folder, named like a checkpoint: neither loaded nor pruned
+    (tmp_path / "checkpoints").mkdir()
+    own_copy = tmp_path / "checkpoints" / "child_000001_before_upgrade.pt"  # sorts among the old ones
+    own_copy.write_bytes(b"the cell's own copy")
     trainer = ros.add(small_trainer(ros.context, tmp_path / "checkpoints", tmp_path / "store",
                                     checkpoint_interval_s=0.01, keep_checkpoints=2))
     save = ros.node("cell").create_client(Trigger, "/child_trainer/save_checkpoint")
@@ -261,6 +265,8 @@ def test_a_save_requested_during_a_periodic_checkpoint_gets_a_write_of_its_own(r
         assert reply.success, reply.message
         written = int(reply.message.split("wrote version ")[1].split(":")[0])
         assert written > before, (before, reply.message)
+    assert own_copy.read_bytes() == b"the cell's own copy"
+    assert checkpoint_files(tmp_path / "checkpoints")[0].name != "child_000001.pt", "the oldest was not pruned"
 
 
 def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, tmp_path):

@@ -188,7 +188,8 @@ def test_bad_checkpoints_are_refused_and_the_served_model_stays(detection_server
     evil = checkpoints / "child_000003.pt"
     evil.write_bytes(pickle.dumps({"format": "quickseg-child", "payload": Payload()}))
     from quickseg_ros.tutor import SHIPPED_TUTOR
-    other = SHIPPED_TUTOR  # a real checkpoint, of the tutor: another architecture
+    other = checkpoints / "child_000004.pt"  # a real checkpoint, of the tutor: another architecture
+    other.write_bytes(SHIPPED_TUTOR.read_bytes())
     for version, path in ((2, truncated), (3, evil), (4, other)):
         announce.publish(TrainerStatus(model_version=version, checkpoint_path=str(path)))
         time.sleep(1.0)
@@ -196,6 +197,48 @@ def test_bad_checkpoints_are_refused_and_the_served_model_stays(detection_server
     assert not (tmp_path / "pwned").exists(), "the pickle's code ran"
     image = array_to_image_msg(np.zeros((48, 64, 3), np.uint8), "rgb8")
     assert call_service(detect, DetectInstances.Request(image=image)).success
+
+
+def test_an_announced_checkpoint_is_only_looked_for_by_its_name_in_the_servers_folder(ros, detection_server, tmp_path):
+    node, detect, (client, checkpoints) = detection_server
+    errors = []
+    rosout = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node("rosout_listener").create_subscription(
+        Log, "/rosout", lambda m: errors.append(m.msg) if m.name == "detection_server" and m.level >= 40 else None,
+        rosout)
+    announce = client.create_publisher(TrainerStatus, "/child_trainer/checkpoint", latched_qos())
+    good = tiny_child(checkpoints)
+    announce.publish(TrainerStatus(model_version=1, checkpoint_path=str(good)))
+    assert wait_until(lambda: node.model is not None and node.model.version == 1, timeout=20)
+    # another folder, as from a trainer given another checkpoint_dir: that file is never opened
+    elsewhere = tiny_child(tmp_path / "elsewhere")
+    elsewhere = elsewhere.rename(elsewhere.with_name("child_000002.pt"))
+    # a file of the server's folder that holds another version than the one announced
+    stranger = checkpoints / "child_000003.pt"
+    stranger.write_bytes(good.read_bytes())
+    for count, (version, path) in enumerate(((5, "/etc/passwd"), (6, "../../child_000006.pt.bak"),
+                                             (2, str(elsewhere)), (3, str(tmp_path / "elsewhere" / "child_000003.pt")))):
+        announce.publish(TrainerStatus(model_version=version, checkpoint_path=path))  # one at a time: the newest counts
+        assert wait_until(lambda: len(errors) > count, timeout=20), errors
+    own = checkpoints / "child_000002.pt"
+    assert errors[0] == ("not loading the announced checkpoint '/etc/passwd': not a child checkpoint's name "
+                         "(child_NNNNNN.pt)")
+    assert "not loading the announced checkpoint '../../child_000006.pt.bak'" in errors[1]
+    assert errors[2] == (f"not using checkpoint: checkpoint '{own}' does not exist (announced as '{elsewhere}'): "
+                         f"give the trainer and this server the same checkpoint_dir (this server's: '{checkpoints}')")
+    assert errors[3] == (f"not using checkpoint '{stranger}': it holds version 1, but version 3 was announced as "
+                         f"'{tmp_path / 'elsewhere' / 'child_000003.pt'}': give the trainer and this server the same "
+                         f"checkpoint_dir (this server's: '{checkpoints}')")
+    assert node.model.version == 1 and node.model.path == good
+    # the same folder, announced by another path to it (a mount, a link): served
+    linked = tmp_path / "linked"
+    linked.symlink_to(checkpoints)
+    trainer = ChildTrainer.resume(good)
+    newer = trainer.save(tmp_path / "newer")
+    newer.rename(checkpoints / newer.name)
+    announce.publish(TrainerStatus(model_version=2, checkpoint_path=str(linked / newer.name)))
+    assert wait_until(lambda: node.model.version == 2, timeout=20)
+    assert node.model.path == checkpoints / "child_000002.pt"
 
 
 def test_streaming_mode_publishes_detections_and_an_overlay_for_the_cameras_frames(ros, tmp_path):

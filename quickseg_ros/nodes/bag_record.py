@@ -1,11 +1,17 @@
 """Record topics of the live graph into a rosbag2 bag (version 9, sqlite3 or mcap).
 
     bag_record -o OUTPUT [--storage sqlite3|mcap] (--all | TOPIC ...) [--duration S]
+               [--compress jpeg|png [--jpeg-quality Q]]
 
 Messages are stored as received (serialized bytes), stamped with the receive time, with
 their full definitions, so `ros2 bag info/play` on a Jazzy machine read the bag. Topics may
 appear after the recorder starts; it subscribes as soon as they do, with a QoS that matches
 their publishers. Ctrl-C or SIGTERM closes the bag properly.
+
+``--compress`` stores each sensor_msgs/Image topic as image_transport's compressed topic
+(``<topic>/compressed``, sensor_msgs/CompressedImage, JPEG or lossless PNG), as a cell's
+recorder usually does: a JPEG is about a tenth of the raw frame. The camera driver replays
+such a bag decoded. A frame that cannot be encoded (malformed) is left out with an error.
 """
 from __future__ import annotations
 
@@ -16,18 +22,27 @@ import threading
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import CompressedImage, Image
 
 from ..bag_io import STORAGES, BagError, BagWriter
+from ..camera_sources import COMPRESSED_MSGTYPE, IMAGE_MSGTYPE
+from ..compressed_images import COMPRESSIONS, encode_compressed_image
+from ..image_conversion import ImageConversionError, image_msg_to_array
 from ..ros_helpers import import_message_type, prepare_dds, spin_until_shutdown, subscription_qos_for
 
 
 class BagRecorder(Node):
-    def __init__(self, writer: BagWriter, topics: list[str], record_all: bool, **kwargs):
+    def __init__(self, writer: BagWriter, topics: list[str], record_all: bool, compress: str = "",
+                 jpeg_quality: int = 95, **kwargs):
         super().__init__("bag_recorder", **kwargs)
         self.writer = writer
         self.wanted = set(topics)
         self.record_all = record_all
+        self.compress, self.jpeg_quality = compress, jpeg_quality
+        self.left_out: dict[str, int] = {}  # frames that could not be compressed, per topic
+        self._compressed: set[str] = set()  # the raw topics stored as <topic>/compressed
         self._lock = threading.Lock()
         self._recorded_topics = {}
         self.create_timer(0.2, self._discover)
@@ -35,34 +50,65 @@ class BagRecorder(Node):
         self._discover()
 
     def _discover(self) -> None:
-        for topic, types in self.get_topic_names_and_types():
+        graph = dict(self.get_topic_names_and_types())
+        for topic, types in graph.items():
             if topic in self._recorded_topics or not (self.record_all or topic in self.wanted):
                 continue
             if self.record_all and topic in ("/rosout", "/parameter_events"):
                 continue
+            compressing = topic.endswith("/compressed") and topic[:-len("/compressed")] in self._compressed
+            if compressing:  # this recorder writes it from the raw topic: two streams in one topic would mix
+                self.get_logger().warning(f"not recording {topic}: it is written from "
+                                          f"{topic[:-len('/compressed')]}, compressed here", once=True)
+                self._recorded_topics[topic] = None
+                continue
             msgtype = types[0]
+            # a topic whose compressed one the graph already has is kept raw: two streams in one topic would mix
+            compressed = self.compress and msgtype == IMAGE_MSGTYPE and f"{topic}/compressed" not in graph
+            stored, stored_type = (f"{topic}/compressed", COMPRESSED_MSGTYPE) if compressed else (topic, msgtype)
             try:
                 msg_class = import_message_type(msgtype)
                 with self._lock:
-                    self.writer.add_topic(topic, msgtype)
+                    self.writer.add_topic(stored, stored_type)
             except (ValueError, BagError) as error:
                 self.get_logger().error(f"not recording {topic}: {error}", once=True)
                 self._recorded_topics[topic] = None
+                continue
+            if compressed:
+                self._compressed.add(topic)
+                self._recorded_topics[topic] = self.create_subscription(
+                    Image, topic, lambda msg, t=topic: self._store_compressed(t, msg), subscription_qos_for(self, topic))
+                self.get_logger().info(f"recording {topic} as {stored} ({self.compress}, {stored_type})")
                 continue
             self._recorded_topics[topic] = self.create_subscription(
                 msg_class, topic, lambda data, t=topic: self._store(t, data),
                 subscription_qos_for(self, topic), raw=True)
             self.get_logger().info(f"recording {topic} ({msgtype})")
 
-    def _store(self, topic: str, data: bytes) -> None:
+    def _store(self, topic: str, data: bytes, received_ns: int | None = None) -> None:
         with self._lock:
             if self.writer is not None:
-                self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+                self.writer.write(topic, self.get_clock().now().nanoseconds if received_ns is None else received_ns,
+                                  data)
+
+    def _store_compressed(self, topic: str, msg: Image) -> None:
+        received = self.get_clock().now().nanoseconds
+        try:
+            format, data = encode_compressed_image(image_msg_to_array(msg), msg.encoding, self.compress,
+                                                   self.jpeg_quality)
+        except (ImageConversionError, ValueError) as error:
+            self.left_out[topic] = self.left_out.get(topic, 0) + 1
+            self.get_logger().error(f"a frame of {topic} left out of the bag: {error}", throttle_duration_sec=5.0)
+            return
+        self._store(f"{topic}/compressed",
+                    serialize_message(CompressedImage(header=msg.header, format=format, data=data)), received)
 
     def _report(self) -> None:
         counts = ", ".join(f"{t}: {n}" for t, n in sorted(self.writer.counts.items())) or "nothing yet"
         missing = sorted(self.wanted - set(self._recorded_topics))
-        self.get_logger().info(f"recorded {counts}" + (f"; waiting for {', '.join(missing)}" if missing else ""))
+        left_out = ", ".join(f"{t}: {n}" for t, n in sorted(self.left_out.items()))
+        self.get_logger().info(f"recorded {counts}" + (f"; waiting for {', '.join(missing)}" if missing else "")
+                               + (f"; frames left out (malformed) {left_out}" if left_out else ""))
 
     def close(self) -> dict[str, int]:
         with self._lock:
@@ -79,9 +125,14 @@ def parse_args(argv):
     parser.add_argument("-o", "--output", required=True, help="bag folder to create")
     parser.add_argument("-s", "--storage", choices=sorted(STORAGES), default="sqlite3")
     parser.add_argument("-d", "--duration", type=float, default=0.0, help="stop after S seconds (0 = until Ctrl-C)")
+    parser.add_argument("-c", "--compress", choices=COMPRESSIONS, default="",
+                        help="store Image topics as <topic>/compressed (CompressedImage), JPEG or lossless PNG")
+    parser.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100 with --compress jpeg")
     options = parser.parse_args(argv)
     if not options.topics and not options.all:
         parser.error("name topics to record, or --all")
+    if not 1 <= options.jpeg_quality <= 100:
+        parser.error(f"--jpeg-quality must be in 1..100, got {options.jpeg_quality}")
     return options
 
 
@@ -95,17 +146,20 @@ def main(args=None) -> None:
         sys.exit(2)
     prepare_dds()
     rclpy.init(args=["bag_record"] + argv)
-    node = BagRecorder(writer, options.topics, options.all)
+    node = BagRecorder(writer, options.topics, options.all, options.compress, options.jpeg_quality)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     if options.duration > 0:
         node.create_timer(options.duration, lambda: executor.shutdown(timeout_sec=0))
     spin_until_shutdown(executor)
     counts = node.close()
+    left_out = node.left_out
     node.destroy_node()
     rclpy.try_shutdown()
     print(f"bag_record: wrote {sum(counts.values())} messages to {options.output} "
-          f"({', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no topics'})")
+          f"({', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no topics'})"
+          + (f"; left out {sum(left_out.values())} malformed frames "
+             f"({', '.join(f'{t}: {n}' for t, n in sorted(left_out.items()))})" if left_out else ""))
 
 
 if __name__ == "__main__":

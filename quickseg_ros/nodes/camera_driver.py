@@ -3,7 +3,8 @@
 Sources (parameter ``source_type``):
   sample  the shipped sample recording's folder for this camera
   folder  a folder of images, natural sort order, at ``rate_hz``, once or looping
-  bag     a sensor_msgs/Image topic of a rosbag2 bag, at recorded timing x ``rate_factor``
+  bag     a sensor_msgs/Image topic of a rosbag2 bag, at recorded timing x ``rate_factor``, or a
+          CompressedImage one (JPEG or PNG, as image_transport records it), decoded to Image
   opencv  a live camera: V4L2 device index or /dev/videoN, an RTSP/HTTP URL, or a video file
 
 ``trigger: platform_step`` emits one frame per message on ``platform_step_topic`` instead of
@@ -28,11 +29,12 @@ from rclpy.qos import qos_profile_sensor_data
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import UInt32
 
 from ..calibration import CalibrationError, load_calibration
-from ..camera_sources import BagSource, FolderSource, Frame, OpenCVSource, RawFrame, SourceError
+from ..camera_sources import IMAGE_MSGTYPE, BagSource, FolderSource, Frame, OpenCVSource, RawFrame, SourceError
+from ..compressed_images import decode_compressed_image
 from ..image_conversion import array_to_image_msg
 from ..recording import SAMPLE_RECORDING, RecordingError, load_recording
 from ..ros_helpers import (Diagnostics, camera_info_msg, judge_parameter_changes, prepare_dds, reliable_qos,
@@ -56,7 +58,8 @@ class CameraDriver(Node):
         self.source_type = param("source_type", "sample", f"Frame source: one of {', '.join(SOURCE_TYPES)}")
         self.source_spec = param("source", "", "Folder, bag path, or camera (index, /dev/videoN, URL, video file); "
                                                 "empty with source_type=sample")
-        self.bag_topic = param("bag_topic", "", "Image topic to replay from the bag; empty = /<camera_name>/image_raw")
+        self.bag_topic = param("bag_topic", "", "Image or CompressedImage topic to replay from the bag; empty = "
+                                                "/<camera_name>/image_raw, else /<camera_name>/image_raw/compressed")
         self.rate_hz = float(param("rate_hz", 5.0, "Frames per second for folder, sample and opencv sources "
                                                    "(timer trigger); 0 = as fast as the source gives them"))
         self.rate_factor = float(param("rate_factor", 1.0, "Bag replay speed relative to the recorded timing"))
@@ -68,7 +71,7 @@ class CameraDriver(Node):
                                                               "format); empty = the sample's, or uncalibrated")
         self.encoding = param("encoding", "rgb8", "Encoding of published colour images: rgb8 or bgr8")
         self.restamp = bool(param("restamp", True, "Bag replay: stamp frames with the current time "
-                                                   "(false keeps the recorded stamps and bytes)"))
+                                                   "(false keeps the recorded headers, and an Image's bytes)"))
         self.retry_s = float(param("retry_s", 2.0, "Seconds between attempts to open a source that failed"))
         self.wait_for_subscribers_s = float(param(
             "wait_for_subscribers_s", 0.0, "Replays: wait up to this long for a subscriber before the first "
@@ -146,7 +149,8 @@ class CameraDriver(Node):
         if self.source_type == "folder":
             return FolderSource(self.source_spec, self.loop, on_warning=warn)
         if self.source_type == "bag":
-            return BagSource(self.source_spec, self.bag_topic or f"/{self.camera}/image_raw", self.loop)
+            raw = f"/{self.camera}/image_raw"
+            return BagSource(self.source_spec, self.bag_topic or (raw, f"{raw}/compressed"), self.loop)
         return OpenCVSource(self.source_spec, loop=self.loop, on_warning=warn)
 
     # --- publishing thread ---------------------------------------------------------------
@@ -215,7 +219,8 @@ class CameraDriver(Node):
         if isinstance(self._source, FolderSource):
             return f"{len(self._source)} images from '{self._source.folder}' ({self.trigger} trigger)"
         if isinstance(self._source, BagSource):
-            return f"{self._source.message_count} frames of {self._source.topic} from '{self._source.path}'"
+            kind = "" if self._source.msgtype == IMAGE_MSGTYPE else " (compressed, decoded to Image)"
+            return f"{self._source.message_count} frames of {self._source.topic}{kind} from '{self._source.path}'"
         return f"camera '{self.source_spec}'"
 
     def _next_stamp(self):
@@ -225,7 +230,7 @@ class CameraDriver(Node):
         return Time(nanoseconds=now).to_msg()
 
     def _publish(self, frame: Frame | RawFrame) -> None:
-        if isinstance(frame, RawFrame):
+        if isinstance(frame, RawFrame) and frame.msgtype == IMAGE_MSGTYPE:
             if not self.restamp:
                 self.image_pub.publish(frame.data)  # the recorded bytes, untouched
                 msg = deserialize_message(frame.data, Image)
@@ -234,19 +239,24 @@ class CameraDriver(Node):
                 msg.header.stamp = self._next_stamp()
                 msg.header.frame_id = self.frame_id
                 self.image_pub.publish(msg)
-            header = msg.header
-            width, height = msg.width, msg.height
         else:
-            image, encoding = frame.image, frame.encoding
+            recorded_header = None
+            if isinstance(frame, RawFrame):  # a compressed bag frame: decoded here, so every reader gets an Image
+                compressed = deserialize_message(frame.data, CompressedImage)
+                image, encoding = decode_compressed_image(compressed.format, compressed.data)
+                recorded_header = compressed.header
+            else:
+                image, encoding = frame.image, frame.encoding
             if encoding == "bgr8" and self.encoding == "rgb8":
                 image, encoding = image[:, :, ::-1], "rgb8"
             msg = array_to_image_msg(image, encoding)
-            msg.header.stamp = self._next_stamp()
-            msg.header.frame_id = self.frame_id
+            if recorded_header is not None and not self.restamp:
+                msg.header = recorded_header
+            else:
+                msg.header.stamp = self._next_stamp()
+                msg.header.frame_id = self.frame_id
             self.image_pub.publish(msg)
-            header = msg.header
-            width, height = msg.width, msg.height
-        self.info_pub.publish(camera_info_msg(self.calibration, width, height, header))
+        self.info_pub.publish(camera_info_msg(self.calibration, msg.width, msg.height, msg.header))
         self.frames_published += 1
 
     def destroy_node(self):

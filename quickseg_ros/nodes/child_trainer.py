@@ -30,8 +30,8 @@ from std_srvs.srv import Trigger
 
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
 
-from ..child import (FIXED_BY_CHECKPOINT, ChildConfig, ChildModel, ChildTrainer, learning_rate_doubt,
-                     shipped_start)
+from ..child import (FIXED_BY_CHECKPOINT, ChildConfig, ChildModel, ChildTrainer, checkpoint_files,
+                     learning_rate_doubt, shipped_start)
 from ..child_eval import Confusion
 from ..clutter import Scene
 from ..image_conversion import ImageConversionError, image_msg_to_array
@@ -63,9 +63,9 @@ def precision_choice(text: str) -> Optional[bool]:
 
 def newest_loadable_checkpoint(directory: Path, logger=None, bf16: Optional[bool] = None
                                ) -> tuple[Optional[ChildTrainer], Optional[Path]]:
-    """The trainer resumed from the newest child_*.pt that loads, training on in ``bf16`` (None:
-    where the CPU has it); damaged ones are skipped."""
-    for path in sorted(directory.glob("child_*.pt"), reverse=True):
+    """The trainer resumed from the newest child_NNNNNN.pt that loads, training on in ``bf16``
+    (None: where the CPU has it); damaged ones are skipped."""
+    for path in reversed(checkpoint_files(directory)):
         try:
             return ChildTrainer.resume(path, bf16), path
         except CheckpointError as error:
@@ -380,7 +380,7 @@ class ChildTrainerNode(Node):
                 self._save_served, self._last_write_ok = serving, False
                 self._saved.notify_all()
             return
-        for old in sorted(self.checkpoint_dir.glob("child_*.pt"))[:-self.keep_checkpoints]:
+        for old in checkpoint_files(self.checkpoint_dir)[:-self.keep_checkpoints]:
             old.unlink(missing_ok=True)
         with self._lock:
             self.last_checkpoint = path

@@ -9,7 +9,9 @@ at most ``stream_rate_hz``) and publishes ``detections`` (InstanceArray) and
 
 The model follows the trainer: each checkpoint announced on ``child_trainer/checkpoint`` is
 loaded in a background thread and swapped in whole, so a request in flight finishes on the
-model it started with and none waits for a load. Requests run in a reentrant callback group:
+model it started with and none waits for a load. Only the announced file's name is used, looked
+up in this server's ``checkpoint_dir``: a string from the graph never opens a file elsewhere, and
+a trainer writing to another folder is said at its first checkpoint, not after a restart. Requests run in a reentrant callback group:
 several clients are served at once.
 """
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import threading
 import time
 import weakref
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Callable, Optional
 
 import numpy as np
@@ -30,8 +32,9 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
-from ..child import (EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors, check_detection_scale,
-                     check_edge_radius, check_smoothing_sigma, scale_at_distance)
+from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors,
+                     check_detection_scale, check_edge_radius, check_smoothing_sigma, checkpoint_files,
+                     scale_at_distance)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector, check_instance_split
@@ -69,7 +72,7 @@ class DetectionServer(Node):
     def __init__(self, **kwargs):
         super().__init__("detection_server", **kwargs)
         tutor = declare(self, "tutor_checkpoint", "", "Tutor checkpoint (boxes of instances); empty = shipped")
-        checkpoint_dir = declare(self, "checkpoint_dir", "", "Newest child_*.pt here is loaded at start; "
+        checkpoint_dir = declare(self, "checkpoint_dir", "", "Newest child_NNNNNN.pt here is loaded at start; "
                                                              "empty = $QUICKSEG_HOME/checkpoints")
         self.camera = declare(self, "camera", "cam0", "Camera whose latest frame serves requests without an "
                                                       "image, and the streaming input; empty = none")
@@ -124,14 +127,13 @@ class DetectionServer(Node):
         self._latest_frame: Optional[tuple[float, Image]] = None
         self.served, self.failed = 0, 0
         self.request_rate = RateMeter()
-        self._pending: Optional[Path] = None
+        self._pending: Optional[tuple[Path, str, int]] = None  # the file here, the path and version announced
         self._warmed_up = False
         self._load_wanted = threading.Event()
         self._old_model_freed = threading.Event()
         self._stop = threading.Event()
 
-        newest = sorted(self.checkpoint_dir.glob("child_*.pt"), reverse=True) if self.checkpoint_dir.is_dir() else []
-        for path in newest:
+        for path in reversed(checkpoint_files(self.checkpoint_dir)):
             if self._load(path):
                 break
         requests = ReentrantCallbackGroup()
@@ -153,12 +155,21 @@ class DetectionServer(Node):
             self._streamer.start()
 
     # ------------------------------------------------------------------ models
-    def _load(self, path: Path) -> bool:
+    def _load(self, path: Path, announced: str = "", announced_version: Optional[int] = None) -> bool:
+        """Serve the checkpoint at ``path``; ``announced``, ``announced_version``: what the trainer
+        said of it."""
+        same_folder = (f"give the trainer and this server the same checkpoint_dir "
+                       f"(this server's: '{self.checkpoint_dir}')")
         try:
             child = ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma,
                                     test_time_flip=self.test_time_flip, edge_radius=self.edge_radius)
         except CheckpointError as error:
-            self.get_logger().error(f"not using checkpoint: {error}")
+            hint = f" (announced as '{announced}'): {same_folder}" if announced and not path.exists() else ""
+            self.get_logger().error(f"not using checkpoint: {error}{hint}")
+            return False
+        if announced_version is not None and child.version != announced_version:  # another trainer's file
+            self.get_logger().error(f"not using checkpoint '{path}': it holds version {child.version}, but version "
+                                    f"{announced_version} was announced as '{announced}': {same_folder}")
             return False
         loaded = LoadedModel(child, self._detector_for, path)
         if not self._warmed_up:
@@ -190,8 +201,13 @@ class DetectionServer(Node):
         current = self.model
         if current is not None and msg.model_version <= current.version:
             return
+        name = PurePath(msg.checkpoint_path).name
+        if not CHECKPOINT_NAME.fullmatch(name):
+            self.get_logger().error(f"not loading the announced checkpoint '{msg.checkpoint_path}': not a child "
+                                    f"checkpoint's name (child_NNNNNN.pt)")
+            return
         with self._lock:
-            self._pending = Path(msg.checkpoint_path)
+            self._pending = (self.checkpoint_dir / name, msg.checkpoint_path, int(msg.model_version))
         self._load_wanted.set()
 
     def _load_loop(self) -> None:
@@ -203,9 +219,9 @@ class DetectionServer(Node):
                 continue
             self._load_wanted.clear()
             with self._lock:
-                path, self._pending = self._pending, None
-            if path is not None:
-                self._load(path)
+                pending, self._pending = self._pending, None
+            if pending is not None:
+                self._load(*pending)
 
     # ------------------------------------------------------------------ requests
     def _on_frame(self, msg: Image) -> None:
