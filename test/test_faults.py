@@ -269,6 +269,37 @@ def test_a_save_requested_during_a_periodic_checkpoint_gets_a_write_of_its_own(r
     assert checkpoint_files(tmp_path / "checkpoints")[0].name != "child_000001.pt", "the oldest was not pruned"
 
 
+def test_while_a_checkpoint_is_written_the_trainer_names_the_last_one_written(ros, tmp_path):
+    # the trainer's version count goes up when a write starts; its status and the save reply
+    # gave that count with the previous write's path: a version that was not on disk yet
+    fill_store(tmp_path / "store", labels=("windex",))
+    trainer = ros.add(small_trainer(ros.context, tmp_path / "checkpoints", tmp_path / "store",
+                                    checkpoint_interval_s=3600.0))
+    save = ros.node("cell").create_client(Trigger, "/child_trainer/save_checkpoint")
+    assert wait_until(lambda: trainer.trainer.state.iteration > 0, timeout=60)
+    first = call_service(save, Trigger.Request(), timeout=90)
+    assert first.success and first.message.endswith("child_000001.pt"), first.message
+    writing, finish = threading.Event(), threading.Event()
+    write = trainer.trainer.save
+
+    def slow_write(directory):  # the write in full, then held before the node learns of it
+        path = write(directory)
+        writing.set()
+        finish.wait(60)
+        return path
+    trainer.trainer.save = slow_write
+    second = save.call_async(Trigger.Request())
+    assert writing.wait(60)
+    assert trainer.trainer.state.version == 2  # counted, not yet the node's
+    status = trainer._status_msg()
+    assert (status.model_version, Path(status.checkpoint_path).name) == (1, "child_000001.pt")
+    finish.set()
+    assert wait_until(second.done, timeout=60)
+    assert second.result().message == f"wrote version 2: {tmp_path / 'checkpoints' / 'child_000002.pt'}"
+    status = trainer._status_msg()
+    assert (status.model_version, Path(status.checkpoint_path).name) == (2, "child_000002.pt")
+
+
 def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, tmp_path):
     annotator = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
         Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store")),

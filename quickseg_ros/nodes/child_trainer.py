@@ -179,6 +179,8 @@ class ChildTrainerNode(Node):
         self.validation_miou = float("nan")
         self.history: list[tuple[float, float, float]] = []  # (time, loss, validation mIoU)
         self.last_checkpoint: Optional[Path] = resumed
+        # its version, set with it under the lock: the trainer's own count runs ahead during a write
+        self.last_checkpoint_version = self.trainer.state.version if resumed is not None else 0
         self._iteration_saved = self.trainer.state.iteration
         # Save requests are numbered; a write serves the requests made before it started. (A flag
         # cleared by whichever write ended next swallowed a request made during a periodic write.)
@@ -383,7 +385,7 @@ class ChildTrainerNode(Node):
         for old in checkpoint_files(self.checkpoint_dir)[:-self.keep_checkpoints]:
             old.unlink(missing_ok=True)
         with self._lock:
-            self.last_checkpoint = path
+            self.last_checkpoint, self.last_checkpoint_version = path, self.trainer.state.version
             self._iteration_saved = self.trainer.state.iteration
             self._save_served, self._last_write_ok = serving, True
             self._saved.notify_all()
@@ -397,7 +399,7 @@ class ChildTrainerNode(Node):
             self._save_requests += 1
             ticket = self._save_requests
             served = self._saved.wait_for(lambda: self._save_served >= ticket, timeout=self.save_timeout_s)
-            version, path = self.trainer.state.version, self.last_checkpoint
+            version, path = self.last_checkpoint_version, self.last_checkpoint
             failed = served and not self._last_write_ok
         response.success = served and not failed
         response.message = (f"wrote version {version}: {path}" if response.success else
@@ -415,11 +417,11 @@ class ChildTrainerNode(Node):
         msg.iteration, msg.images_seen = state.iteration, state.images_seen
         with self._lock:
             msg.loss = float(np.mean(self._losses)) if self._losses else float("nan")
-            path = self.last_checkpoint
+            path, version = self.last_checkpoint, self.last_checkpoint_version
         msg.images_per_second = float(self.train_rate.rate())
         table = dict(sorted(state.labels.items()))
         msg.class_ids, msg.class_labels = list(table), list(table.values())
-        msg.model_version = state.version if path else 0
+        msg.model_version = version if path else 0
         msg.checkpoint_path = str(path or "")
         msg.validation_miou = float(self.validation_miou)
         return msg
