@@ -112,6 +112,39 @@ def test_a_bag_recorded_compressed_replays_through_a_camera_driver(ros, processe
         np.testing.assert_array_equal(image_msg_to_array(msg), expected[:, :, ::-1])
 
 
+def test_play_with_clock_publishes_the_bags_time_for_nodes_on_sim_time(ros, processes, tmp_path):
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    from quickseg_ros.bag_io import BagWriter
+
+    bag = tmp_path / "timed"
+    first_ns = 1_700_000_000 * 10**9  # a recording's own time, far from now
+    with BagWriter(bag, "sqlite3") as writer:
+        writer.add_topic("/chatter", "std_msgs/msg/String")
+        for i in range(20):  # 2 s of bag time, played in 1 s
+            writer.write("/chatter", first_ns + i * 10**8, serialize_message(String(data=f"m{i}")))
+    last_ns = first_ns + 19 * 10**8
+    ticks, heard = [], []
+    listener = ros.node("sim_time_listener")
+    listener.set_parameters([Parameter("use_sim_time", value=True)])
+    listener.create_subscription(Clock, "/clock", lambda m: ticks.append(m.clock.sec * 10**9 + m.clock.nanosec), 50)
+    listener.create_subscription(String, "/chatter", lambda m: heard.append(listener.get_clock().now().nanoseconds),
+                                 reliable_qos(100))
+    player = processes.start("bag_play", str(bag), "--rate", "2", "--clock", "50", "--wait-for-subscribers", "20")
+    output, _ = player.communicate(timeout=60)
+    assert player.returncode == 0, output
+    assert "[play]  20/20 messages (100%)" in output and "bag time 1.9 s" in output, output
+    assert wait_until(lambda: len(heard) == 20, timeout=10), len(heard)
+    assert len(ticks) >= 20, len(ticks)  # 50 Hz for a second of playing, and the linger
+    assert all(first_ns <= t <= last_ns for t in ticks), (ticks[0], ticks[-1])
+    assert ticks == sorted(ticks) and ticks[-1] == last_ns  # it stands at the bag's end
+    # the node on sim time lives in the bag's time: each message came at a moment of the recording,
+    # the first one too (the bag's first moment is on /clock before it)
+    assert all(first_ns <= t <= last_ns for t in heard), heard
+
+
 def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     existing = tmp_path / "exists"
     existing.mkdir()
@@ -127,6 +160,9 @@ def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     process = processes.start("bag_record", "-o", str(tmp_path / "new"), "--compress", "webp", "/x")
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "invalid choice: 'webp'" in output
+    process = processes.start("bag_play", str(tmp_path / "missing"), "--clock", "0")
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 2 and "--clock must be in (0, 1000] Hz, got 0" in output
     process = processes.start("bag_play", str(tmp_path / "missing"))
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "does not exist" in output
