@@ -1,5 +1,6 @@
 """image_transport's compressed transport: camera images as JPEG or PNG in a
-sensor_msgs/CompressedImage, about a tenth of the raw bytes in a JPEG. Plain Python, no ROS:
+sensor_msgs/CompressedImage, a JPEG at quality 95 about a twentieth of the raw frame (18-23x
+smaller, bench/results/compressed_images.md). Plain Python, no ROS:
 the camera driver decodes a recorded one, the recorder encodes what it records.
 
 The ``format`` field follows compressed_image_transport: "<the image's encoding>; <jpeg|png>
@@ -42,7 +43,9 @@ def encode_compressed_image(image: np.ndarray, encoding: str, compression: str =
         pixels, held = image, encoding
     else:
         raise ValueError(f"a {encoding} image cannot be {compression} compressed")
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if compression == "jpeg" else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    # PNG at zlib level 1: lossless and the fastest (bench/results/compressed_images.md)
+    params = ([cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if compression == "jpeg"
+              else [cv2.IMWRITE_PNG_COMPRESSION, 1])
     ok, data = cv2.imencode(".jpg" if compression == "jpeg" else ".png", np.ascontiguousarray(pixels), params)
     if not ok:
         raise ValueError(f"OpenCV could not {compression} compress a {image.shape} {image.dtype} image")

@@ -173,6 +173,24 @@ def test_requests_before_a_model_and_bad_requests_are_refused_clearly(detection_
     assert not reply.success and "exceeds the limit" in reply.message
 
 
+def test_target_labels_are_taken_as_teach_item_takes_labels(detection_server):
+    node, detect, (client, checkpoints) = detection_server
+    tiny_child(checkpoints, labels={1: "windex", 2: "duct_tape"})
+    announce = client.create_publisher(TrainerStatus, "/child_trainer/checkpoint", latched_qos())
+    announce.publish(TrainerStatus(model_version=1, checkpoint_path=str(checkpoints / "child_000001.pt")))
+    assert wait_until(lambda: node.model is not None, timeout=20)
+    image = array_to_image_msg(np.zeros((48, 64, 3), np.uint8), "rgb8")
+    # the name the item was taught by ("Duct Tape" was stored as duct_tape) finds it
+    reply = call_service(detect, DetectInstances.Request(image=image, target_labels=["Duct Tape", " WINDEX"]))
+    assert reply.success and "not learnt" not in reply.message, reply.message
+    reply = call_service(detect, DetectInstances.Request(image=image, target_labels=["Glass-Cleaner"]))
+    assert reply.success and reply.message.endswith("; not learnt: glass_cleaner"), reply.message
+    for label, reason in (("../windex", "path-like"), ("", "empty label"), ("x" * 100, "label too long")):
+        reply = call_service(detect, DetectInstances.Request(image=image, target_labels=["windex", label]))
+        assert not reply.success and reply.message.startswith("target_labels: ") and reason in reply.message, \
+            reply.message
+
+
 def test_bad_checkpoints_are_refused_and_the_served_model_stays(detection_server, tmp_path):
     node, detect, (client, checkpoints) = detection_server
     announce = client.create_publisher(TrainerStatus, "/child_trainer/checkpoint", latched_qos())

@@ -158,5 +158,6 @@ def main(args=None) -> None:
     node.destroy_node()
     rclpy.try_shutdown()
 
+
 if __name__ == "__main__":
     main()

@@ -77,7 +77,8 @@ class BagRecorder(Node):
             if compressed:
                 self._compressed.add(topic)
                 self._recorded_topics[topic] = self.create_subscription(
-                    Image, topic, lambda msg, t=topic: self._store_compressed(t, msg), subscription_qos_for(self, topic))
+                    Image, topic, lambda msg, t=topic: self._store_compressed(t, msg),
+                    subscription_qos_for(self, topic))
                 self.get_logger().info(f"recording {topic} as {stored} ({self.compress}, {stored_type})")
                 continue
             self._recorded_topics[topic] = self.create_subscription(

@@ -9,10 +9,10 @@ at most ``stream_rate_hz``) and publishes ``detections`` (InstanceArray) and
 
 The model follows the trainer: each checkpoint announced on ``child_trainer/checkpoint`` is
 loaded in a background thread and swapped in whole, so a request in flight finishes on the
-model it started with and none waits for a load. Only the announced file's name is used, looked
-up in this server's ``checkpoint_dir``: a string from the graph never opens a file elsewhere, and
-a trainer writing to another folder is said at its first checkpoint, not after a restart. Requests run in a reentrant callback group:
-several clients are served at once.
+model it started with and none waits for a load. Only the announced file's name is used,
+looked up in this server's ``checkpoint_dir``: a string from the graph never opens a file
+elsewhere, and a trainer writing to another folder is said at its first checkpoint, not after
+a restart. Requests run in a reentrant callback group: several clients are served at once.
 """
 from __future__ import annotations
 
@@ -38,12 +38,22 @@ from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, 
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg
 from ..instance_detection import InstanceDetector, check_instance_split
+from ..item_store import LabelError, normalise_label
 from ..memory import return_freed_memory
 from ..networks import weight_precision
 from ..paths import data_home
 from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
 from .messages import instance_array_msg, rgb_from_msg
+
+
+def target_labels(requested) -> list[str]:
+    """A request's target labels as teach_item stored them ("Duct Tape" is duct_tape), so a
+    planner finds an item by the name it was taught by; a label no item can have is refused."""
+    try:
+        return [normalise_label(label) for label in requested]
+    except LabelError as error:
+        raise ValueError(f"target_labels: {error}") from None
 
 
 class LoadedModel:
@@ -232,13 +242,14 @@ class DetectionServer(Node):
         start = time.perf_counter()
         model = self.model  # this request's model, whatever is swapped in meanwhile
         try:
-            response.result, size = self.detect(request.image, list(request.target_labels),
-                                                float(request.min_score), model, float(request.camera_distance_m))
+            targets = target_labels(request.target_labels)
+            response.result, size = self.detect(request.image, targets, float(request.min_score), model,
+                                                float(request.camera_distance_m))
             response.success = True
             found = len(response.result.instances)
             response.message = (f"{found} instance(s) by child version {response.result.model_version}, "
                                 f"its input {size[0]}x{size[1]}")
-            unknown = sorted(set(request.target_labels) - set(model.child.labels.values()))
+            unknown = sorted(set(targets) - set(model.child.labels.values()))
             if unknown:
                 response.message += f"; not learnt: {', '.join(unknown)}"
         except (ValueError, ImageConversionError) as error:
