@@ -10,6 +10,7 @@ import pickle
 import time
 from array import array
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -18,6 +19,7 @@ from rcl_interfaces.msg import Log
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
+from std_msgs.msg import Header
 
 from conftest import call_service, wait_until
 from quickseg_msgs.msg import TrainerStatus
@@ -26,7 +28,7 @@ from quickseg_ros.child import EDGE_RADIUS, ChildConfig, ChildTrainer
 from quickseg_ros.image_conversion import array_to_image_msg
 from quickseg_ros.nodes.detection_server import DetectionServer
 from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
-from quickseg_ros.ros_helpers import latched_qos
+from quickseg_ros.ros_helpers import latched_qos, reliable_qos
 
 
 @pytest.fixture
@@ -461,6 +463,35 @@ def test_the_trainers_precision_and_optimiser_are_set_at_start_and_unknown_ones_
         "learning_rate 0.02 with optimizer adamw: the rates measured are adamw 0.0005-0.002, sgd 0.01-0.04; "
         "is it the other optimiser's rate?")
     assert len(warnings) == 1, "the defaults and SGD at 0.02 are not doubted"
+
+
+def test_scenes_of_another_size_than_the_trainers_are_said_once(ros, tmp_path, monkeypatch):
+    # a resumed child's checkpoint fixes its training size; a generator left at another size has
+    # each scene resized (enlarged: blurred), which nothing said
+    from quickseg_msgs.msg import TrainingScene
+    from quickseg_ros.nodes.child_trainer import ChildTrainerNode
+    from quickseg_ros.nodes.messages import training_scene_msg
+    monkeypatch.setenv("QUICKSEG_BF16", "0")
+    warnings = []
+    rosout = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.node("rosout_listener").create_subscription(
+        Log, "/rosout", lambda m: warnings.append(m.msg) if "training scenes" in m.msg else None, rosout)
+    trainer = ros.add(ChildTrainerNode(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("store_dir", value="none"),
+        Parameter("width", value=96), Parameter("height", value=72)]))
+    generator = ros.node("generator").create_publisher(TrainingScene, "/training_scenes", reliable_qos(10))
+    assert wait_until(lambda: generator.get_subscription_count() > 0, timeout=10)
+    labels = np.zeros((48, 64), np.uint16)
+    labels[10:30, 10:30] = 1
+    for size in ((64, 48), (96, 72), (64, 48)):
+        image = np.zeros((size[1], size[0], 3), np.uint8)
+        generator.publish(training_scene_msg(image, cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST), 3,
+                                             Header()))
+    assert wait_until(lambda: trainer.scenes_received == 3, timeout=10)
+    assert wait_until(lambda: warnings, timeout=5)
+    time.sleep(0.5)
+    assert warnings == ["training scenes come at 64x48 but the child trains at 96x72: they are resized; set the "
+                        "clutter generator's width and height to 96 and 72"]
 
 
 def test_a_resumed_trainer_takes_the_nodes_training_parameters_and_keeps_its_network(ros, tmp_path, monkeypatch):

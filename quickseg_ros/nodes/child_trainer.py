@@ -179,6 +179,7 @@ class ChildTrainerNode(Node):
         self.validation_miou = float("nan")
         self.history: list[tuple[float, float, float]] = []  # (time, loss, validation mIoU)
         self.last_checkpoint: Optional[Path] = resumed
+        self._scene_size_warned = False
         # its version, set with it under the lock: the trainer's own count runs ahead during a write
         self.last_checkpoint_version = self.trainer.state.version if resumed is not None else 0
         self._iteration_saved = self.trainer.state.iteration
@@ -221,6 +222,14 @@ class ChildTrainerNode(Node):
             self.get_logger().warning(f"refused training scene: {error}", throttle_duration_sec=5.0)
             self.counts["scenes refused"] += 1
             return
+        size = (image.shape[1], image.shape[0])
+        if size != tuple(self.config.train_size) and not self._scene_size_warned:
+            # resized to train on (training_stream), but made at the wrong size: enlarged scenes are blurred
+            self._scene_size_warned = True
+            self.get_logger().warning(
+                f"training scenes come at {size[0]}x{size[1]} but the child trains at {self.config.train_size[0]}x"
+                f"{self.config.train_size[1]}: they are resized; set the clutter generator's width and height to "
+                f"{self.config.train_size[0]} and {self.config.train_size[1]}")
         scene = Scene(image, labels.astype(np.uint16), labels, int(msg.grid_size))
         with self._lock:
             self.scenes_received += 1
