@@ -36,6 +36,7 @@ setup(
             "platform_stepper = quickseg_ros.nodes.platform_stepper:main",
             "bag_record = quickseg_ros.nodes.bag_record:main",
             "bag_play = quickseg_ros.nodes.bag_play:main",
+            "bag_recover = quickseg_ros.bag_io:recover_main",
             "quickseg_demo = quickseg_ros.demo:main",
             "train_tutor = quickseg_ros.tutor_training:main",
             "pretrain_child = quickseg_ros.child_pretraining:main",

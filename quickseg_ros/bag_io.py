@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import functools
 import os
+import shutil
+import sqlite3
+import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import BinaryIO, Iterator, Optional, Sequence
 
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
@@ -92,6 +95,22 @@ class BagWriter:
         self._writer.write(self._connections[topic], int(timestamp_ns), data)
         self.counts[topic] += 1
 
+    def flush(self) -> None:
+        """Put what has been written on disk, so that a writer killed later keeps it
+        (``recover_bag`` reads it back): rosbags' sqlite3 storage commits only at close (a killed
+        recorder left a 60 MB file holding no message), its mcap storage holds up to 1 MB of
+        messages in memory until its chunk is full."""
+        storage = getattr(self._writer, "storage", None)
+        if storage is None:
+            return
+        if self.storage == "sqlite3":
+            storage.conn.commit()
+        else:
+            if storage.chunk.msgs:  # a chunk only with messages: an empty one has no time range
+                storage.close_chunk()
+            storage.bio.flush()
+            os.fsync(storage.bio.fileno())
+
     def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
@@ -104,6 +123,15 @@ class BagWriter:
         self.close()
 
 
+def unclosed_bag_hint(path: Path) -> str:
+    """What to say of a bag folder that has its storage file but no metadata.yaml (its writer
+    was killed), or "" for any other."""
+    if path.is_dir() and not (path / "metadata.yaml").exists() and _storage_file(path) is not None:
+        return (f"; it was never closed (no metadata.yaml: its recorder was killed?): `bag_recover {path}` "
+                f"copies what it holds into a new bag")
+    return ""
+
+
 def open_reader(path: str | Path) -> Reader:
     path = Path(path).expanduser()
     if not path.exists():
@@ -112,7 +140,7 @@ def open_reader(path: str | Path) -> Reader:
         reader = Reader(path)
         reader.open()
     except (ReaderError, OSError, ValueError) as error:
-        raise BagError(f"cannot open bag '{path}': {error}") from None
+        raise BagError(f"cannot open bag '{path}': {error}{unclosed_bag_hint(path)}") from None
     return reader
 
 
@@ -140,3 +168,136 @@ def read_messages(path: str | Path, topics: Optional[Sequence[str]] = None) -> I
             yield BagMessage(connection.topic, connection.msgtype, int(timestamp), bytes(data))
     finally:
         reader.close()
+
+
+# ---------------------------------------------------------------------------- recovery
+def _storage_file(folder: Path) -> Optional[Path]:
+    files = sorted(folder.glob("*.db3")) + sorted(folder.glob("*.mcap"))
+    return files[0] if files else None
+
+
+def _sqlite_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, type, timestamp, data) of what a killed sqlite3 writer committed, in time order.
+    Opening it rolls back the transaction it had open (its hot journal): what was committed stays."""
+    try:
+        db = sqlite3.connect(f"file:{path}?mode=rw", uri=True)
+        try:
+            topics = {i: (name, msgtype) for i, name, msgtype in db.execute("SELECT id, name, type FROM topics")}
+            for topic_id, timestamp, data in db.execute(
+                    "SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id"):
+                if topic_id in topics:
+                    yield (*topics[topic_id], int(timestamp), bytes(data))
+        finally:
+            db.close()
+    except sqlite3.Error as error:
+        raise BagError(f"cannot read '{path}': {error}") from None
+
+
+def _records(bio: BinaryIO, end: int) -> Iterator[tuple[int, bytes]]:
+    """The (opcode, content) of an MCAP stream's records up to byte ``end``, up to the first
+    incomplete one (the end of a file its writer did not finish)."""
+    while bio.tell() + 9 <= end:
+        opcode, length = struct.unpack("<BQ", bio.read(9))
+        if bio.tell() + length > end:  # cut short (a length is never read past the end)
+            return
+        yield opcode, bio.read(length)
+
+
+def _mcap_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, type, timestamp, data) of every message in the complete chunks of an MCAP file
+    whose writer was killed (no summary, no footer), in file order."""
+    from io import BytesIO
+
+    from rosbags.rosbag2.storage_mcap import decompress
+
+    def text(buffer: bytes, offset: int) -> tuple[str, int]:
+        (size,) = struct.unpack_from("<I", buffer, offset)
+        return buffer[offset + 4:offset + 4 + size].decode(), offset + 4 + size
+
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+
+    def in_records(records) -> Iterator[tuple[str, str, int, bytes]]:
+        for opcode, content in records:
+            if opcode == 0x03:  # schema: id, name, ...
+                (schema_id,) = struct.unpack_from("<H", content)
+                schemas[schema_id] = text(content, 2)[0]
+            elif opcode == 0x04:  # channel: id, schema id, topic, ...
+                channel_id, schema_id = struct.unpack_from("<HH", content)
+                channels[channel_id] = (text(content, 4)[0], schemas.get(schema_id, ""))
+            elif opcode == 0x05:  # message: channel, sequence, log time, publish time, data
+                channel_id, _, log_time, _ = struct.unpack_from("<HIQQ", content)
+                if channel_id in channels:
+                    yield (*channels[channel_id], int(log_time), content[22:])
+            elif opcode == 0x06:  # chunk: start, end, size, crc, compression, records
+                _, _, size, crc = struct.unpack_from("<QQQI", content)
+                compression, offset = text(content, 28)
+                (length,) = struct.unpack_from("<Q", content, offset)
+                try:
+                    raw = decompress(content[offset + 8:offset + 8 + length], compression, size, crc)
+                except Exception as error:
+                    raise BagError(f"a chunk of '{path}' cannot be read: {error}") from None
+                yield from in_records(_records(BytesIO(raw), len(raw)))
+
+    with open(path, "rb") as bio:
+        magic = bio.read(8)
+        if magic != b"\x89MCAP0\r\n":
+            raise BagError(f"'{path}' is not an MCAP file" if len(magic) == 8 else
+                           f"'{path}' holds nothing: its writer was killed before it wrote anything to disk")
+        try:
+            yield from in_records(_records(bio, os.fstat(bio.fileno()).st_size))
+        except (struct.error, UnicodeDecodeError) as error:  # a record that is not what its opcode says
+            raise BagError(f"'{path}' holds a malformed record: {error}") from None
+
+
+def recover_bag(path: str | Path, output: Optional[str | Path] = None) -> tuple[Path, dict[str, int]]:
+    """Copy what a bag whose writer was killed holds (its storage file, no metadata.yaml) into a
+    new, complete bag of the same storage (default: ``<path>_recovered``); the bag itself is
+    left as it is. Returns the new bag's path and its message count per topic.
+
+    sqlite3 keeps what its writer committed (``BagWriter.flush``: the recorder's last second or
+    so is lost), mcap every complete chunk."""
+    path = Path(path).expanduser()
+    if not path.is_dir():
+        raise BagError(f"bag '{path}' does not exist" if not path.exists() else f"'{path}' is not a bag folder")
+    if (path / "metadata.yaml").exists():
+        raise BagError(f"bag '{path}' is complete (it has its metadata.yaml): nothing to recover")
+    storage_file = _storage_file(path)
+    if storage_file is None:
+        raise BagError(f"'{path}' holds no bag storage file (*.db3 or *.mcap)")
+    storage = "sqlite3" if storage_file.suffix == ".db3" else "mcap"
+    output = Path(output).expanduser() if output else path.with_name(f"{path.name}_recovered")
+    messages = _sqlite_messages(storage_file) if storage == "sqlite3" else _mcap_messages(storage_file)
+    writer = BagWriter(output, storage)
+    try:
+        for topic, msgtype, timestamp, data in messages:
+            writer.add_topic(topic, msgtype)
+            writer.write(topic, timestamp, data)
+    except BaseException:
+        writer.close()
+        shutil.rmtree(output, ignore_errors=True)  # no half copy that looks whole
+        raise
+    writer.close()
+    if not writer.counts:
+        shutil.rmtree(output, ignore_errors=True)
+        raise BagError(f"bag '{path}' holds no whole message: nothing to recover")
+    return output, dict(writer.counts)
+
+
+def recover_main(argv=None) -> None:
+    """bag_recover BAG [-o OUTPUT]: a complete bag from one whose recorder was killed."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="bag_recover", description=recover_bag.__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("bag", help="the bag folder its recorder left (no metadata.yaml)")
+    parser.add_argument("-o", "--output", help="the new bag's folder (default: BAG_recovered)")
+    options = parser.parse_args(argv)
+    try:
+        output, counts = recover_bag(options.bag, options.output)
+    except BagError as error:
+        print(f"bag_recover: {error}", file=sys.stderr)
+        sys.exit(2)
+    print(f"bag_recover: {sum(counts.values())} messages into {output} "
+          f"({', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no topics'})")

@@ -160,7 +160,9 @@ class BagSource:
             self._reader = Reader(self.path)
             self._reader.open()
         except (ReaderError, OSError, ValueError) as error:
-            raise SourceError(f"cannot open bag '{self.path}': {error}") from None
+            from .bag_io import unclosed_bag_hint
+
+            raise SourceError(f"cannot open bag '{self.path}': {error}{unclosed_bag_hint(self.path)}") from None
         wanted = [topic] if isinstance(topic, str) else list(topic)
         present = {c.topic for c in self._reader.connections}
         topic = next((t for t in wanted if t in present), None)

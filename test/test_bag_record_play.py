@@ -145,6 +145,121 @@ def test_play_with_clock_publishes_the_bags_time_for_nodes_on_sim_time(ros, proc
     assert all(first_ns <= t <= last_ns for t in heard), heard
 
 
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_recorder_killed_outright_loses_only_its_last_second(ros, processes, image_folder, tmp_path, storage):
+    # rosbags commits sqlite3 only at close and writes no metadata.yaml before it: a SIGKILLed
+    # recorder (power lost) left a bag with no readable message at all
+    import signal
+
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from quickseg_ros.camera_sources import BagSource, SourceError
+
+    folder, frames = image_folder
+    bag = tmp_path / f"killed_{storage}"
+    recorder = processes.start("bag_record", "-o", str(bag), "-s", storage, "/cam1/image_raw")
+    published = []
+    every_frame = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)  # as the drivers publish
+    ros.node("raw_listener").create_subscription(Image, "/cam1/image_raw", published.append, every_frame, raw=True)
+    cam = ros.add(CameraDriver("cam1_driver", context=ros.context, parameter_overrides=[
+        Parameter("camera_name", value="cam1"), Parameter("source_type", value="folder"),
+        Parameter("source", value=str(folder)), Parameter("rate_hz", value=20.0),
+        Parameter("wait_for_subscribers_s", value=20.0)]))
+    assert wait_until(cam.finished.is_set, timeout=40)
+    wait_until(lambda: False, timeout=2.5)  # two of the recorder's flushes after the last frame
+    recorder.send_signal(signal.SIGKILL)
+    recorder.wait(timeout=10)
+    assert not (bag / "metadata.yaml").exists()
+
+    # what a replay of it says
+    with pytest.raises(SourceError, match=f"never closed .*`bag_recover {bag}` copies what it holds"):
+        BagSource(bag, "/cam1/image_raw")
+    recover = processes.start("bag_recover", str(bag))
+    output, _ = recover.communicate(timeout=60)
+    assert recover.returncode == 0, output
+    recovered = tmp_path / f"killed_{storage}_recovered"
+    assert f"bag_recover: 12 messages into {recovered} (/cam1/image_raw: 12)" in output, output
+    assert bag_topics(recovered) == {"/cam1/image_raw": ("sensor_msgs/msg/Image", 12)}
+    assert [m.data for m in read_messages(recovered)] == published[:12]  # bit for bit, in order
+    assert not (bag / "metadata.yaml").exists()  # the killed bag is left as it was
+    again = processes.start("bag_recover", str(recovered))
+    output, _ = again.communicate(timeout=60)
+    assert again.returncode == 2 and "is complete (it has its metadata.yaml): nothing to recover" in output
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_recovery_keeps_what_was_flushed_wherever_the_writer_was_stopped(tmp_path, storage):
+    # the storage file as a writer killed at each of these moments leaves it, and cut short at
+    # every 997th byte besides (a write torn by the kill): never a wrong message, never a crash
+    import shutil
+
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from quickseg_ros.bag_io import BagError, BagWriter, recover_bag
+
+    writer = BagWriter(tmp_path / "live", storage)
+    writer.add_topic("/chatter", "std_msgs/msg/String")
+    messages = [serialize_message(String(data=f"message {i} " + "x" * (i * 37 % 500))) for i in range(30)]
+    snapshots = []
+    for i, data in enumerate(messages):
+        writer.write("/chatter", 1000 + i, data)
+        if i % 10 == 9:
+            writer.flush()
+            live = next((tmp_path / "live").glob("live.*"))
+            snapshot = tmp_path / f"killed_{i + 1}"
+            snapshot.mkdir()
+            shutil.copy(live, snapshot / f"killed_{i + 1}{live.suffix}")
+            snapshots.append((i + 1, snapshot))
+    writer.close()
+    for flushed, snapshot in snapshots:
+        output, counts = recover_bag(snapshot)
+        assert counts == {"/chatter": flushed}
+        assert [m.data for m in read_messages(output)] == messages[:flushed]
+        assert [m.timestamp_ns for m in read_messages(output)] == list(range(1000, 1000 + flushed))
+    flushed, snapshot = snapshots[-1]
+    whole = next(snapshot.glob("killed_*.*")).read_bytes()
+    for cut in range(0, len(whole), 997):
+        torn = tmp_path / f"torn_{cut}"
+        torn.mkdir()
+        (torn / f"torn_{cut}{next(snapshot.glob('killed_*.*')).suffix}").write_bytes(whole[:cut])
+        try:
+            output, counts = recover_bag(torn)
+        except BagError as error:
+            assert "nothing" in str(error) or "cannot read" in str(error), error
+            assert not (tmp_path / f"torn_{cut}_recovered").exists()
+            continue
+        kept = [m.data for m in read_messages(output)]
+        assert kept == messages[:len(kept)]  # a prefix of what was written
+    with pytest.raises(BagError, match="is complete"):
+        recover_bag(tmp_path / "live")
+
+
+def test_recovery_refuses_what_is_no_bag_with_the_reason(tmp_path):
+    import struct
+
+    from quickseg_ros.bag_io import BagError, recover_bag
+
+    magic = b"\x89MCAP0\r\n"
+    cases = {"empty": b"", "not_mcap": b"PK\x03\x04" + bytes(40),
+             "huge_length": magic + struct.pack("<BQ", 6, 2**60) + bytes(50),  # never allocated
+             "short_channel": magic + struct.pack("<BQ", 4, 3) + b"abc"}
+    reasons = {"empty": "holds nothing: its writer was killed before it wrote anything",
+               "not_mcap": "is not an MCAP file", "huge_length": "holds no whole message: nothing to recover",
+               "short_channel": "holds a malformed record"}
+    for name, content in cases.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / f"{name}.mcap").write_bytes(content)
+        with pytest.raises(BagError, match=reasons[name]):
+            recover_bag(tmp_path / name)
+        assert not (tmp_path / f"{name}_recovered").exists()
+    (tmp_path / "no_storage").mkdir()
+    with pytest.raises(BagError, match="holds no bag storage file"):
+        recover_bag(tmp_path / "no_storage")
+    with pytest.raises(BagError, match="does not exist"):
+        recover_bag(tmp_path / "missing")
+
+
 def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     existing = tmp_path / "exists"
     existing.mkdir()

@@ -6,7 +6,9 @@
 Messages are stored as received (serialized bytes), stamped with the receive time, with
 their full definitions, so `ros2 bag info/play` on a Jazzy machine read the bag. Topics may
 appear after the recorder starts; it subscribes as soon as they do, with a QoS that matches
-their publishers. Ctrl-C or SIGTERM closes the bag properly.
+their publishers. Ctrl-C or SIGTERM closes the bag properly. What is recorded goes to disk
+every second, so a recorder killed outright (SIGKILL, power) loses that second: ``bag_recover``
+copies the rest into a complete bag.
 
 ``--compress`` stores each sensor_msgs/Image topic as image_transport's compressed topic
 (``<topic>/compressed``, sensor_msgs/CompressedImage, JPEG or lossless PNG), as a cell's
@@ -47,6 +49,8 @@ class BagRecorder(Node):
         self._recorded_topics = {}
         self.create_timer(0.2, self._discover)
         self.create_timer(5.0, self._report)
+        # on disk every second: a recorder killed (power, SIGKILL) loses that second, not the bag
+        self.create_timer(1.0, self._flush)
         self._discover()
 
     def _discover(self) -> None:
@@ -103,6 +107,14 @@ class BagRecorder(Node):
             return
         self._store(f"{topic}/compressed",
                     serialize_message(CompressedImage(header=msg.header, format=format, data=data)), received)
+
+    def _flush(self) -> None:
+        with self._lock:
+            if self.writer is not None:
+                try:
+                    self.writer.flush()
+                except Exception as error:  # a full disk: say so; the next flush tries again
+                    self.get_logger().error(f"cannot flush the bag: {error}", throttle_duration_sec=10.0)
 
     def _report(self) -> None:
         counts = ", ".join(f"{t}: {n}" for t, n in sorted(self.writer.counts.items())) or "nothing yet"
