@@ -7,6 +7,7 @@ knows the Jazzy standard messages and quickseg_msgs (read from its installed .ms
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import shutil
@@ -62,7 +63,14 @@ class BagMessage:
 
 
 class BagWriter:
-    """Write serialized messages into a new bag; close() (or the context manager) finalises it."""
+    """Write serialized messages into a new bag; close() (or the context manager) finalises it.
+
+    A failed write (a full disk) raises BagError and leaves the bag holding what ``counts``
+    says. On sqlite3 the writer goes on once there is room again; SQLite may roll back the
+    transaction a failed write was in, and the messages written since the last ``flush`` that
+    went with it are taken off ``counts`` and added to ``lost``. On mcap a failed write may
+    tear the file's end, so the bag stops there: the chunks before it stay for recover_bag
+    (``counts`` then a floor of what it finds)."""
 
     def __init__(self, path: str | Path, storage: str = "sqlite3"):
         if storage not in STORAGES:
@@ -78,6 +86,9 @@ class BagWriter:
             raise BagError(f"cannot create bag '{self.path}': {error}") from None
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}
+        self.lost: dict[str, int] = {}  # written, then rolled back by SQLite with a failed write
+        self._unflushed: dict[str, int] = {}  # per topic, written since the last commit
+        self._stopped = ""  # why an mcap bag takes no more messages
 
     def add_topic(self, topic: str, msgtype: str, offered_qos_profiles: Sequence = ()) -> None:
         if topic in self._connections:
@@ -88,12 +99,35 @@ class BagWriter:
         except KeyError:
             raise BagError(f"no message definition known for {msgtype} (topic {topic})") from None
         self.counts[topic] = 0
+        if self.storage == "sqlite3":
+            self.flush()  # the topic's row never goes with a rolled-back transaction: its messages need it
 
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         if topic not in self._connections:
             raise BagError(f"topic {topic} was not added to bag '{self.path}'")
-        self._writer.write(self._connections[topic], int(timestamp_ns), data)
+        if self._stopped:
+            raise BagError(self._stopped)
+        try:
+            self._writer.write(self._connections[topic], int(timestamp_ns), data)
+        except sqlite3.Error as error:
+            raise BagError(f"cannot write to bag '{self.path}': {error}{self._count_rollback()}") from None
+        except OSError as error:  # mcap: a chunk that reached the file part way
+            raise BagError(self._stop(error)) from None
         self.counts[topic] += 1
+        self._unflushed[topic] = self._unflushed.get(topic, 0) + 1
+
+    def _count_rollback(self) -> str:
+        """After a failed SQLite statement: if SQLite rolled back the open transaction, take the
+        messages it held off the counts (rosbags' too: they go into metadata.yaml); what to add
+        to the error."""
+        if self._writer.storage.conn.in_transaction or not self._unflushed:
+            return ""
+        for topic, count in self._unflushed.items():
+            self.counts[topic] -= count
+            self._writer.counts[self._connections[topic].id] -= count
+            self.lost[topic] = self.lost.get(topic, 0) + count
+        lost, self._unflushed = sum(self._unflushed.values()), {}
+        return f"; SQLite rolled back the {lost} messages written since the last flush"
 
     def flush(self) -> None:
         """Put what has been written on disk, so that a writer killed later keeps it
@@ -101,20 +135,53 @@ class BagWriter:
         recorder left a 60 MB file holding no message), its mcap storage holds up to 1 MB of
         messages in memory until its chunk is full."""
         storage = getattr(self._writer, "storage", None)
-        if storage is None:
+        if storage is None or self._stopped:
             return
         if self.storage == "sqlite3":
-            storage.conn.commit()
-        else:
+            try:
+                storage.conn.commit()
+            except sqlite3.Error as error:
+                raise BagError(f"cannot flush bag '{self.path}': {error}{self._count_rollback()}") from None
+            self._unflushed = {}
+            return
+        try:
             if storage.chunk.msgs:  # a chunk only with messages: an empty one has no time range
                 storage.close_chunk()
             storage.bio.flush()
             os.fsync(storage.bio.fileno())
+        except OSError as error:
+            raise BagError(self._stop(error)) from None
+
+    def _stop(self, error: OSError) -> str:
+        """Stop an mcap bag at a failed write: the messages of the chunk being written are taken
+        off the counts (rosbags' too) and added to ``lost``. The counts are then a floor: that
+        chunk may have reached the disk whole before what followed it failed."""
+        by_id = {connection.id: topic for topic, connection in self._connections.items()}
+        for channel, messages in self._writer.storage.chunk.msgs.items():
+            topic = by_id[channel]
+            self.counts[topic] -= len(messages)
+            self._writer.counts[channel] -= len(messages)
+            self.lost[topic] = self.lost.get(topic, 0) + len(messages)
+        self._writer.storage.chunk.msgs.clear()
+        self._stopped = (f"bag '{self.path}' stopped at a failed write ({error}); the chunks before it are kept: "
+                         f"`bag_recover {self.path}` copies them into a complete bag")
+        return self._stopped
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+        """Finish the bag (metadata.yaml); BagError if it cannot be: its storage file keeps
+        what was flushed, for recover_bag."""
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        if self._stopped:  # its summary would be written after a torn record: left for recover_bag
+            with contextlib.suppress(OSError):
+                writer.storage.bio.close()
+            raise BagError(self._stopped)
+        try:
+            writer.close()
+        except (sqlite3.Error, OSError, WriterError) as error:
+            raise BagError(f"cannot finish bag '{self.path}': {error}; what was flushed before stays in it: "
+                           f"`bag_recover {self.path} -o <a folder with room>` copies it into a complete bag") from None
 
     def __enter__(self) -> "BagWriter":
         return self

@@ -247,6 +247,57 @@ def test_a_full_disk_fails_writes_clearly_and_the_nodes_keep_serving(small_disk,
         graph.close()
 
 
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_full_disk_costs_the_recorder_what_it_cannot_write_and_its_counts_say_what_the_bag_holds(
+        ros, processes, small_disk, tmp_path, storage):
+    # a full disk ended the recorder with a traceback from its subscription callback; and SQLite
+    # rolls back the transaction a failed commit was in, so the bag held fewer messages than its
+    # metadata.yaml said
+    import re
+
+    from quickseg_ros.bag_io import bag_topics, read_messages, recover_bag
+
+    filler = small_disk / "filler"
+    filler.write_bytes(bytes(3_600_000 if storage == "sqlite3" else 2_000_000))  # of the 4 MB
+    bag = small_disk / "bag"
+    recorder = processes.start("bag_record", "-o", str(bag), "-s", storage, "/cam0/image_raw")
+    camera = ros.node("camera").create_publisher(Image, "/cam0/image_raw", reliable_qos(20))
+    assert wait_until(lambda: camera.get_subscription_count() > 0, timeout=20)
+    time.sleep(1.0)  # discovery is two-way: let the recorder match this publisher too
+    frame = array_to_image_msg(np.full((312, 320, 3), 7, np.uint8), "rgb8")  # 300 kB
+
+    def publish(count):
+        for _ in range(count):
+            camera.publish(frame)
+            time.sleep(0.25)
+    publish(12)  # the disk fills: 3.6 MB, beyond what SQLite holds in memory
+    time.sleep(1.5)
+    filler.unlink()  # room again
+    publish(4)
+    time.sleep(1.5)
+    output = processes.stop(recorder)
+    failed, lost = (re.search(rf"bag_record: (\d+) messages {what}", output)
+                    for what in ("could not be written", "were written, then lost"))
+    failed, lost = (int(m.group(1)) if m else 0 for m in (failed, lost))
+    if storage == "sqlite3":  # it goes on once there is room, and finishes the bag
+        assert recorder.returncode == 0, output
+        assert "database or disk is full" in output, output
+        written = int(re.search(r"bag_record: wrote (\d+) messages to", output).group(1))
+        assert written >= 4, output  # at least the 4 that came after the room
+    else:  # the file's end may be torn: the bag stops there, and what is on disk is recovered whole
+        assert recorder.returncode == 1, output
+        assert "stopped at a failed write ([Errno 28] No space left on device)" in output, output
+        written = int(re.search(r"bag_record: at least (\d+) messages are on disk in", output).group(1))
+    assert failed + lost + written == 16, output  # each frame is written, or said not to be
+    if storage == "mcap":
+        bag, counts = recover_bag(bag, tmp_path / "recovered")
+        # the chunk being written when the disk filled may have reached it whole: counted lost, found
+        assert written <= counts["/cam0/image_raw"] <= written + lost, (counts, output)
+        written = counts["/cam0/image_raw"]
+    assert len(list(read_messages(bag))) == written  # the bag holds what the recorder says
+    assert bag_topics(bag)["/cam0/image_raw"] == ("sensor_msgs/msg/Image", written)  # its metadata too
+
+
 def test_a_save_requested_during_a_periodic_checkpoint_gets_a_write_of_its_own(ros, tmp_path):
     # A checkpoint every step, so each request lands while one is being written; such a request
     # used to be taken as served by that write (started before it) and answered "no checkpoint"

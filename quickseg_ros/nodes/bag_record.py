@@ -44,6 +44,7 @@ class BagRecorder(Node):
         self.record_all = record_all
         self.compress, self.jpeg_quality = compress, jpeg_quality
         self.left_out: dict[str, int] = {}  # frames that could not be compressed, per topic
+        self.write_failures: dict[str, int] = {}  # messages the bag refused (a full disk), per topic
         self._compressed: set[str] = set()  # the raw topics stored as <topic>/compressed
         self._lock = threading.Lock()
         self._recorded_topics = {}
@@ -91,10 +92,15 @@ class BagRecorder(Node):
             self.get_logger().info(f"recording {topic} ({msgtype})")
 
     def _store(self, topic: str, data: bytes, received_ns: int | None = None) -> None:
+        stamp = self.get_clock().now().nanoseconds if received_ns is None else received_ns
         with self._lock:
-            if self.writer is not None:
-                self.writer.write(topic, self.get_clock().now().nanoseconds if received_ns is None else received_ns,
-                                  data)
+            try:
+                self.writer.write(topic, stamp, data)
+            except Exception as error:  # a full disk: keep what is on it, say so, go on when there is room
+                self.write_failures[topic] = self.write_failures.get(topic, 0) + 1
+                goes_on = "; its messages are dropped until there is room" if self.writer.storage == "sqlite3" else ""
+                self.get_logger().error(f"cannot write {topic} to the bag: {error}{goes_on}",
+                                        throttle_duration_sec=5.0)
 
     def _store_compressed(self, topic: str, msg: Image) -> None:
         received = self.get_clock().now().nanoseconds
@@ -114,20 +120,25 @@ class BagRecorder(Node):
                 try:
                     self.writer.flush()
                 except Exception as error:  # a full disk: say so; the next flush tries again
-                    self.get_logger().error(f"cannot flush the bag: {error}", throttle_duration_sec=10.0)
+                    self.get_logger().error(str(error), throttle_duration_sec=10.0)
 
     def _report(self) -> None:
         counts = ", ".join(f"{t}: {n}" for t, n in sorted(self.writer.counts.items())) or "nothing yet"
         missing = sorted(self.wanted - set(self._recorded_topics))
         left_out = ", ".join(f"{t}: {n}" for t, n in sorted(self.left_out.items()))
+        failed = ", ".join(f"{t}: {n}" for t, n in sorted(self.write_failures.items()))
+        lost = ", ".join(f"{t}: {n}" for t, n in sorted(self.writer.lost.items()))
         self.get_logger().info(f"recorded {counts}" + (f"; waiting for {', '.join(missing)}" if missing else "")
-                               + (f"; frames left out (malformed) {left_out}" if left_out else ""))
+                               + (f"; frames left out (malformed) {left_out}" if left_out else "")
+                               + (f"; not written (write failed) {failed}" if failed else "")
+                               + (f"; lost with a failed write {lost}" if lost else ""))
 
     def close(self) -> dict[str, int]:
+        """Close the bag and return its message counts; BagError if it cannot be finished (a
+        full disk): what was flushed stays in its storage file, for bag_recover."""
         with self._lock:
-            counts = dict(self.writer.counts)
-            self.writer.close()
-        return counts
+            self.writer.close()  # BagError, with what to do, if it cannot be finished
+            return dict(self.writer.counts)
 
 
 def parse_args(argv):
@@ -165,10 +176,22 @@ def main(args=None) -> None:
     if options.duration > 0:
         node.create_timer(options.duration, lambda: executor.shutdown(timeout_sec=0))
     spin_until_shutdown(executor)
-    counts = node.close()
-    left_out = node.left_out
+    try:
+        counts, unfinished = node.close(), None
+    except BagError as error:
+        counts, unfinished = dict(node.writer.counts), error
+    left_out, failed, lost = node.left_out, node.write_failures, node.writer.lost
     node.destroy_node()
     rclpy.try_shutdown()
+    for what, per_topic in (("could not be written", failed), ("were written, then lost with a failed write", lost)):
+        if per_topic:
+            print(f"bag_record: {sum(per_topic.values())} messages {what} (see the log): "
+                  f"{', '.join(f'{t}: {n}' for t, n in sorted(per_topic.items()))}", file=sys.stderr)
+    if unfinished is not None:
+        # at least: the chunk being written when the disk filled may have reached it whole
+        print(f"bag_record: at least {sum(counts.values())} messages are on disk in {options.output}; "
+              f"{unfinished}", file=sys.stderr)
+        sys.exit(1)
     print(f"bag_record: wrote {sum(counts.values())} messages to {options.output} "
           f"({', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no topics'})"
           + (f"; left out {sum(left_out.values())} malformed frames "
