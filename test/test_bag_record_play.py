@@ -102,7 +102,8 @@ def test_a_bag_recorded_compressed_replays_through_a_camera_driver(ros, processe
     every_frame = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)  # as the drivers publish
     ros.node("replay_listener").create_subscription(Image, "/cam5/image_raw", replayed.append, every_frame)
     replay = ros.add(CameraDriver("cam5_driver", context=ros.context, parameter_overrides=[
-        Parameter("camera_name", value="cam5"), Parameter("source_type", value="bag"), Parameter("source", value=str(bag)),
+        Parameter("camera_name", value="cam5"), Parameter("source_type", value="bag"),
+        Parameter("source", value=str(bag)),
         Parameter("bag_topic", value="/cam1/image_raw/compressed"), Parameter("restamp", value=False),
         Parameter("rate_factor", value=4.0), Parameter("wait_for_subscribers_s", value=20.0)]))
     assert wait_until(replay.finished.is_set, timeout=40)
@@ -269,7 +270,8 @@ def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     process = processes.start("bag_record", "-o", str(tmp_path / "new"), "-s", "zip", "/x")
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "invalid choice: 'zip'" in output
-    process = processes.start("bag_record", "-o", str(tmp_path / "new"), "--compress", "png", "--jpeg-quality", "0", "/x")
+    process = processes.start("bag_record", "-o", str(tmp_path / "new"), "--compress", "png", "--jpeg-quality", "0",
+                              "/x")
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "--jpeg-quality must be in 1..100, got 0" in output
     process = processes.start("bag_record", "-o", str(tmp_path / "new"), "--compress", "webp", "/x")

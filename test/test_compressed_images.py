@@ -39,7 +39,8 @@ def test_encoded_images_carry_image_transports_format_and_decode_to_the_same_pix
     deep = (np.arange(48 * 64, dtype=np.uint16).reshape(48, 64) * 13)
     for image, encoding, expected_format, decoded in (
             (rgb, "rgb8", "rgb8; png compressed bgr8", bgr), (bgr, "bgr8", "bgr8; png compressed bgr8", bgr),
-            (grey, "mono8", "mono8; png compressed mono8", grey), (deep, "mono16", "mono16; png compressed mono16", deep)):
+            (grey, "mono8", "mono8; png compressed mono8", grey),
+            (deep, "mono16", "mono16; png compressed mono16", deep)):
         format, data = encode_compressed_image(image, encoding, "png")
         assert format == expected_format
         pixels, _ = decode_compressed_image(format, data)

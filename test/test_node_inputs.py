@@ -236,8 +236,9 @@ def test_an_announced_checkpoint_is_only_looked_for_by_its_name_in_the_servers_f
     # a file of the server's folder that holds another version than the one announced
     stranger = checkpoints / "child_000003.pt"
     stranger.write_bytes(good.read_bytes())
-    for count, (version, path) in enumerate(((5, "/etc/passwd"), (6, "../../child_000006.pt.bak"),
-                                             (2, str(elsewhere)), (3, str(tmp_path / "elsewhere" / "child_000003.pt")))):
+    announcements = ((5, "/etc/passwd"), (6, "../../child_000006.pt.bak"), (2, str(elsewhere)),
+                     (3, str(tmp_path / "elsewhere" / "child_000003.pt")))
+    for count, (version, path) in enumerate(announcements):
         announce.publish(TrainerStatus(model_version=version, checkpoint_path=path))  # one at a time: the newest counts
         assert wait_until(lambda: len(errors) > count, timeout=20), errors
     own = checkpoints / "child_000002.pt"
