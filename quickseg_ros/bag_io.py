@@ -220,6 +220,45 @@ def bag_topics(path: str | Path) -> dict[str, tuple[str, int]]:
         reader.close()
 
 
+def bag_summary(path: str | Path) -> str:
+    """What `ros2 bag info` says of a bag (there is no ros2 CLI on PyPI): its storage, time span,
+    message count, and each topic's type and count."""
+    import datetime
+
+    path = Path(path).expanduser()
+    reader = open_reader(path)
+    try:
+        count = reader.message_count
+
+        def when(ns: int) -> str:
+            return datetime.datetime.fromtimestamp(ns * 1e-9, datetime.timezone.utc).isoformat(timespec="milliseconds")
+        span = (f"{(reader.duration - 1) * 1e-9:.3f} s, {when(reader.start_time)} to {when(reader.end_time - 1)}"
+                if count else "0 s (no message)")  # rosbags' end and duration are one past the last stamp
+        lines = [f"bag:      {path}", f"storage:  {'mcap' if any(path.glob('*.mcap')) else 'sqlite3'}",
+                 f"duration: {span}", f"messages: {count}", "topics:"]
+        width = max((len(c.topic) for c in reader.connections), default=0)
+        for c in sorted(reader.connections, key=lambda c: c.topic):
+            lines.append(f"  {c.topic:<{width}}  {c.msgtype}  {c.msgcount} messages")
+        return "\n".join(lines)
+    finally:
+        reader.close()
+
+
+def info_main(argv=None) -> None:
+    """bag_info BAG: a bag's storage, time span and topics (as `ros2 bag info`)."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="bag_info", description=info_main.__doc__)
+    parser.add_argument("bag")
+    options = parser.parse_args(argv)
+    try:
+        print(bag_summary(options.bag))
+    except BagError as error:
+        print(f"bag_info: {error}", file=sys.stderr)
+        sys.exit(2)
+
+
 def read_messages(path: str | Path, topics: Optional[Sequence[str]] = None) -> Iterator[BagMessage]:
     """Messages in timestamp order, optionally only of ``topics`` (each must be in the bag)."""
     reader = open_reader(path)

@@ -261,6 +261,33 @@ def test_recovery_refuses_what_is_no_bag_with_the_reason(tmp_path):
         recover_bag(tmp_path / "missing")
 
 
+def test_bag_info_says_what_a_bag_holds_and_names_the_fix_for_an_unclosed_one(processes, tmp_path):
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from quickseg_ros.bag_io import BagWriter
+
+    bag = tmp_path / "session"
+    with BagWriter(bag, "mcap") as writer:
+        writer.add_topic("/chatter", "std_msgs/msg/String")
+        writer.add_topic("/cam0/camera_info", "sensor_msgs/msg/CameraInfo")
+        for i in range(4):  # 2023-11-14T22:13:20 UTC plus 0.5 s steps
+            writer.write("/chatter", 1_700_000_000 * 10**9 + i * 5 * 10**8, serialize_message(String(data="hi")))
+        writer.write("/cam0/camera_info", 1_700_000_000 * 10**9 + 10**8, serialize_message(CameraInfo()))
+    info = processes.start("bag_info", str(bag))
+    output, _ = info.communicate(timeout=30)
+    assert info.returncode == 0, output
+    assert output.splitlines() == [
+        f"bag:      {bag}", "storage:  mcap",
+        "duration: 1.500 s, 2023-11-14T22:13:20.000+00:00 to 2023-11-14T22:13:21.500+00:00", "messages: 5",
+        "topics:", "  /cam0/camera_info  sensor_msgs/msg/CameraInfo  1 messages",
+        "  /chatter           std_msgs/msg/String  4 messages"]
+    (bag / "metadata.yaml").unlink()  # as a killed recorder leaves it
+    info = processes.start("bag_info", str(bag))
+    output, _ = info.communicate(timeout=30)
+    assert info.returncode == 2 and f"`bag_recover {bag}` copies what it holds into a new bag" in output, output
+
+
 def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     existing = tmp_path / "exists"
     existing.mkdir()
