@@ -25,7 +25,7 @@ from rclpy.qos import QoSProfile
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
-from ..bag_io import BagError, bag_topics, read_messages
+from ..bag_io import BagError, bag_topics, open_reader, read_messages
 from ..progress import Progress
 from ..ros_helpers import import_message_type, prepare_dds, reliable_qos
 
@@ -49,6 +49,9 @@ class BagPlayer(Node):
             msgtype, _ = available[topic]
             self.publishers_by_topic[topic] = self.create_publisher(import_message_type(msgtype), topic,
                                                                     reliable_qos(1000))
+        reader = open_reader(path)
+        self.end_ns = reader.end_time - 1  # the last stamp (rosbags' end is one past it): the clock stops there
+        reader.close()
         self.clock_hz = clock_hz
         # as rosbag2's player: the sim-time clock is a plain keep-last-1 topic
         self.clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(depth=1)) if clock_hz > 0 else None
@@ -72,16 +75,13 @@ class BagPlayer(Node):
             wall, stamp, rate = self._bag_time
         return stamp + int((time.monotonic() - wall) * rate * 1e9)
 
-    def publish_clock(self, stop: threading.Event, until_ns: Optional[list] = None) -> None:
-        """Publish the bag's time on /clock at clock_hz until ``stop``, never past ``until_ns[0]``
-        (the last message's stamp, once played): time stands at the bag's end, it does not run on."""
+    def publish_clock(self, stop: threading.Event) -> None:
+        """Publish the bag's time on /clock at clock_hz until ``stop``, never past the bag's last
+        stamp: time stands at the bag's end, it neither runs on nor steps back to it."""
         while not stop.wait(1.0 / self.clock_hz):
             now = self.bag_time_ns()
-            if now is None:
-                continue
-            if until_ns and until_ns[0] is not None:
-                now = min(now, until_ns[0])
-            self.clock_pub.publish(clock_msg(now))
+            if now is not None:
+                self.clock_pub.publish(clock_msg(min(now, self.end_ns)))
 
     def play(self, rate: float = 1.0, progress: Optional[Progress] = None) -> tuple[int, Optional[int]]:
         """The messages published, and the last one's stamp."""
@@ -134,18 +134,17 @@ def main(args=None) -> None:
         print(f"bag_play: {error}", file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)
-    stop_clock, last_stamp = threading.Event(), [None]
+    stop_clock = threading.Event()
     clock = None
     if node.clock_pub is not None:
-        clock = threading.Thread(target=node.publish_clock, args=(stop_clock, last_stamp), daemon=True)
+        clock = threading.Thread(target=node.publish_clock, args=(stop_clock,), daemon=True)
         clock.start()
     try:
         if options.wait_for_subscribers and not node.wait_for_subscribers(options.wait_for_subscribers):
             node.get_logger().warning("not every topic has a subscriber; playing anyway")
         while True:
-            last_stamp[0] = None  # a loop starts the bag's time again
             progress = Progress("play", node.message_count, "messages", interval_s=5.0)
-            count, last_stamp[0] = node.play(options.rate, progress)
+            count, _ = node.play(options.rate, progress)
             node.get_logger().info(f"published {count} messages from {options.bag}")
             if not options.loop:
                 break
