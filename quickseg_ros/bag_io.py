@@ -123,9 +123,7 @@ class BagWriter:
         if self._writer.storage.conn.in_transaction or not self._unflushed:
             return ""
         for topic, count in self._unflushed.items():
-            self.counts[topic] -= count
-            self._writer.counts[self._connections[topic].id] -= count
-            self.lost[topic] = self.lost.get(topic, 0) + count
+            self._count_lost(topic, count)
         lost, self._unflushed = sum(self._unflushed.values()), {}
         return f"; SQLite rolled back the {lost} messages written since the last flush"
 
@@ -152,16 +150,20 @@ class BagWriter:
         except OSError as error:
             raise BagError(self._stop(error)) from None
 
+    def _count_lost(self, topic: str, count: int) -> None:
+        """``count`` messages of ``topic`` counted as written that the bag does not hold: off our
+        counts and rosbags' (they go into metadata.yaml), onto ``lost``."""
+        self.counts[topic] -= count
+        self._writer.counts[self._connections[topic].id] -= count
+        self.lost[topic] = self.lost.get(topic, 0) + count
+
     def _stop(self, error: OSError) -> str:
         """Stop an mcap bag at a failed write: the messages of the chunk being written are taken
         off the counts (rosbags' too) and added to ``lost``. The counts are then a floor: that
         chunk may have reached the disk whole before what followed it failed."""
         by_id = {connection.id: topic for topic, connection in self._connections.items()}
         for channel, messages in self._writer.storage.chunk.msgs.items():
-            topic = by_id[channel]
-            self.counts[topic] -= len(messages)
-            self._writer.counts[channel] -= len(messages)
-            self.lost[topic] = self.lost.get(topic, 0) + len(messages)
+            self._count_lost(by_id[channel], len(messages))
         self._writer.storage.chunk.msgs.clear()
         self._stopped = (f"bag '{self.path}' stopped at a failed write ({error}); the chunks before it are kept: "
                          f"`bag_recover {self.path}` copies them into a complete bag")
@@ -234,7 +236,7 @@ def bag_summary(path: str | Path) -> str:
             return datetime.datetime.fromtimestamp(ns * 1e-9, datetime.timezone.utc).isoformat(timespec="milliseconds")
         span = (f"{(reader.duration - 1) * 1e-9:.3f} s, {when(reader.start_time)} to {when(reader.end_time - 1)}"
                 if count else "0 s (no message)")  # rosbags' end and duration are one past the last stamp
-        lines = [f"bag:      {path}", f"storage:  {'mcap' if any(path.glob('*.mcap')) else 'sqlite3'}",
+        lines = [f"bag:      {path}", f"storage:  {_storage_of(_storage_file(path))}",
                  f"duration: {span}", f"messages: {count}", "topics:"]
         width = max((len(c.topic) for c in reader.connections), default=0)
         for c in sorted(reader.connections, key=lambda c: c.topic):
@@ -280,6 +282,10 @@ def read_messages(path: str | Path, topics: Optional[Sequence[str]] = None) -> I
 def _storage_file(folder: Path) -> Optional[Path]:
     files = sorted(folder.glob("*.db3")) + sorted(folder.glob("*.mcap"))
     return files[0] if files else None
+
+
+def _storage_of(storage_file: Path) -> str:
+    return "sqlite3" if storage_file.suffix == ".db3" else "mcap"
 
 
 def _sqlite_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
@@ -371,7 +377,7 @@ def recover_bag(path: str | Path, output: Optional[str | Path] = None) -> tuple[
     storage_file = _storage_file(path)
     if storage_file is None:
         raise BagError(f"'{path}' holds no bag storage file (*.db3 or *.mcap)")
-    storage = "sqlite3" if storage_file.suffix == ".db3" else "mcap"
+    storage = _storage_of(storage_file)
     output = Path(output).expanduser() if output else path.with_name(f"{path.name}_recovered")
     messages = _sqlite_messages(storage_file) if storage == "sqlite3" else _mcap_messages(storage_file)
     writer = BagWriter(output, storage)

@@ -25,7 +25,7 @@ from rclpy.qos import QoSProfile
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
-from ..bag_io import BagError, bag_topics, open_reader, read_messages
+from ..bag_io import BagError, open_reader, read_messages
 from ..progress import Progress
 from ..ros_helpers import import_message_type, prepare_dds, reliable_qos
 
@@ -38,7 +38,10 @@ class BagPlayer(Node):
     def __init__(self, path: str, topics: list[str] | None, clock_hz: float = 0.0, **kwargs):
         super().__init__("bag_player", **kwargs)
         self.path = path
-        available = bag_topics(path)
+        reader = open_reader(path)  # its topics, and its last stamp: where the clock stops
+        available = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+        self.end_ns = reader.end_time - 1  # rosbags' end is one past the last stamp
+        reader.close()
         missing = sorted(set(topics or []) - set(available))
         if missing:
             raise BagError(f"bag '{path}' has no topic {', '.join(missing)}; it has {', '.join(sorted(available))}")
@@ -49,9 +52,6 @@ class BagPlayer(Node):
             msgtype, _ = available[topic]
             self.publishers_by_topic[topic] = self.create_publisher(import_message_type(msgtype), topic,
                                                                     reliable_qos(1000))
-        reader = open_reader(path)
-        self.end_ns = reader.end_time - 1  # the last stamp (rosbags' end is one past it): the clock stops there
-        reader.close()
         self.clock_hz = clock_hz
         # as rosbag2's player: the sim-time clock is a plain keep-last-1 topic
         self.clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(depth=1)) if clock_hz > 0 else None
@@ -83,8 +83,8 @@ class BagPlayer(Node):
             if now is not None:
                 self.clock_pub.publish(clock_msg(min(now, self.end_ns)))
 
-    def play(self, rate: float = 1.0, progress: Optional[Progress] = None) -> tuple[int, Optional[int]]:
-        """The messages published, and the last one's stamp."""
+    def play(self, rate: float = 1.0, progress: Optional[Progress] = None) -> int:
+        """The number of messages published."""
         start_wall, start_stamp, count, stamp = None, None, 0, None
         for message in read_messages(self.path, self.topics):
             if start_wall is None:
@@ -104,7 +104,7 @@ class BagPlayer(Node):
                 progress.update(count, f"bag time {(stamp - start_stamp) * 1e-9:.1f} s")
         if progress is not None and count:
             progress.update(count, f"bag time {(stamp - start_stamp) * 1e-9:.1f} s", force=True)
-        return count, stamp
+        return count
 
 
 def main(args=None) -> None:
@@ -144,7 +144,7 @@ def main(args=None) -> None:
             node.get_logger().warning("not every topic has a subscriber; playing anyway")
         while True:
             progress = Progress("play", node.message_count, "messages", interval_s=5.0)
-            count, _ = node.play(options.rate, progress)
+            count = node.play(options.rate, progress)
             node.get_logger().info(f"published {count} messages from {options.bag}")
             if not options.loop:
                 break
