@@ -4,6 +4,7 @@ import pytest
 import yaml
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import UInt32
 
 from conftest import wait_until
 from quickseg_ros.bag_io import bag_topics, open_reader, read_messages
@@ -161,11 +162,20 @@ def test_a_recorder_killed_outright_loses_only_its_last_second(ros, processes, i
     recorder = processes.start("bag_record", "-o", str(bag), "-s", storage, "/cam1/image_raw")
     published = []
     every_frame = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)  # as the drivers publish
-    ros.node("raw_listener").create_subscription(Image, "/cam1/image_raw", published.append, every_frame, raw=True)
+    listener = ros.node("raw_listener")
+    listener.create_subscription(Image, "/cam1/image_raw", published.append, every_frame, raw=True)
+    # stepped, once the recorder too has subscribed: a driver waiting for a subscriber starts
+    # with this listener, and a recorder still starting on loaded cores got no frame (a local run)
     cam = ros.add(CameraDriver("cam1_driver", context=ros.context, parameter_overrides=[
         Parameter("camera_name", value="cam1"), Parameter("source_type", value="folder"),
-        Parameter("source", value=str(folder)), Parameter("rate_hz", value=20.0),
-        Parameter("wait_for_subscribers_s", value=20.0)]))
+        Parameter("source", value=str(folder)), Parameter("trigger", value="platform_step")]))
+    assert wait_until(lambda: listener.count_subscribers("/cam1/image_raw") >= 2, timeout=30)
+    steps = listener.create_publisher(UInt32, "/platform/step", reliable_qos(20))
+    assert wait_until(lambda: steps.get_subscription_count() >= 1, timeout=10)
+    wait_until(lambda: False, timeout=0.5)  # both readers matched by the driver
+    for step in range(len(frames) + 1):  # the last step finds the folder's end
+        steps.publish(UInt32(data=step))
+        wait_until(lambda: False, timeout=0.05)
     assert wait_until(cam.finished.is_set, timeout=40)
     wait_until(lambda: False, timeout=2.5)  # two of the recorder's flushes after the last frame
     recorder.send_signal(signal.SIGKILL)
@@ -310,3 +320,28 @@ def test_record_and_play_refuse_bad_arguments(processes, tmp_path):
     process = processes.start("bag_play", str(tmp_path / "missing"))
     output, _ = process.communicate(timeout=20)
     assert process.returncode == 2 and "does not exist" in output
+
+
+def test_a_topic_seen_only_through_its_subscribers_is_recorded_once_a_best_effort_camera_publishes_it(
+        ros, processes, tmp_path):
+    # The annotator subscribes to the cameras before their drivers are up: the recorder took the
+    # topic at once, with no publisher to match, as reliable; the camera publishes best effort,
+    # so no frame ever reached the bag
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    every_frame = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+    node = ros.node("annotator_like")
+    node.create_subscription(Image, "/cam3/image_raw", lambda msg: None, every_frame)
+    bag = tmp_path / "early_bag"
+    recorder = processes.start("bag_record", "-o", str(bag), "/cam3/image_raw")
+    assert wait_until(lambda: "bag_recorder" in node.get_node_names(), timeout=30)
+    wait_until(lambda: False, timeout=1.0)  # five of its looks at the graph, the topic in it all along
+    camera = node.create_publisher(Image, "/cam3/image_raw", every_frame)
+    assert wait_until(lambda: camera.get_subscription_count() >= 2, timeout=30)
+    wait_until(lambda: False, timeout=0.5)  # matched both ways
+    for k in range(5):
+        camera.publish(Image(height=1, width=1, encoding="mono8", step=1, data=[k]))
+        wait_until(lambda: False, timeout=0.05)
+    wait_until(lambda: False, timeout=1.0)
+    output = processes.stop(recorder)
+    assert recorder.returncode == 0 and f"wrote 5 messages to {bag}" in output, output

@@ -5,8 +5,8 @@
 
 Messages are stored as received (serialized bytes), stamped with the receive time, with
 their full definitions, so `ros2 bag info/play` on a Jazzy machine read the bag. Topics may
-appear after the recorder starts; it subscribes as soon as they do, with a QoS that matches
-their publishers. Ctrl-C or SIGTERM closes the bag properly. What is recorded goes to disk
+appear after the recorder starts; it subscribes as soon as they have a publisher, with a QoS
+that matches their publishers. Ctrl-C or SIGTERM closes the bag properly. What is recorded goes to disk
 every second, so a recorder killed outright (SIGKILL, power) loses that second: ``bag_recover``
 copies the rest into a complete bag.
 
@@ -60,6 +60,11 @@ class BagRecorder(Node):
             if topic in self._recorded_topics or not (self.record_all or topic in self.wanted):
                 continue
             if self.record_all and topic in ("/rosout", "/parameter_events"):
+                continue
+            # A topic seen only through its subscribers (the annotator's on a camera not yet up)
+            # waits for a publisher: its QoS decides ours, and a reliable reader of a best-effort
+            # camera would receive nothing (a test's recorder, up before the driver, got no frame)
+            if not self.count_publishers(topic):
                 continue
             compressing = topic.endswith("/compressed") and topic[:-len("/compressed")] in self._compressed
             if compressing:  # this recorder writes it from the raw topic: two streams in one topic would mix
