@@ -15,9 +15,11 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AnnotatedImage.msg"
   "msg/TrainingScene.msg"
   "msg/TrainerStatus.msg"
+  "msg/ForgottenItems.msg"
   "srv/DetectInstances.srv"
   "srv/TeachItem.srv"
   "srv/ListItems.srv"
+  "srv/ForgetItem.srv"
   DEPENDENCIES std_msgs sensor_msgs
 )
 

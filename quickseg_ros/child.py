@@ -220,6 +220,14 @@ class TrainerState:
     # class ids (0 = background) whose classifier rows have learnt: every other row waits for
     # its fit (ChildConfig.fit_new_classes); a checkpoint's rows have all learnt
     fitted_classes: set[int] = field(default_factory=set)
+    # forgotten items (the store's forget): out of ``labels``, their rows silenced for good
+    forgotten_classes: set[int] = field(default_factory=set)
+
+
+# A forgotten class's classifier row: zero weights and this bias, so its logit never competes
+# (its softmax share, and so its gradient, is 0). Set again after every step: weight decay
+# alone would bring it back to 0 over a long enough run.
+SILENCED_BIAS = -1e4
 
 
 def class_shares(labels: torch.Tensor, num_classes: int, stride: int) -> torch.Tensor:
@@ -332,11 +340,13 @@ FIXED_BY_CHECKPOINT = ("backbone", "head_channels", "train_size", "optimizer", "
 
 class ChildTrainer:
     def __init__(self, config: Optional[ChildConfig] = None, labels: Optional[dict[int, str]] = None,
-                 start_checkpoint: Optional[Path] = None):
+                 start_checkpoint: Optional[Path] = None, num_classes: int = 0):
+        """``num_classes``: classifier rows beyond the labels' (a checkpoint's rows of forgotten items)."""
         self.config = config = config or ChildConfig()
         self.bf16 = use_bf16() if config.bf16 is None else bool(config.bf16)
         self.state = TrainerState(labels=dict(labels or {}))
-        self.model = Segmenter(config.backbone, self._num_classes(self.state.labels), config.head_channels)
+        self.model = Segmenter(config.backbone, max(self._num_classes(self.state.labels), num_classes),
+                               config.head_channels)
         if start_checkpoint is not None:
             self._start_from(Path(start_checkpoint))
         self.model.freeze_backbone_batchnorm(config.frozen_stages)
@@ -419,6 +429,9 @@ class ChildTrainer:
         """Adopt the store's class table (it only grows); returns the new class ids. The
         classifier grows in place, keeping old weights and optimiser state."""
         new_ids = sorted(set(labels) - set(self.state.labels))
+        forgotten = sorted(set(labels) & self.state.forgotten_classes)
+        if forgotten:
+            raise ValueError(f"class id(s) {forgotten} were forgotten: they are never learnt again")
         for class_id, label in labels.items():
             known = self.state.labels.get(class_id)
             if known is not None and known != label:
@@ -428,7 +441,8 @@ class ChildTrainer:
             self.state.schedule_start = self.state.iteration
         grown = self._num_classes(self.state.labels) > self.model.num_classes
         old_rows = self.model.num_classes
-        self.model.grow_classes(self._num_classes(self.state.labels), self.optimizer)
+        self.model.grow_classes(self._num_classes(self.state.labels), self.optimizer,
+                                silenced=self.state.forgotten_classes)
         if grown and self._averaged is not None:  # the new rows enter the average as they start
             self._averaged.grow_classes(self.model.num_classes)
             with torch.no_grad():
@@ -436,9 +450,41 @@ class ChildTrainer:
                                        (self._averaged.classifier.bias, self.model.classifier.bias)):
                     averaged[old_rows:] = live[old_rows:]
             self._averaged.classifier.requires_grad_(False)
+        if grown:  # an id forgotten before its row existed (taught, never learnt) gets a silenced row too
+            self._silence_rows([c for c in self.state.forgotten_classes if old_rows <= c < self.model.num_classes])
         if grown and self._distributed:  # DDP registers parameters when wrapping: wrap the grown model again
             self.enable_distributed()
         return new_ids
+
+    @torch.no_grad()
+    def forget_classes(self, class_ids) -> list[int]:
+        """Forgotten items (the store's ``forget``): out of the class table, their rows silenced
+        (SILENCED_BIAS) in the training network and its average, their optimiser moments cleared,
+        so they are neither learnt nor predicted again. Ids are never reused, so the rows stay
+        where they are. Returns the ids that were in the table."""
+        ids = sorted({int(c) for c in class_ids} - {0} - self.state.forgotten_classes)
+        if not ids:
+            return []
+        known = [c for c in ids if c in self.state.labels]
+        for class_id in ids:
+            self.state.labels.pop(class_id, None)
+        self.state.forgotten_classes.update(ids)
+        self.state.fitted_classes.update(ids)  # never fitted: a held row of the fit, at SILENCED_BIAS
+        self._silence_rows([c for c in ids if c < self.model.num_classes])
+        return known
+
+    @torch.no_grad()
+    def _silence_rows(self, class_ids: list[int]) -> None:
+        if not class_ids:
+            return
+        rows = torch.as_tensor(class_ids, dtype=torch.long)
+        for network in [self.model] + ([self._averaged] if self._averaged is not None else []):
+            network.classifier.weight[rows] = 0
+            network.classifier.bias[rows] = SILENCED_BIAS
+        for param in (self.model.classifier.weight, self.model.classifier.bias):
+            for buffer in self.optimizer.state.get(param, {}).values():
+                if torch.is_tensor(buffer) and buffer.shape == param.shape:
+                    buffer[rows] = 0
 
     # ---------------------------------------------------------------- training
     def learning_rate(self) -> float:
@@ -459,6 +505,10 @@ class ChildTrainer:
         if int(y.max()) >= self.model.num_classes:
             raise ValueError(f"label {int(y.max())} but the classifier has {self.model.num_classes} classes: "
                              "call set_labels first")
+        if self.state.forgotten_classes:  # a silenced row as a target would blow the loss up
+            forgotten = torch.as_tensor(sorted(self.state.forgotten_classes))
+            if bool(torch.isin(y, forgotten).any()):
+                raise ValueError("the labels hold a forgotten class: leave its images and scenes out")
         if self.config.fit_new_classes:
             self._fit_new_classes(x, y)
         stride = self.config.loss_stride
@@ -470,6 +520,8 @@ class ChildTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.state.forgotten_classes:  # weight decay pulls a silenced bias back to 0 (SGD's by ~2e-5 a step)
+            self._silence_rows(sorted(c for c in self.state.forgotten_classes if c < self.model.num_classes))
         self.state.iteration += 1
         self.state.images_seen += len(images)
         if self._averaged is not None:
@@ -574,6 +626,7 @@ class ChildTrainer:
             "iteration": self.state.iteration, "images_seen": self.state.images_seen,
             "schedule_start": self.state.schedule_start,
             "fitted_classes": sorted(self.state.fitted_classes),
+            "forgotten_classes": sorted(self.state.forgotten_classes),
             # what inference loads: the weights' average where there is one, the training
             # network's own weights beside it to train on from
             "state_dict": self.inference_network().state_dict(), "optimizer": self.optimizer.state_dict(),
@@ -598,7 +651,8 @@ class ChildTrainer:
             stored = {k: tuple(v) if isinstance(v, list) else v for k, v in payload["config"].items()}
             stored.setdefault("optimizer", "sgd")  # written before the choice existed: SGD's state
             config = ChildConfig(**{**stored, "bf16": bf16})
-            trainer = cls(config, {int(k): str(v) for k, v in payload["labels"].items()})
+            trainer = cls(config, {int(k): str(v) for k, v in payload["labels"].items()},
+                          num_classes=int(payload["architecture"]["num_classes"]))
             trainer.model.load_state_dict(payload.get("training_state_dict", payload["state_dict"]), strict=True)
             if trainer._averaged is not None:
                 trainer._averaged.load_state_dict(payload["state_dict"], strict=True)
@@ -612,6 +666,7 @@ class ChildTrainer:
         # a checkpoint from before the fit's time: every row it holds has trained
         fitted = payload.get("fitted_classes", range(trainer.model.num_classes))
         trainer.state.fitted_classes = {int(k) for k in fitted}
+        trainer.state.forgotten_classes = {int(k) for k in payload.get("forgotten_classes", ())}
         return trainer
 
     def retune(self, **settings) -> dict[str, tuple]:
@@ -851,7 +906,8 @@ class ChildModel:
 
     def __init__(self, model: Segmenter, labels: dict[int, str], input_size: tuple[int, int], version: int = 0,
                  smoothing_sigma: float = SMOOTHING_SIGMA, test_time_flip: bool = False,
-                 edge_radius: int = EDGE_RADIUS, train_size: Optional[tuple[int, int]] = None):
+                 edge_radius: int = EDGE_RADIUS, train_size: Optional[tuple[int, int]] = None,
+                 forgotten: frozenset = frozenset()):
         """``model``: run as it is given (a live trainer's network is evaluated in place);
         ``load`` gives a network of its own, folded, in bf16 where the CPU has it.
         ``test_time_flip``: every image also passes mirrored, in the same batch, and the two
@@ -859,9 +915,12 @@ class ChildModel:
         the test-time flip": a little more mIoU for a second pass). ``edge_radius``: the
         probabilities follow the image's colour edges on their way from the network's stride to
         the image (follow_edges; 0: plain bilinear). ``train_size``: what it learnt at (default
-        ``input_size``), which ``at_scale`` enlarges."""
+        ``input_size``), which ``at_scale`` enlarges. ``forgotten``: class ids whose
+        probability is 0 whatever the network says (items forgotten since it was trained)."""
         self.model = model.eval().to(memory_format=torch.channels_last)
-        self.labels, self.input_size, self.version = dict(labels), tuple(input_size), version
+        self.forgotten = frozenset(int(c) for c in forgotten) - {0}
+        self.labels = {k: v for k, v in labels.items() if k not in self.forgotten}
+        self.input_size, self.version = tuple(input_size), version
         self.train_size = tuple(train_size or input_size)
         self.smoothing_sigma = check_smoothing_sigma(smoothing_sigma)
         self.test_time_flip = bool(test_time_flip)
@@ -889,17 +948,24 @@ class ChildModel:
             train_size = tuple(int(v) for v in payload["config"]["train_size"])
             size = tuple(input_size or detection_input_size(train_size, detection_scale))
             labels = {int(k): str(v) for k, v in payload["labels"].items()}
+            forgotten = frozenset(int(k) for k in payload.get("forgotten_classes", ()))
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"checkpoint '{path}' does not fit the child network: "
                                   f"{str(error).splitlines()[0]}") from None
         return cls(model, labels, size, int(payload["version"]), smoothing_sigma, test_time_flip, edge_radius,
-                   train_size=train_size)
+                   train_size=train_size, forgotten=forgotten)
 
     def _with(self, input_size: Optional[tuple[int, int]] = None, **changes) -> "ChildModel":
         """The same network and settings but ``changes`` (ChildModel's keyword arguments)."""
         settings = {"smoothing_sigma": self.smoothing_sigma, "test_time_flip": self.test_time_flip,
-                    "edge_radius": self.edge_radius, "train_size": self.train_size, **changes}
+                    "edge_radius": self.edge_radius, "train_size": self.train_size, "forgotten": self.forgotten,
+                    **changes}
         return ChildModel(self.model, self.labels, input_size or self.input_size, self.version, **settings)
+
+    def without_classes(self, class_ids) -> "ChildModel":
+        """The same network and settings, these classes forgotten: out of the labels, and their
+        probability 0 (another class, or the background, takes their pixels)."""
+        return self._with(forgotten=self.forgotten | {int(c) for c in class_ids})
 
     def at_scale(self, detection_scale: float) -> "ChildModel":
         """The same network and settings, its input the training size enlarged by ``detection_scale``."""
@@ -923,6 +989,9 @@ class ChildModel:
         if at_input_size and image.shape[:2] != (height, width):  # resized once, for the network and the edges
             image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
         logits, stride = network_logits(self.model, image, self.input_size, mirrored=self.test_time_flip)
+        silenced = [c for c in self.forgotten if c < logits.shape[1]]
+        if silenced:  # a softmax share of exactly 0 (the background's row always stays)
+            logits = logits.index_fill(1, torch.as_tensor(silenced), float("-inf"))
         return class_probabilities(logits, (height, width) if at_input_size else image.shape[:2],
                                    self.smoothing_sigma, stride, edges_of=image, edge_radius=self.edge_radius)
 

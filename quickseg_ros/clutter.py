@@ -84,6 +84,12 @@ class ItemBank:
         with self._lock:
             self._views.setdefault(view.class_id, []).append(view)
 
+    def remove_classes(self, class_ids) -> None:
+        """Forgotten items: no scene pastes them from now on."""
+        with self._lock:
+            for class_id in class_ids:
+                self._views.pop(int(class_id), None)
+
     def class_ids(self) -> list[int]:
         with self._lock:
             return sorted(self._views)
@@ -465,9 +471,15 @@ def drop_occluded(base: np.ndarray, objects: Sequence[PastedObject], min_visible
     return Scene(image, class_labels, instance_labels, grid_size, kept, len(objects) - len(kept))
 
 
+@dataclass(frozen=True)
+class ForgetClasses:
+    """A worker's inbox message: remove these classes from its bank."""
+    class_ids: tuple[int, ...]
+
+
 def _worker_main(inbox, scenes, stop, bases, config, seed_sequence, views=()) -> None:
-    """A synthesis process: starts from ``views``, grows its own bank from ``inbox`` and fills
-    ``scenes`` until ``stop``."""
+    """A synthesis process: starts from ``views``, grows its own bank from ``inbox`` (and takes
+    forgotten classes out of it) and fills ``scenes`` until ``stop``."""
     import queue as queue_module
 
     cv2.setNumThreads(1)  # one core per worker; the trainer has the others
@@ -477,7 +489,11 @@ def _worker_main(inbox, scenes, stop, bases, config, seed_sequence, views=()) ->
     while not stop.is_set():
         try:
             while True:  # take every view that arrived since the last scene
-                bank.add(inbox.get(block=len(bank) == 0, timeout=0.1))
+                message = inbox.get(block=len(bank) == 0, timeout=0.1)
+                if isinstance(message, ForgetClasses):
+                    bank.remove_classes(message.class_ids)
+                else:
+                    bank.add(message)
         except queue_module.Empty:
             pass
         if len(bank) == 0:
@@ -520,6 +536,13 @@ class ClutterWorkers:
     def add_view(self, view: ItemView) -> None:
         for inbox in self._inboxes:
             inbox.put(view)
+
+    def forget_classes(self, class_ids) -> None:
+        """Every worker drops these classes before its next scene; scenes already made may
+        still hold them (the caller filters those: ``Scene.class_ids``)."""
+        message = ForgetClasses(tuple(int(c) for c in class_ids))
+        for inbox in self._inboxes:
+            inbox.put(message)
 
     def get(self, timeout: Optional[float] = None) -> Scene:
         """The next scene; raises queue.Empty after ``timeout`` seconds without one."""

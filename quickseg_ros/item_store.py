@@ -2,7 +2,7 @@
 
 Layout of a store folder (file names come from class and record ids only, never labels)::
 
-    items.sqlite3                          index: classes (label -> id) and records
+    items.sqlite3                          index: classes (label -> id), records, forgotten classes
     files/<class_id:05d>/<record_id:08d>_image.jpg   the camera image (JPEG quality 95, RGB)
     files/<class_id:05d>/<record_id:08d>_mask.png    the fused mask (PNG, 0/255)
 
@@ -12,6 +12,9 @@ killed at any instant leaves the whole record or none of it. Opening a store rem
 such a kill can leave behind: temp files and files without a row. Damage done afterwards
 from outside (a deleted or altered file) is caught on load by the size and CRC-32 kept in
 the row; such a record is skipped with a warning, never returned half-read.
+
+An item taught wrongly is forgotten whole (``forget``): its class and records leave the index
+in one transaction, its id is kept among the forgotten ones and never given again.
 
 Several threads may share one ItemStore, and several processes may open the same folder: a
 writer and live readers polling ``new_records_since`` (SQLite in WAL mode).
@@ -29,6 +32,7 @@ import re
 import secrets
 import sqlite3
 import threading
+import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -178,6 +182,11 @@ class ItemStore:
                     " image_size INTEGER NOT NULL, image_crc INTEGER NOT NULL,"
                     " mask_size INTEGER NOT NULL, mask_crc INTEGER NOT NULL)",
                     "CREATE INDEX IF NOT EXISTS records_by_class ON records(class_id)",
+                    # items forgotten (forget): their class rows and records are gone, their ids
+                    # stay here so that no node learns them again (a store of code from before
+                    # reads on without them)
+                    "CREATE TABLE IF NOT EXISTS forgotten_classes (id INTEGER PRIMARY KEY, label TEXT NOT NULL,"
+                    " forgotten_at REAL NOT NULL, images INTEGER NOT NULL)",
                     f"PRAGMA user_version={SCHEMA_VERSION}"):
                 self._db.execute(statement)
 
@@ -259,6 +268,42 @@ class ItemStore:
         with self._lock:
             return dict(self._db.execute("SELECT id, label FROM classes ORDER BY id"))
 
+    def forgotten(self) -> dict[int, str]:
+        """Class id -> label of every forgotten item (``forget``), ascending."""
+        with self._lock:
+            return dict(self._db.execute("SELECT id, label FROM forgotten_classes ORDER BY id"))
+
+    def forget(self, label: str) -> tuple[int, int]:
+        """Forget an item: its class and records leave the index in one transaction, then its
+        files are deleted. Returns (its class id, the records removed). The id is never given
+        again: teaching the label again makes a new class. Raises KeyError for a label the
+        store has no class for (the message names the ones it has), LabelError for a bad one.
+
+        A process killed after the commit leaves files without a row, which the next opening
+        removes (``_remove_leftovers``): the item is gone either way, never half gone."""
+        label = normalise_label(label)
+        try:
+            with self._write_transaction():
+                row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
+                if row is None:
+                    known = [name for (name,) in self._db.execute("SELECT label FROM classes ORDER BY id")]
+                    raise KeyError(f"no item '{label}' (items: {', '.join(known) or 'none'})")
+                class_id = row[0]
+                record_ids = [r for (r,) in self._db.execute("SELECT id FROM records WHERE class_id=?", (class_id,))]
+                self._db.execute("DELETE FROM records WHERE class_id=?", (class_id,))
+                self._db.execute("DELETE FROM classes WHERE id=?", (class_id,))
+                self._db.execute("INSERT INTO forgotten_classes (id, label, forgotten_at, images) VALUES (?, ?, ?, ?)",
+                                 (class_id, label, time.time(), len(record_ids)))
+        except sqlite3.Error as error:
+            raise _store_error(error, self.db_path) from error
+        for record_id in record_ids:
+            for path in self._paths(class_id, record_id):
+                path.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # not empty: something not ours lies there, left alone
+            (self.files_dir / f"{class_id:05d}").rmdir()
+        _log.info("item store %s: forgot '%s' (class %d, %d records)", self.root, label, class_id, len(record_ids))
+        return class_id, len(record_ids)
+
     def count_by_class(self) -> dict[int, int]:
         """Stored records per class id, 0 for a class taught without any record yet."""
         with self._lock:
@@ -285,6 +330,11 @@ class ItemStore:
         target = self.root
         try:
             with self._write_transaction():
+                if record.class_id:
+                    gone = self._db.execute("SELECT label FROM forgotten_classes WHERE id=?",
+                                            (record.class_id,)).fetchone()
+                    if gone:  # a frame of an item that was forgotten while it was being annotated
+                        raise RecordError(f"class {record.class_id} ('{gone[0]}') was forgotten")
                 class_id = self._class_id_locked(record.label)
                 if record.class_id not in (0, class_id):
                     raise RecordError(f"class_id {record.class_id} does not match label "

@@ -356,15 +356,18 @@ class Segmenter(nn.Module):
         return self
 
     @torch.no_grad()
-    def grow_classes(self, num_classes: int, optimizer: torch.optim.Optimizer | None = None) -> None:
+    def grow_classes(self, num_classes: int, optimizer: torch.optim.Optimizer | None = None,
+                     silenced=()) -> None:
         """Widen the classifier in place: old rows and their optimiser state are kept, new rows
-        start near zero (so the new class starts learning at once without disturbing the others)."""
+        start near zero (so the new class starts learning at once without disturbing the others),
+        their bias the mean of the old items' biases but the ``silenced`` rows' (forgotten items)."""
         old = self.classifier
         if num_classes <= old.out_channels:
             return
         new = nn.Conv2d(old.in_channels, num_classes, 1).to(old.weight.device)
         new.weight.normal_(0.0, 0.01)
-        new.bias.fill_(float(old.bias[1:].mean()) if old.out_channels > 1 else 0.0)
+        items = [k for k in range(1, old.out_channels) if k not in set(silenced)]
+        new.bias.fill_(float(old.bias[items].mean()) if items else 0.0)
         new.weight[:old.out_channels] = old.weight
         new.bias[:old.out_channels] = old.bias
         if optimizer is not None:

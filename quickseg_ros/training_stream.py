@@ -22,6 +22,7 @@ class BatchMixer:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._singles: list[tuple[np.ndarray, np.ndarray]] = []
+        self._single_classes: list[int] = []  # parallel to _singles
         self._slot = 0
 
     def add_single(self, image: np.ndarray, mask: np.ndarray, class_id: int) -> None:
@@ -32,6 +33,17 @@ class BatchMixer:
                           class_id, 0).astype(np.uint16)
         with self._lock:
             self._singles.append((image, labels))
+            self._single_classes.append(int(class_id))
+
+    def remove_classes(self, class_ids) -> int:
+        """Forgotten items: their single-item images leave the mix. Returns how many left."""
+        gone = {int(c) for c in class_ids}
+        with self._lock:
+            kept = [k for k, c in enumerate(self._single_classes) if c not in gone]
+            removed = len(self._singles) - len(kept)
+            self._singles = [self._singles[k] for k in kept]
+            self._single_classes = [self._single_classes[k] for k in kept]
+        return removed
 
     def __len__(self) -> int:
         with self._lock:

@@ -61,6 +61,58 @@ def test_learns_grows_a_class_in_place_and_keeps_the_old_ones():
     assert trainer.state.iteration == 240 and trainer.state.images_seen == 960
 
 
+def test_a_forgotten_class_is_never_predicted_nor_learnt_again_and_the_others_carry_on(tmp_path):
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    trainer = ChildTrainer(TINY, {1: "red", 2: "blue", 3: "green"})
+    for _ in range(150):
+        trainer.train_step(*toy_batch(rng, [1, 2, 3]))
+    images, labels = toy_batch(np.random.default_rng(5), [2], 1)
+    taught = ChildModel(trainer.model, trainer.state.labels, (64, 48))
+    assert (taught.probabilities(images[0]).argmax(axis=0) == 2).mean() > 0.5 * (labels[0] == 2).mean()
+    # the detection server, before the trainer's next checkpoint: the same network, class 2 forgotten
+    served = taught.without_classes([2])
+    probabilities = served.probabilities(images[0])
+    assert served.labels == {1: "red", 3: "green"} and taught.labels == {1: "red", 2: "blue", 3: "green"}
+    assert probabilities[2].max() == 0.0 and np.allclose(probabilities.sum(axis=0), 1.0, atol=1e-5)
+    before = miou(trainer, rng, [1, 3])
+    assert trainer.forget_classes([2, 7]) == [2]  # 7: never taught, forgotten all the same
+    assert trainer.forget_classes([2]) == []
+    assert trainer.state.labels == {1: "red", 3: "green"} and trainer.state.forgotten_classes == {2, 7}
+    with pytest.raises(ValueError, match="forgotten"):
+        trainer.set_labels({1: "red", 2: "blue", 3: "green"})
+    with pytest.raises(ValueError, match="forgotten class"):
+        trainer.train_step(*toy_batch(rng, [2]))
+    for _ in range(60):
+        trainer.train_step(*toy_batch(rng, [1, 3]))
+    assert miou(trainer, rng, [1, 3]) > before - 0.1
+    live = ChildModel(trainer.model, trainer.state.labels, (64, 48)).probabilities(images[0])
+    assert live[2].max() < 1e-6, "the silenced row takes no pixel, in training's own network either"
+    path = trainer.save(tmp_path)
+    loaded = ChildModel.load(path)
+    assert loaded.labels == {1: "red", 3: "green"} and loaded.forgotten == {2, 7}
+    assert loaded.probabilities(images[0])[2].max() == 0.0
+    resumed = ChildTrainer.resume(path)
+    assert resumed.state.forgotten_classes == {2, 7} and resumed.state.labels == {1: "red", 3: "green"}
+    # the top class forgotten too: its row stays, so the checkpoint has more rows than its labels say
+    resumed.forget_classes([3])
+    resumed = ChildTrainer.resume(resumed.save(tmp_path))
+    assert resumed.model.num_classes == 4 and resumed.state.labels == {1: "red"}
+    # taught again: a new class, whose row starts like any new row (not from the silenced biases)
+    assert resumed.set_labels({1: "red", 4: "blue"}) == [4]
+    bias = resumed.model.classifier.bias.detach()
+    assert resumed.model.num_classes == 5 and abs(float(bias[4] - bias[1])) < 1.0, bias
+    assert float(bias[2]) == float(bias[3]) == -1e4
+    for _ in range(80):
+        images, labels = toy_batch(rng, [1, 2])
+        resumed.train_step(images, np.where(labels == 2, 4, labels))  # blue is class 4 now
+    silenced = resumed.model.classifier
+    assert float(silenced.bias[2]) == -1e4 and float(silenced.weight[2].abs().max()) == 0.0, "weight decay held off"
+    images, labels = toy_batch(np.random.default_rng(5), [2], 1)
+    predicted = ChildModel(resumed.model, resumed.state.labels, (64, 48)).probabilities(images[0]).argmax(axis=0)
+    assert (predicted[labels[0] == 2] == 4).mean() > 0.5
+
+
 def test_a_step_after_an_evaluation_trains_the_heads_batch_norm_as_before_it():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

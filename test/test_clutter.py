@@ -226,6 +226,18 @@ def test_a_class_added_while_running_appears_in_the_next_scenes():
     assert 4 in seen_after
 
 
+def test_a_forgotten_class_is_in_no_later_scene_and_the_others_stay():
+    bank, rng = solid_bank((1, 2, 3)), np.random.default_rng(2)
+    assert set().union(*(synthesise(bank, BASES, rng, CONFIG).class_ids for _ in range(5))) == {1, 2, 3}
+    bank.remove_classes([2, 9])  # an id the bank never held is no error
+    assert bank.class_ids() == [1, 3]
+    seen = [synthesise(bank, BASES, rng, CONFIG).class_ids for _ in range(20)]
+    assert set().union(*seen) == {1, 3}
+    bank.remove_classes([1, 3])
+    with pytest.raises(LookupError, match="item bank is empty"):
+        synthesise(bank, BASES, rng, CONFIG)
+
+
 def test_empty_bank_is_a_clear_error():
     with pytest.raises(LookupError, match="item bank is empty"):
         synthesise(ItemBank(), BASES, np.random.default_rng(0), CONFIG)
@@ -255,7 +267,11 @@ def test_worker_processes_never_repeat_a_scene_and_learn_new_items_while_running
         workers.add_view(ItemView(4, np.full((30, 30, 3), COLOURS[4], np.uint8), np.ones((30, 30), np.uint8)))
         later = [workers.get(timeout=60) for _ in range(40)]
         assert any(4 in s.class_ids for s in later[-20:])
-    fingerprints = [fingerprint(s) for s in scenes + later]
+        workers.forget_classes([1])  # a forgotten item: the scenes made before it may still hold it
+        after = [workers.get(timeout=60) for _ in range(40)]
+        assert any(1 in s.class_ids for s in later) and not any(1 in s.class_ids for s in after[-20:])
+        assert {c for s in after[-20:] for c in s.class_ids} == {2, 4}
+    fingerprints = [fingerprint(s) for s in scenes + later + after]
     assert len(set(fingerprints)) == len(fingerprints)
 
 

@@ -24,7 +24,7 @@ from std_srvs.srv import Trigger
 from conftest import RosGraph, call_service, wait_until
 from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
 from quickseg_msgs.srv import ListItems, TeachItem
-from quickseg_ros.child import SHIPPED_STARTS, START_FORMAT, ChildTrainer, checkpoint_files
+from quickseg_ros.child import SHIPPED_STARTS, START_FORMAT, ChildConfig, ChildModel, ChildTrainer, checkpoint_files
 from quickseg_ros.image_conversion import array_to_image_msg
 from quickseg_ros.item_store import AnnotatedRecord, ItemStore
 from quickseg_ros.nodes.child_trainer import ChildTrainerNode
@@ -349,6 +349,30 @@ def test_while_a_checkpoint_is_written_the_trainer_names_the_last_one_written(ro
     assert second.result().message == f"wrote version 2: {tmp_path / 'checkpoints' / 'child_000002.pt'}"
     status = trainer._status_msg()
     assert (status.model_version, Path(status.checkpoint_path).name) == (2, "child_000002.pt")
+
+
+def test_an_item_forgotten_while_the_trainer_was_down_is_out_of_the_child_it_resumes(ros, tmp_path):
+    store, checkpoints = tmp_path / "store", tmp_path / "checkpoints"
+    fill_store(store)  # windex 1, crayons 2
+    before = ChildTrainer(ChildConfig(train_size=(96, 72)), {1: "windex", 2: "crayons"},
+                          start_checkpoint=SHIPPED_STARTS[("resnet18_half", 64)])
+    with ItemStore(store) as opened:
+        records = opened.load_all(max_size=96)
+        images = np.stack([cv2.resize(r.image, (96, 72)) for r in records[:4]])
+        labels = np.stack([np.where(cv2.resize(r.mask, (96, 72), interpolation=cv2.INTER_NEAREST) > 0, r.class_id, 0)
+                           for r in records[:4]])
+        before.train_step(images, labels)
+        before.save(checkpoints)
+        assert opened.forget("crayons") == (2, 6)  # while no trainer runs
+    trainer = ros.add(small_trainer(ros.context, checkpoints, store, checkpoint_interval_s=3600.0))
+    assert trainer.last_checkpoint_version == 1
+    assert wait_until(lambda: trainer.trainer.state.labels == {1: "windex"}, timeout=60)
+    assert trainer.trainer.state.forgotten_classes == {2} and len(trainer.mixer) == 6
+    # a checkpoint without it is written at once, not at the next interval
+    assert wait_until(lambda: trainer.last_checkpoint_version >= 2, timeout=60)
+    assert ChildModel.load(checkpoint_files(checkpoints)[-1]).labels == {1: "windex"}
+    status = trainer._status_msg()
+    assert (list(status.class_ids), list(status.class_labels)) == ([1], ["windex"])
 
 
 def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, tmp_path):

@@ -394,3 +394,69 @@ def test_threads_and_two_instances_write_at_once(tmp_path):
     assert sum(stores[1].count_by_class().values()) == 32
     for opened in stores:
         opened.close()
+
+
+# ------------------------------------------------------------------------- forgetting
+
+def test_a_forgotten_item_leaves_the_index_and_the_disk_and_its_id_is_never_given_again(tmp_path):
+    with ItemStore(tmp_path) as store, ItemStore(tmp_path) as reader:  # a live reader: the clutter generator
+        for index in range(6):
+            store.add(make_record(index))
+        assert store.forget("Crayons") == (2, 2)
+        assert store.labels() == {1: "duct_tape", 3: "composition_book"}
+        assert store.forgotten() == reader.forgotten() == {2: "crayons"}
+        assert [index_of(r) for r in reader.load_all()] == [0, 2, 3, 5]
+        assert store.count_by_class() == {1: 2, 3: 2} and len(store) == 4
+        assert not (tmp_path / "files" / "00002").exists()
+        assert all(not name.startswith("files/00002") for name in store_files(tmp_path))
+    with ItemStore(tmp_path) as store:
+        assert store.forgotten() == {2: "crayons"}
+        assert store.class_id_for("crayons") == 4  # taught again: a new class
+        assert store.add(make_record(7, label="crayons")).class_id == 4
+        assert store.labels() == {1: "duct_tape", 3: "composition_book", 4: "crayons"}
+
+
+def test_forgetting_an_unknown_or_bad_label_is_refused_and_changes_nothing(store):
+    store.add(make_record(0))
+    store.add(make_record(1))
+    with pytest.raises(KeyError, match=r"no item 'glue' \(items: duct_tape, crayons\)"):
+        store.forget("glue")
+    with pytest.raises(LabelError, match="path-like"):
+        store.forget("../crayons")
+    assert store.forget("crayons") == (2, 1)
+    with pytest.raises(KeyError, match=r"no item 'crayons' \(items: duct_tape\)"):
+        store.forget("crayons")
+    assert store.forgotten() == {2: "crayons"} and store.labels() == {1: "duct_tape"}
+
+
+def test_a_frame_of_a_forgotten_item_still_being_annotated_is_refused_and_leaves_nothing(store, tmp_path):
+    store.add(make_record(1))  # crayons, class 1
+    store.forget("crayons")
+    late = make_record(4, label="crayons")
+    late.class_id = 1
+    with pytest.raises(RecordError, match=r"class 1 \('crayons'\) was forgotten"):
+        store.add(late)
+    assert len(store) == 0 and store.labels() == {} and store_files(store.root) == []
+
+
+class _Killed(BaseException):
+    """A process killed outright: nothing after it runs."""
+
+
+def test_a_forget_killed_after_its_commit_is_finished_by_the_next_opening(tmp_path, monkeypatch):
+    with ItemStore(tmp_path) as store:
+        for index in range(4):
+            store.add(make_record(index))
+        before = store_files(tmp_path)
+
+        def killed(self, missing_ok=False):
+            raise _Killed()
+        monkeypatch.setattr(Path, "unlink", killed)
+        with pytest.raises(_Killed):
+            store.forget("duct_tape")
+        monkeypatch.undo()
+        assert store_files(tmp_path) == before  # the files are still there: the kill came first
+    with ItemStore(tmp_path) as store:
+        assert store.forgotten() == {1: "duct_tape"}
+        assert all(not name.startswith("files/00001/") for name in store_files(tmp_path))
+        assert [index_of(r) for r in store.load_all()] == [1, 2]

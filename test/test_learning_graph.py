@@ -23,8 +23,9 @@ from std_msgs.msg import UInt32
 
 from conftest import RosGraph, call_service, wait_until
 from learning_scenes import scene_image, write_mini_recording
-from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
-from quickseg_msgs.srv import DetectInstances, ListItems, TeachItem
+from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainerStatus
+from quickseg_msgs.srv import DetectInstances, ForgetItem, ListItems, TeachItem
+from quickseg_ros.child import ChildModel, checkpoint_files
 from quickseg_ros.fusion import box_iou
 from quickseg_ros.image_conversion import array_to_image_msg, image_msg_to_array
 from quickseg_ros.item_store import ItemStore
@@ -237,6 +238,51 @@ def test_a_killed_trainer_resumes_with_its_class_table_while_detection_keeps_ans
         stop.set()
         asker.join()
     assert len(answers) >= 5 and all(answers), f"{answers.count(False)} of {len(answers)} requests failed"
+
+
+def test_an_item_forgotten_is_out_of_the_store_the_bank_the_child_and_the_answers_and_can_be_taught_again(cell):
+    forget = cell.client.create_client(ForgetItem, "/forget_item")
+    # from a shell, as an operator would (quickseg_items: the annotator's services, no ros2 CLI needed)
+    refused = subprocess.run([str(BIN / "quickseg_items"), "forget", "glue"], capture_output=True, text=True,
+                             timeout=60)
+    assert (refused.returncode, refused.stdout) == (1, "no item 'glue' (items: composition_book, windex, crayons)\n")
+    image, _ = scene_image(["crayons", "windex"])
+    with cell.lock:
+        version_before = cell.checkpoint_msgs[-1].model_version
+    reply = call_service(forget, ForgetItem.Request(label="Crayons"))
+    assert reply.success and reply.class_id == 3, reply.message
+    assert reply.images_removed >= 0.8 * len(CAMERAS) * cell.frames_per_item["crayons"], reply.message
+    # the server takes it out of the model it serves at once, before any new checkpoint
+    assert wait_until(lambda: 3 not in cell.server.model.child.labels, timeout=10)
+    answer = cell.request(image, targets=["crayons", "windex"])
+    assert answer.success and "not learnt: crayons" in answer.message
+    assert "crayons" not in found_labels(cell.request(image))
+    assert 3 not in np.unique(image_msg_to_array(cell.request(image).result.class_labels))
+    listed = subprocess.run([str(BIN / "quickseg_items"), "list"], capture_output=True, text=True, timeout=60)
+    assert listed.returncode == 0 and [line.split()[:2] for line in listed.stdout.splitlines()] == [
+        ["class", "label"], ["1", "composition_book"], ["2", "windex"]], listed.stdout
+    with ItemStore(cell.store_dir) as store:
+        assert store.forgotten() == {3: "crayons"} and set(store.count_by_class()) == {1, 2}
+    assert wait_until(lambda: 3 not in cell.generator.views_by_class, timeout=10)
+    # the trainer: out of its class table, and a checkpoint without it follows
+    assert wait_until(lambda: cell.checkpoint_msgs[-1].model_version > version_before
+                      and list(cell.checkpoint_msgs[-1].class_ids) == [1, 2], timeout=60), cell.trainer_output()
+    assert "forgot item(s) crayons" in cell.trainer_output()
+    newest = ChildModel.load(checkpoint_files(cell.checkpoints)[-1])
+    assert newest.labels == {1: "composition_book", 2: "windex"} and newest.forgotten == {3}
+    # taught again under the same name: a new class (the recording has no more frames to show it)
+    again = call_service(cell.teach, TeachItem.Request(label="crayons", start=True))
+    assert (again.success, again.class_id, again.images_collected) == (True, 4, 0), again.message
+    busy = call_service(forget, ForgetItem.Request(label="crayons"))
+    assert (busy.success, busy.message) == (False, "'crayons' is being taught: stop teaching it first")
+    assert call_service(cell.teach, TeachItem.Request(label="crayons", start=False)).success
+    # a node that starts later learns what was forgotten (transient-local)
+    late = []
+    cell.ros.node("late_planner").create_subscription(ForgottenItems, "/forgotten_items", late.append, latched_qos())
+    assert wait_until(lambda: late, timeout=10)
+    assert (list(late[-1].class_ids), list(late[-1].labels)) == ([3], ["crayons"])
+    listed = call_service(cell.list_items, ListItems.Request())
+    assert list(listed.labels) == [*ITEMS[:2], "crayons"] and list(listed.class_ids) == [1, 2, 4]
 
 
 def test_several_clients_at_once_get_their_own_answers(cell):

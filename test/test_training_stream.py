@@ -32,3 +32,20 @@ def test_one_single_item_image_for_three_scenes():
     k = single[0]
     assert set(np.unique(labels[k])) == {0, 3} and (labels[k] == 3).sum() == 10 * 10
     assert images.shape == (4, 24, 32, 3) and labels.dtype == np.int64
+
+
+def test_a_forgotten_items_single_images_leave_the_mix():
+    mixer = BatchMixer((32, 24))
+    next_scene, _ = scene_source()
+    mask = np.zeros((48, 64), np.uint8)
+    mask[10:30, 20:40] = 255
+    for class_id in (3, 5, 3):
+        mixer.add_single(np.full((48, 64, 3), 200, np.uint8), mask, class_id=class_id)
+    assert mixer.remove_classes([3, 8]) == 2 and len(mixer) == 1
+    single_classes = set()
+    for _ in range(10):
+        _, labels, singles = mixer.batch(4, next_scene)
+        single_classes |= {int(c) for k in range(4) for c in np.unique(labels[k]) if c not in (0, 7)}
+    assert single_classes == {5}
+    assert mixer.remove_classes([5]) == 1 and len(mixer) == 0
+    assert mixer.batch(4, next_scene)[2] == 0, "no single-item image left: scenes fill every slot"

@@ -8,7 +8,10 @@ Outputs: ``~/status`` (quickseg_msgs/TrainerStatus, 1 Hz), ``~/checkpoint`` (the
 transient-local: every new checkpoint is announced, and a late subscriber gets the newest),
 versioned checkpoints ``child_<version>.pt`` written atomically every ``checkpoint_interval_s``
 and on ``~/save_checkpoint`` (std_srvs/Trigger). On start it resumes from the newest checkpoint
-that loads (a damaged one is reported and skipped), with the same class table.
+that loads (a damaged one is reported and skipped), with the same class table. An item
+forgotten (``forgotten_items``, and the store's list at start) leaves the class table, its
+images and queued scenes are dropped, its classifier row is silenced, and a checkpoint without
+it is written at the next step.
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import UInt32
 from std_srvs.srv import Trigger
 
-from quickseg_msgs.msg import AnnotatedImage, TrainerStatus, TrainingScene
+from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainerStatus, TrainingScene
 
 from ..child import (FIXED_BY_CHECKPOINT, ChildConfig, ChildModel, ChildTrainer, checkpoint_files,
                      learning_rate_doubt, shipped_start)
@@ -189,11 +192,18 @@ class ChildTrainerNode(Node):
         self._save_served = 0
         self._last_write_ok = True
         self._saved = threading.Condition(self._lock)
+        # forgotten items: every id known forgotten, and those the training loop has yet to take
+        self._forgotten: set[int] = set(self.trainer.state.forgotten_classes)
+        self._forget_pending: dict[int, str] = {}
+        if self.store is not None:
+            self._note_forgotten(self.store.forgotten())  # a checkpoint from before the forget
 
         inputs = ReentrantCallbackGroup()
         self.create_subscription(TrainingScene, "training_scenes", self._on_scene, reliable_qos(10),
                                  callback_group=inputs)
         self.create_subscription(AnnotatedImage, "annotated_images", self._on_annotated, reliable_qos(50),
+                                 callback_group=inputs)
+        self.create_subscription(ForgottenItems, "forgotten_items", self._on_forgotten, latched_qos(),
                                  callback_group=inputs)
         self.status_pub = self.create_publisher(TrainerStatus, "~/status", reliable_qos(10))
         self.checkpoint_pub = self.create_publisher(TrainerStatus, "~/checkpoint", latched_qos())
@@ -232,6 +242,9 @@ class ChildTrainerNode(Node):
                 f"{self.config.train_size[0]} and {self.config.train_size[1]}")
         scene = Scene(image, labels.astype(np.uint16), labels, int(msg.grid_size))
         with self._lock:
+            if not self._forgotten.isdisjoint(msg.class_ids):  # made before its item was forgotten
+                self.counts["scenes dropped (item forgotten)"] += 1
+                return
             self.scenes_received += 1
             if self.validation_every > 0 and self.scenes_received % self.validation_every == 0 \
                     and len(self._validation) < self.validation_scenes:
@@ -245,7 +258,7 @@ class ChildTrainerNode(Node):
 
     def _add_single(self, key, class_id: int, label: str, image, mask) -> None:
         with self._lock:
-            if key in self._seen:
+            if key in self._seen or class_id in self._forgotten:
                 return
             self._seen.add(key)
             self._labels.setdefault(class_id, label)
@@ -262,6 +275,39 @@ class ChildTrainerNode(Node):
             return
         self._add_single(record_key(msg.camera, stamp_seconds(msg.header.stamp)), int(msg.class_id), msg.label,
                          image, mask)
+
+    def _on_forgotten(self, msg: ForgottenItems) -> None:
+        self._note_forgotten(dict(zip((int(c) for c in msg.class_ids), msg.labels)))
+
+    def _note_forgotten(self, forgotten: dict[int, str]) -> None:
+        """Drop what is queued of newly forgotten items; the training loop forgets them in the
+        network between two steps (_take_forgotten)."""
+        with self._lock:
+            new = {c: label for c, label in forgotten.items() if c not in self._forgotten}
+            if not new:
+                return
+            self._forgotten.update(new)
+            self._forget_pending.update(new)
+            for class_id in new:
+                self._labels.pop(class_id, None)
+            for pool in (self._scenes, self._validation):
+                kept = [scene for scene in pool if self._forgotten.isdisjoint(scene.class_ids)]
+                self.counts["scenes dropped (item forgotten)"] += len(pool) - len(kept)
+                pool.clear()
+                pool.extend(kept)
+        removed = self.mixer.remove_classes(new)
+        self.get_logger().info(f"forgetting item(s) {', '.join(new.values())}: {removed} single-item image(s) "
+                               "dropped")
+
+    def _take_forgotten(self) -> None:
+        with self._lock:
+            pending, self._forget_pending = self._forget_pending, {}
+        known = self.trainer.forget_classes(pending)
+        if known:
+            self.get_logger().info(f"forgot item(s) {', '.join(pending[c] for c in known)}: out of the class "
+                                   "table, a checkpoint without them follows")
+            with self._lock:
+                self._save_requests += 1  # the server takes them out already; the next checkpoint agrees
 
     def _load_store(self) -> None:
         if self.store is None:
@@ -315,6 +361,7 @@ class ChildTrainerNode(Node):
         self._publish_credit()
         while not self._stop.is_set() and self.context.ok():
             self._take_new_settings()
+            self._take_forgotten()
             if len(self.mixer) == 0:
                 self._stop.wait(0.2)
                 continue

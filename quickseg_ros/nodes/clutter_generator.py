@@ -7,7 +7,9 @@ the next scenes even before a store poll); the same frame is never added twice. 
 runs in worker processes (quickseg_ros.clutter.ClutterWorkers). Scenes go out on
 ``training_scenes`` at most at ``rate_hz`` and only while the trainer has room for them: it
 publishes the free slots of its scene queue on ``child_trainer/scene_queue_free`` and this
-node never sends more than that (back-pressure: a slow trainer is not flooded).
+node never sends more than that (back-pressure: a slow trainer is not flooded). An item
+forgotten (``forgotten_items``, or seen forgotten in the store) leaves the bank at once, and a
+scene made before that still holds it is not sent.
 """
 from __future__ import annotations
 
@@ -21,13 +23,14 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import UInt32
 
-from quickseg_msgs.msg import AnnotatedImage, TrainingScene
+from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainingScene
 
 from ..clutter import ClutterConfig, ClutterWorkers, ItemView
 from ..image_conversion import ImageConversionError
 from ..item_store import ItemStore
 from ..paths import PACKAGE_DIR, data_home
-from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, reliable_qos, run_node
+from ..ros_helpers import (Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos,
+                           run_node)
 from ..tutor_data import read_rgb
 from .messages import annotated_image_arrays, record_key, stamp_seconds, training_scene_msg
 
@@ -94,6 +97,8 @@ class ClutterGenerator(Node):
         self._seen: set = set()
         self._last_record_id = 0
         self.views_by_class: dict[int, int] = {}
+        self._forgotten: set[int] = set()
+        self.forgotten_dropped = 0  # scenes made before their item was forgotten, not sent
         self.published = 0
         self.held_back = 0
         self._credits = 0
@@ -104,6 +109,8 @@ class ClutterGenerator(Node):
         self.scene_pub = self.create_publisher(TrainingScene, "training_scenes", reliable_qos(10))
         self.create_subscription(AnnotatedImage, "annotated_images", self._on_annotated, reliable_qos(50))
         self.create_subscription(UInt32, "child_trainer/scene_queue_free", self._on_credit, reliable_qos(10))
+        self.create_subscription(ForgottenItems, "forgotten_items", self._on_forgotten, latched_qos())
+        self._forget(self.store.forgotten())
         self.create_timer(1.0 / self.rate_hz, self._publish_scene, callback_group=MutuallyExclusiveCallbackGroup())
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
@@ -112,9 +119,22 @@ class ClutterGenerator(Node):
         self._poller.start()
 
     # ------------------------------------------------------------------ item bank
+    def _forget(self, forgotten: dict[int, str]) -> None:
+        with self._lock:
+            new = sorted(set(forgotten) - self._forgotten)
+            self._forgotten.update(new)
+            held = [c for c in new if self.views_by_class.pop(c, None)]
+        if new:
+            self.workers.forget_classes(new)
+        if held:
+            self.get_logger().info(f"forgot item(s) {', '.join(forgotten[c] for c in held)}: out of the bank")
+
+    def _on_forgotten(self, msg: ForgottenItems) -> None:
+        self._forget(dict(zip((int(c) for c in msg.class_ids), msg.labels)))
+
     def _add_view(self, key, class_id: int, image, mask) -> None:
         with self._lock:
-            if key in self._seen:
+            if key in self._seen or class_id in self._forgotten:
                 return
             self._seen.add(key)
         # the crop at the scene's resolution
@@ -128,6 +148,7 @@ class ClutterGenerator(Node):
     def _poll_store(self) -> None:
         while not self._stop.is_set():
             try:
+                self._forget(self.store.forgotten())  # also when no annotator publishes it
                 for record in self.store.new_records_since(self._last_record_id):
                     self._last_record_id = record.record_id
                     self._add_view(record_key(record.camera, record.stamp), record.class_id, record.image, record.mask)
@@ -167,7 +188,13 @@ class ClutterGenerator(Node):
             return
         header = TrainingScene().header
         header.stamp = self.get_clock().now().to_msg()
-        self.scene_pub.publish(training_scene_msg(scene.image, scene.class_labels, scene.grid_size, header))
+        msg = training_scene_msg(scene.image, scene.class_labels, scene.grid_size, header)
+        with self._lock:
+            stale = not self._forgotten.isdisjoint(msg.class_ids)
+            self.forgotten_dropped += stale
+        if stale:  # made before its item was forgotten
+            return
+        self.scene_pub.publish(msg)
         with self._lock:
             self._credits -= 1
             self._last_trickle = time.monotonic()
@@ -178,7 +205,8 @@ class ClutterGenerator(Node):
         with self._lock:
             values = {"scenes published": self.published, "scenes per s": self.publish_rate.rate(),
                       "held back (trainer busy)": self.held_back, "trainer free slots": self._credits,
-                      "items": len(self.views_by_class), "views": sum(self.views_by_class.values())}
+                      "items": len(self.views_by_class), "views": sum(self.views_by_class.values()),
+                      "scenes not sent (item forgotten)": self.forgotten_dropped}
             waiting = time.monotonic() - self._last_credit > self.credit_timeout_s
         if not self.views_by_class:
             return Diagnostics.WARN, "item bank empty: teach an item", values

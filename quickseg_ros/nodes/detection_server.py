@@ -13,6 +13,8 @@ model it started with and none waits for a load. Only the announced file's name 
 looked up in this server's ``checkpoint_dir``: a string from the graph never opens a file
 elsewhere, and a trainer writing to another folder is said at its first checkpoint, not after
 a restart. Requests run in a reentrant callback group: several clients are served at once.
+An item forgotten (``forgotten_items``) is out of every answer from then on: the model served
+is swapped for the same one with that class taken out, and so is every checkpoint loaded later.
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
-from quickseg_msgs.msg import InstanceArray, TrainerStatus
+from quickseg_msgs.msg import ForgottenItems, InstanceArray, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
 from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors,
@@ -140,6 +142,8 @@ class DetectionServer(Node):
         self._pending: Optional[tuple[Path, str, int]] = None  # the file here, the path and version announced
         self._warmed_up = False
         self._load_wanted = threading.Event()
+        self._forgotten: frozenset = frozenset()
+        self._swap_lock = threading.Lock()  # the loader and the forgetting both swap models
         self._old_model_freed = threading.Event()
         self._stop = threading.Event()
 
@@ -149,6 +153,8 @@ class DetectionServer(Node):
         requests = ReentrantCallbackGroup()
         self.create_service(DetectInstances, "detect_instances", self._detect, callback_group=requests)
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos(),
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(ForgottenItems, "forgotten_items", self._on_forgotten, latched_qos(),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         if self.camera:
             self.create_subscription(Image, f"{self.camera}/image_raw", self._on_frame, qos_profile_sensor_data,
@@ -181,6 +187,19 @@ class DetectionServer(Node):
             self.get_logger().error(f"not using checkpoint '{path}': it holds version {child.version}, but version "
                                     f"{announced_version} was announced as '{announced}': {same_folder}")
             return False
+        with self._swap_lock:
+            child = self._serve(child, path)
+        self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
+                               f"at {child.input_size[0]}x{child.input_size[1]} in {weight_precision(child.model)}"
+                               + (", with a test-time flip" if child.test_time_flip else "")
+                               + ("" if self.tutor else ", instances split by connected components (no tutor)"))
+        return True
+
+    def _serve(self, child: ChildModel, path: Path) -> ChildModel:
+        """Swap in ``child``, the forgotten items taken out of it; returns what is served. Called
+        under _swap_lock."""
+        if not self._forgotten.isdisjoint(child.labels):
+            child = child.without_classes(self._forgotten)
         loaded = LoadedModel(child, self._detector_for, path)
         if not self._warmed_up:
             # before serving, or the first requests would pay for preparing the networks' input
@@ -192,11 +211,19 @@ class DetectionServer(Node):
         if previous is not None:  # freed when its last request finishes; then its memory goes back
             weakref.finalize(previous, self._old_model_freed.set)
             del previous
-        self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
-                               f"at {child.input_size[0]}x{child.input_size[1]} in {weight_precision(child.model)}"
-                               + (", with a test-time flip" if child.test_time_flip else "")
-                               + ("" if self.tutor else ", instances split by connected components (no tutor)"))
-        return True
+        return child
+
+    def _on_forgotten(self, msg: ForgottenItems) -> None:
+        forgotten = dict(zip((int(c) for c in msg.class_ids), msg.labels))
+        with self._swap_lock:
+            self._forgotten = frozenset(forgotten)
+            current = self.model
+            if current is None or self._forgotten.isdisjoint(current.child.labels):
+                return
+            served = [label for c, label in current.child.labels.items() if c in self._forgotten]
+            self._serve(current.child, current.path)
+        self.get_logger().info(f"forgot item(s) {', '.join(served)}: no longer reported (child version "
+                               f"{current.version})")
 
     def _detector_for(self, child: ChildModel) -> InstanceDetector:
         # the detector works at the child's input size and brings labels back to the image's

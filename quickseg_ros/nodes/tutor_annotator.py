@@ -4,7 +4,9 @@
 every frame of the cameras is annotated by the tutor (frames of the five cameras batched into
 one call), fused, gated, stored in the item store and published on ``annotated_images``.
 Rejected frames are counted by reason. ``list_items`` answers from the store, which is the
-truth: class ids, images and the label being taught survive a restart.
+truth: class ids, images and the label being taught survive a restart. ``forget_item``
+(quickseg_msgs/ForgetItem) deletes an item taught wrongly from the store and publishes every
+forgotten item on ``forgotten_items`` (transient-local), for the generator, trainer and server.
 
 Threading: camera callbacks only queue frames (bounded, oldest dropped and counted); one
 worker thread runs the tutor, so a slow tutor never blocks the executor or the services.
@@ -23,13 +25,13 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallb
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 
-from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
-from quickseg_msgs.srv import ListItems, TeachItem
+from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainerStatus
+from quickseg_msgs.srv import ForgetItem, ListItems, TeachItem
 
 from ..annotator import MASK_THRESHOLD, Annotator
 from ..fusion import GateConfig
 from ..image_conversion import ImageConversionError
-from ..item_store import AnnotatedRecord, ItemStore, LabelError, StoreError, normalise_label
+from ..item_store import AnnotatedRecord, ItemStore, LabelError, RecordError, StoreError, normalise_label
 from ..networks import weight_precision
 from ..paths import data_home
 from ..refinement import RefineConfig
@@ -114,9 +116,12 @@ class TutorAnnotator(Node):
                                              frame_qos, callback_group=frames)
             for camera in self.cameras}
         self.annotated_pub = self.create_publisher(AnnotatedImage, "annotated_images", reliable_qos(50))
+        self.forgotten_pub = self.create_publisher(ForgottenItems, "forgotten_items", latched_qos())
+        self._publish_forgotten()
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(TeachItem, "teach_item", self._teach_item, callback_group=services)
         self.create_service(ListItems, "list_items", self._list_items, callback_group=services)
+        self.create_service(ForgetItem, "forget_item", self._forget_item, callback_group=services)
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos())
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
@@ -197,6 +202,39 @@ class TutorAnnotator(Node):
         response.learnt = [c in self._learnt for c in labels]
         return response
 
+    def _forget_item(self, request, response):
+        response.class_id, response.images_removed = 0, 0
+        try:
+            label = normalise_label(request.label)
+        except LabelError as error:
+            response.success, response.message = False, f"refused label: {error}"
+            return response
+        with self._lock:
+            teaching = self.teaching
+        if teaching and teaching[0] == label:
+            response.success, response.message = False, f"'{label}' is being taught: stop teaching it first"
+            return response
+        try:
+            class_id, removed = self.store.forget(label)
+        except KeyError as error:
+            response.success, response.message = False, error.args[0]
+            return response
+        except StoreError as error:
+            response.success, response.message = False, str(error)
+            return response
+        self._publish_forgotten()
+        response.success, response.class_id, response.images_removed = True, class_id, removed
+        response.message = (f"forgot '{label}' (class {class_id}): {removed} stored image(s) deleted; "
+                            "teaching it again makes a new class")
+        self.get_logger().info(response.message)
+        return response
+
+    def _publish_forgotten(self) -> None:
+        forgotten = self.store.forgotten()
+        msg = ForgottenItems(class_ids=list(forgotten), labels=list(forgotten.values()))
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.forgotten_pub.publish(msg)
+
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
         self._learnt = set(int(c) for c in msg.class_ids)
 
@@ -276,6 +314,10 @@ class TutorAnnotator(Node):
                                      box_score=annotation.box_score, class_id=class_id)
             try:
                 record = self.store.add(record)
+            except RecordError as error:  # its item was forgotten while the frame waited
+                self.get_logger().warning(f"not storing a '{label}' image: {error}", throttle_duration_sec=5.0)
+                self._reject("item forgotten")
+                continue
             except (StoreError, OSError) as error:
                 self.get_logger().error(f"cannot store a '{label}' image: {error}", throttle_duration_sec=5.0)
                 self._reject("store write failed")
