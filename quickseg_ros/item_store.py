@@ -386,6 +386,10 @@ class ItemStore:
         nearest neighbour, boxes scaled alike) to save RAM. None keeps the stored size."""
         return self._load_rows("", (), max_size)
 
+    def load_class(self, class_id: int, max_size: Optional[int] = None) -> list[AnnotatedRecord]:
+        """Every intact record of one class, in record id order (max_size as load_all's)."""
+        return self._load_rows("WHERE records.class_id = ?", (int(class_id),), max_size)
+
     def new_records_since(self, last_record_id: int, max_size: Optional[int] = None) -> list[AnnotatedRecord]:
         """Intact records with an id above last_record_id, in id order (for live readers)."""
         if not isinstance(last_record_id, numbers.Integral) or last_record_id < 0:

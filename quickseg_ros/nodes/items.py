@@ -5,19 +5,23 @@
     quickseg_items teach "Duct Tape"    start teaching an item (then turn the platform)
     quickseg_items stop                 stop teaching
     quickseg_items forget duct_tape     delete an item taught wrongly; its id is never given again
+    quickseg_items review duct_tape     a PNG of every stored view of it, its mask and box drawn
+                                        (from the item store itself: no annotator needed)
 
-Exit status: 0 done, 1 refused (the reason is printed), 2 no annotator answering.
+Exit status: 0 done, 1 refused (the reason is printed), 2 no annotator answering (or no store).
 """
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import rclpy
 from rclpy.utilities import remove_ros_args
 
 from quickseg_msgs.srv import ForgetItem, ListItems, TeachItem
 
+from ..paths import data_home
 from ..ros_helpers import prepare_dds
 
 
@@ -32,17 +36,56 @@ def item_table(reply: ListItems.Response) -> str:
     return "\n".join(lines)
 
 
+def review(label: str, store_dir: Path, output: Path | None) -> int:
+    """Write the review sheet of one item; returns the exit status."""
+    import cv2
+
+    from ..item_review import review_sheet
+    from ..item_store import DB_NAME, ItemStore, LabelError, normalise_label
+
+    try:
+        label = normalise_label(label)
+    except LabelError as error:
+        print(f"quickseg_items: refused label: {error}", file=sys.stderr)
+        return 1
+    if not (store_dir / DB_NAME).is_file():  # opening would make an empty store there
+        print(f"quickseg_items: no item store in '{store_dir}' (--store names it)", file=sys.stderr)
+        return 2
+    with ItemStore(store_dir) as store:
+        ids = {name: class_id for class_id, name in store.labels().items()}
+        if label not in ids:
+            print(f"no item '{label}' (items: {', '.join(ids) or 'none'})")
+            return 1
+        records = store.load_class(ids[label], max_size=640)
+    if not records:
+        print(f"'{label}' (class {ids[label]}) has no stored view yet")
+        return 1
+    output = output or Path(f"review_{label}.png")  # a normalised label: a plain file name
+    sheet = review_sheet(records, f"{label} (class {ids[label]}): {len(records)} stored views")
+    if not cv2.imwrite(str(output), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
+        print(f"quickseg_items: cannot write '{output}'", file=sys.stderr)
+        return 2
+    print(f"wrote {output}: {len(records)} views of '{label}' from {len({r.camera for r in records})} camera(s)")
+    return 0
+
+
 def main(args=None) -> None:
     argv = sys.argv[1:] if args is None else list(args)
     parser = argparse.ArgumentParser(prog="quickseg_items", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=("list", "teach", "stop", "forget"))
-    parser.add_argument("label", nargs="?", default="", help="the item's name (teach, forget)")
+    parser.add_argument("command", choices=("list", "teach", "stop", "forget", "review"))
+    parser.add_argument("label", nargs="?", default="", help="the item's name (teach, forget, review)")
     parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
                         help="how long to wait for the annotator's services (default 10 s)")
+    parser.add_argument("--store", type=Path, default=None, metavar="DIR",
+                        help="review: the item store (default $QUICKSEG_HOME/store, ~/.quickseg/store)")
+    parser.add_argument("-o", "--output", type=Path, default=None, metavar="PNG",
+                        help="review: the picture to write (default review_<label>.png here)")
     options = parser.parse_args(remove_ros_args(["quickseg_items"] + argv)[1:])
-    if options.command in ("teach", "forget") and not options.label:
+    if options.command in ("teach", "forget", "review") and not options.label:
         parser.error(f"{options.command} needs the item's label")
+    if options.command == "review":
+        sys.exit(review(options.label, options.store or data_home() / "store", options.output))
     if options.command == "list" and options.label:
         parser.error("list takes no label")
     service, request = {
