@@ -15,11 +15,12 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/AnnotatedImage.msg"
   "msg/TrainingScene.msg"
   "msg/TrainerStatus.msg"
-  "msg/ForgottenItems.msg"
+  "msg/ItemTable.msg"
   "srv/DetectInstances.srv"
   "srv/TeachItem.srv"
   "srv/ListItems.srv"
   "srv/ForgetItem.srv"
+  "srv/RenameItem.srv"
   DEPENDENCIES std_msgs sensor_msgs
 )
 

@@ -456,6 +456,14 @@ class ChildTrainer:
             self.enable_distributed()
         return new_ids
 
+    def rename_classes(self, labels: dict[int, str]) -> list[int]:
+        """New labels for classes in the table (the store's ``rename``): ids, rows and all that
+        was learnt stay. Returns the ids renamed; ids not in the table are left to set_labels."""
+        renamed = sorted(c for c, label in labels.items() if self.state.labels.get(c, label) != label)
+        for class_id in renamed:
+            self.state.labels[class_id] = labels[class_id]
+        return renamed
+
     @torch.no_grad()
     def forget_classes(self, class_ids) -> list[int]:
         """Forgotten items (the store's ``forget``): out of the class table, their rows silenced
@@ -960,7 +968,14 @@ class ChildModel:
         settings = {"smoothing_sigma": self.smoothing_sigma, "test_time_flip": self.test_time_flip,
                     "edge_radius": self.edge_radius, "train_size": self.train_size, "forgotten": self.forgotten,
                     **changes}
-        return ChildModel(self.model, self.labels, input_size or self.input_size, self.version, **settings)
+        labels = settings.pop("labels", self.labels)
+        return ChildModel(self.model, labels, input_size or self.input_size, self.version, **settings)
+
+    def with_item_table(self, labels: dict[int, str], forgotten) -> "ChildModel":
+        """The same network and settings as the cell's item table has its classes now: renamed
+        ones under their new labels, forgotten ones out (``without_classes``)."""
+        renamed = {c: labels.get(c, label) for c, label in self.labels.items()}
+        return self._with(labels=renamed, forgotten=self.forgotten | {int(c) for c in forgotten})
 
     def without_classes(self, class_ids) -> "ChildModel":
         """The same network and settings, these classes forgotten: out of the labels, and their

@@ -14,7 +14,8 @@ from outside (a deleted or altered file) is caught on load by the size and CRC-3
 the row; such a record is skipped with a warning, never returned half-read.
 
 An item taught wrongly is forgotten whole (``forget``): its class and records leave the index
-in one transaction, its id is kept among the forgotten ones and never given again.
+in one transaction, its id is kept among the forgotten ones and never given again. An item
+whose name was typed wrong is renamed (``rename``): its id and records stay.
 
 Several threads may share one ItemStore, and several processes may open the same folder: a
 writer and live readers polling ``new_records_since`` (SQLite in WAL mode).
@@ -272,6 +273,27 @@ class ItemStore:
         """Class id -> label of every forgotten item (``forget``), ascending."""
         with self._lock:
             return dict(self._db.execute("SELECT id, label FROM forgotten_classes ORDER BY id"))
+
+    def rename(self, label: str, new_label: str) -> int:
+        """Give an item another label (a name typed wrong); returns its class id, which stays,
+        with its records. Raises KeyError for a label the store has no class for, LabelError for
+        a bad new label or one another item has."""
+        label, new_label = normalise_label(label), normalise_label(new_label)
+        try:
+            with self._write_transaction():
+                row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
+                if row is None:
+                    known = [name for (name,) in self._db.execute("SELECT label FROM classes ORDER BY id")]
+                    raise KeyError(f"no item '{label}' (items: {', '.join(known) or 'none'})")
+                taken = self._db.execute("SELECT id FROM classes WHERE label=?", (new_label,)).fetchone()
+                if taken:
+                    raise LabelError(f"'{new_label}' is already an item (class {taken[0]})" if taken[0] != row[0]
+                                     else f"'{label}' has that label already")
+                self._db.execute("UPDATE classes SET label=? WHERE id=?", (new_label, row[0]))
+        except sqlite3.Error as error:
+            raise _store_error(error, self.db_path) from error
+        _log.info("item store %s: renamed '%s' (class %d) to '%s'", self.root, label, row[0], new_label)
+        return row[0]
 
     def forget(self, label: str) -> tuple[int, int]:
         """Forget an item: its class and records leave the index in one transaction, then its

@@ -121,10 +121,10 @@ def test_one_command_starts_the_whole_graph_and_stops_it_cleanly(tmp_path, mode)
     executor.add_node(node)
     expected = {n for p in GRAPH for n in p.node_names}
     try:
-        wanted_services = {"/teach_item", "/list_items", "/forget_item", "/detect_instances",
+        wanted_services = {"/teach_item", "/list_items", "/forget_item", "/rename_item", "/detect_instances",
                            "/child_trainer/save_checkpoint"}
         wanted_topics = {"/annotated_images", "/training_scenes", "/child_trainer/status", "/diagnostics",
-                         "/forgotten_items"}
+                         "/items"}
         deadline = time.monotonic() + 120
         names, services, topics = set(), set(), set()
         while time.monotonic() < deadline and process.poll() is None and not (

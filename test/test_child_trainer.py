@@ -75,6 +75,13 @@ def test_a_forgotten_class_is_never_predicted_nor_learnt_again_and_the_others_ca
     probabilities = served.probabilities(images[0])
     assert served.labels == {1: "red", 3: "green"} and taught.labels == {1: "red", 2: "blue", 3: "green"}
     assert probabilities[2].max() == 0.0 and np.allclose(probabilities.sum(axis=0), 1.0, atol=1e-5)
+    # the item table as the store has it: 3 renamed, 2 forgotten, 9 not taught to this child (left out)
+    table = taught.with_item_table({1: "red", 3: "lime", 9: "new"}, forgotten=[2])
+    assert table.labels == {1: "red", 3: "lime"} and table.forgotten == {2}
+    assert np.array_equal(table.probabilities(images[0]), probabilities)
+    assert trainer.rename_classes({1: "red", 3: "lime", 9: "new"}) == [3]
+    assert trainer.state.labels == {1: "red", 2: "blue", 3: "lime"}
+    assert trainer.rename_classes({3: "green"}) == [3]
     before = miou(trainer, rng, [1, 3])
     assert trainer.forget_classes([2, 7]) == [2]  # 7: never taught, forgotten all the same
     assert trainer.forget_classes([2]) == []
@@ -107,7 +114,8 @@ def test_a_forgotten_class_is_never_predicted_nor_learnt_again_and_the_others_ca
         images, labels = toy_batch(rng, [1, 2])
         resumed.train_step(images, np.where(labels == 2, 4, labels))  # blue is class 4 now
     silenced = resumed.model.classifier
-    assert float(silenced.bias[2]) == -1e4 and float(silenced.weight[2].abs().max()) == 0.0, "weight decay held off"
+    assert float(silenced.bias[2].detach()) == -1e4 and float(silenced.weight[2].detach().abs().max()) == 0.0, \
+        "weight decay held off"
     images, labels = toy_batch(np.random.default_rng(5), [2], 1)
     predicted = ChildModel(resumed.model, resumed.state.labels, (64, 48)).probabilities(images[0]).argmax(axis=0)
     assert (predicted[labels[0] == 2] == 4).mean() > 0.5

@@ -351,7 +351,7 @@ def test_while_a_checkpoint_is_written_the_trainer_names_the_last_one_written(ro
     assert (status.model_version, Path(status.checkpoint_path).name) == (2, "child_000002.pt")
 
 
-def test_an_item_forgotten_while_the_trainer_was_down_is_out_of_the_child_it_resumes(ros, tmp_path):
+def test_items_forgotten_or_renamed_while_the_trainer_was_down_are_so_in_the_child_it_resumes(ros, tmp_path):
     store, checkpoints = tmp_path / "store", tmp_path / "checkpoints"
     fill_store(store)  # windex 1, crayons 2
     before = ChildTrainer(ChildConfig(train_size=(96, 72)), {1: "windex", 2: "crayons"},
@@ -364,15 +364,16 @@ def test_an_item_forgotten_while_the_trainer_was_down_is_out_of_the_child_it_res
         before.train_step(images, labels)
         before.save(checkpoints)
         assert opened.forget("crayons") == (2, 6)  # while no trainer runs
+        assert opened.rename("windex", "glass cleaner") == 1
     trainer = ros.add(small_trainer(ros.context, checkpoints, store, checkpoint_interval_s=3600.0))
     assert trainer.last_checkpoint_version == 1
-    assert wait_until(lambda: trainer.trainer.state.labels == {1: "windex"}, timeout=60)
+    assert wait_until(lambda: trainer.trainer.state.labels == {1: "glass_cleaner"}, timeout=60)
     assert trainer.trainer.state.forgotten_classes == {2} and len(trainer.mixer) == 6
     # a checkpoint without it is written at once, not at the next interval
     assert wait_until(lambda: trainer.last_checkpoint_version >= 2, timeout=60)
-    assert ChildModel.load(checkpoint_files(checkpoints)[-1]).labels == {1: "windex"}
+    assert ChildModel.load(checkpoint_files(checkpoints)[-1]).labels == {1: "glass_cleaner"}
     status = trainer._status_msg()
-    assert (list(status.class_ids), list(status.class_labels)) == ([1], ["windex"])
+    assert (list(status.class_ids), list(status.class_labels)) == ([1], ["glass_cleaner"])
 
 
 def test_a_stalled_camera_turns_stale_pauses_teaching_and_teaching_resumes(ros, tmp_path):

@@ -113,7 +113,7 @@ def test_bag_type_store_matches_the_built_interfaces():
     rosidl computed when building quickseg_msgs, or Jazzy tools would reject the bags."""
     share = Path(get_package_share_directory("quickseg_msgs")) / "msg"
     names = sorted(p.stem for p in share.glob("*.msg"))
-    assert names == ["AnnotatedImage", "ForgottenItems", "Instance", "InstanceArray", "TrainerStatus", "TrainingScene"]
+    assert names == ["AnnotatedImage", "Instance", "InstanceArray", "ItemTable", "TrainerStatus", "TrainingScene"]
     for name in names:
         hashes = json.loads((share / f"{name}.json").read_text())["type_hashes"]
         expected = next(h["hash_string"] for h in hashes if h["type_name"] == f"quickseg_msgs/msg/{name}")

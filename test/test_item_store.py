@@ -460,3 +460,26 @@ def test_a_forget_killed_after_its_commit_is_finished_by_the_next_opening(tmp_pa
         assert store.forgotten() == {1: "duct_tape"}
         assert all(not name.startswith("files/00001/") for name in store_files(tmp_path))
         assert [index_of(r) for r in store.load_all()] == [1, 2]
+
+
+def test_a_renamed_item_keeps_its_class_id_and_records_and_another_items_label_is_refused(tmp_path):
+    with ItemStore(tmp_path) as store, ItemStore(tmp_path) as reader:
+        for index in range(4):
+            store.add(make_record(index))
+        assert store.rename("crayons", "Crayon Box") == 2
+        assert reader.labels() == {1: "duct_tape", 2: "crayon_box", 3: "composition_book"}
+        assert [(r.label, index_of(r)) for r in reader.load_class(2)] == [("crayon_box", 1)]
+        with pytest.raises(LabelError, match=r"'duct_tape' is already an item \(class 1\)"):
+            store.rename("crayon_box", "duct tape")
+        with pytest.raises(LabelError, match="'crayon_box' has that label already"):
+            store.rename("crayon_box", "crayon_box")
+        with pytest.raises(KeyError, match="no item 'crayons'"):
+            store.rename("crayons", "anything")
+        with pytest.raises(LabelError, match="path-like"):
+            store.rename("crayon_box", "../x")
+        # the old name is free again: a new class
+        assert store.class_id_for("crayons") == 4
+        assert store.add(make_record(8, label="crayon_box")).class_id == 2
+    with ItemStore(tmp_path) as store:
+        assert store.labels() == {1: "duct_tape", 2: "crayon_box", 3: "composition_book", 4: "crayons"}
+        assert store.count_by_class() == {1: 2, 2: 2, 3: 1, 4: 0}

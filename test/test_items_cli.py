@@ -21,8 +21,11 @@ def test_the_item_table_has_a_line_per_item_in_class_order():
 
 
 def test_a_missing_label_is_a_usage_error_and_no_annotator_is_said_plainly():
-    usage = subprocess.run([str(BIN / "quickseg_items"), "forget"], capture_output=True, text=True, timeout=60)
-    assert usage.returncode == 2 and "forget needs the item's label" in usage.stderr
+    for words, reason in ((["forget"], "forget needs the item's label"),
+                          (["rename", "windx"], "rename needs the item's label and its new one"),
+                          (["forget", "a", "b"], "forget takes one label"), (["list", "a"], "list takes no label")):
+        usage = subprocess.run([str(BIN / "quickseg_items"), *words], capture_output=True, text=True, timeout=60)
+        assert usage.returncode == 2 and reason in usage.stderr, (words, usage.stderr)
     # a namespace no annotator runs in
     alone = subprocess.run([str(BIN / "quickseg_items"), "list", "--timeout", "1", "--ros-args", "-r",
                             "__ns:=/no_cell_here"], capture_output=True, text=True, timeout=60)

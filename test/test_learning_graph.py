@@ -23,8 +23,8 @@ from std_msgs.msg import UInt32
 
 from conftest import RosGraph, call_service, wait_until
 from learning_scenes import scene_image, write_mini_recording
-from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainerStatus
-from quickseg_msgs.srv import DetectInstances, ForgetItem, ListItems, TeachItem
+from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainerStatus
+from quickseg_msgs.srv import DetectInstances, ForgetItem, ListItems, RenameItem, TeachItem
 from quickseg_ros.child import ChildModel, checkpoint_files
 from quickseg_ros.fusion import box_iou
 from quickseg_ros.image_conversion import array_to_image_msg, image_msg_to_array
@@ -276,11 +276,40 @@ def test_an_item_forgotten_is_out_of_the_store_the_bank_the_child_and_the_answer
     busy = call_service(forget, ForgetItem.Request(label="crayons"))
     assert (busy.success, busy.message) == (False, "'crayons' is being taught: stop teaching it first")
     assert call_service(cell.teach, TeachItem.Request(label="crayons", start=False)).success
-    # a node that starts later learns what was forgotten (transient-local)
+    # a node that starts later has the item table, what was forgotten included (transient-local)
     late = []
-    cell.ros.node("late_planner").create_subscription(ForgottenItems, "/forgotten_items", late.append, latched_qos())
+    cell.ros.node("late_planner").create_subscription(ItemTable, "/items", late.append, latched_qos())
     assert wait_until(lambda: late, timeout=10)
-    assert (list(late[-1].class_ids), list(late[-1].labels)) == ([3], ["crayons"])
+    assert (list(late[-1].class_ids), list(late[-1].labels)) == ([1, 2, 4], [*ITEMS[:2], "crayons"])
+    assert (list(late[-1].forgotten_class_ids), list(late[-1].forgotten_labels)) == ([3], ["crayons"])
+
+
+def test_an_item_renamed_keeps_its_class_and_what_was_learnt_and_is_answered_under_its_new_name(cell):
+    rename = cell.client.create_client(RenameItem, "/rename_item")
+    taken = call_service(rename, RenameItem.Request(label="windex", new_label="Composition Book"))
+    assert (taken.success, taken.message) == (False, "refused label: 'composition_book' is already an item (class 1)")
+    image, _ = scene_image(["windex"])
+    with cell.lock:
+        version_before = cell.checkpoint_msgs[-1].model_version
+    reply = call_service(rename, RenameItem.Request(label="windex", new_label="Glass Cleaner"))
+    assert (reply.success, reply.class_id) == (True, 2), reply.message
+    # the server answers under the new name at once, from the same child
+    assert wait_until(lambda: cell.server.model.child.labels.get(2) == "glass_cleaner", timeout=10)
+    answer = cell.request(image, targets=["Glass Cleaner", "windex"])
+    assert answer.success and "not learnt: windex" in answer.message
+    assert {i.label for i in answer.result.instances} <= {"glass_cleaner"}
+    assert wait_until(lambda: cell.checkpoint_msgs[-1].model_version > version_before
+                      and list(cell.checkpoint_msgs[-1].class_labels)[:2] == ["composition_book", "glass_cleaner"],
+                      timeout=60), cell.trainer_output()
+    assert "renamed 'windex' to 'glass_cleaner' (class 2)" in cell.trainer_output()
+    with ItemStore(cell.store_dir) as store:
+        assert store.labels()[2] == "glass_cleaner" and store.count_by_class()[2] > 0
+    # and back, from a shell: the tests below know it as windex
+    back = subprocess.run([str(BIN / "quickseg_items"), "rename", "glass_cleaner", "windex"], capture_output=True,
+                          text=True, timeout=60)
+    assert (back.returncode, back.stdout) == (0, "renamed 'glass_cleaner' (class 2) to 'windex'\n"), back.stderr
+    assert wait_until(lambda: list(cell.checkpoint_msgs[-1].class_labels)[:2] == ITEMS[:2], timeout=60)
+    assert wait_until(lambda: cell.server.model.child.labels.get(2) == "windex", timeout=10)
     listed = call_service(cell.list_items, ListItems.Request())
     assert list(listed.labels) == [*ITEMS[:2], "crayons"] and list(listed.class_ids) == [1, 2, 4]
 

@@ -8,10 +8,10 @@ Outputs: ``~/status`` (quickseg_msgs/TrainerStatus, 1 Hz), ``~/checkpoint`` (the
 transient-local: every new checkpoint is announced, and a late subscriber gets the newest),
 versioned checkpoints ``child_<version>.pt`` written atomically every ``checkpoint_interval_s``
 and on ``~/save_checkpoint`` (std_srvs/Trigger). On start it resumes from the newest checkpoint
-that loads (a damaged one is reported and skipped), with the same class table. An item
-forgotten (``forgotten_items``, and the store's list at start) leaves the class table, its
-images and queued scenes are dropped, its classifier row is silenced, and a checkpoint without
-it is written at the next step.
+that loads (a damaged one is reported and skipped), with the same class table. The cell's item
+table (``items``, and the store at start) renames classes and forgets items: a forgotten item
+leaves the class table, its images and queued scenes are dropped, its classifier row is
+silenced; either way a checkpoint with the new table is written at the next step.
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import UInt32
 from std_srvs.srv import Trigger
 
-from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainerStatus, TrainingScene
+from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainerStatus, TrainingScene
 
 from ..child import (FIXED_BY_CHECKPOINT, ChildConfig, ChildModel, ChildTrainer, checkpoint_files,
                      learning_rate_doubt, shipped_start)
@@ -195,16 +195,15 @@ class ChildTrainerNode(Node):
         # forgotten items: every id known forgotten, and those the training loop has yet to take
         self._forgotten: set[int] = set(self.trainer.state.forgotten_classes)
         self._forget_pending: dict[int, str] = {}
-        if self.store is not None:
-            self._note_forgotten(self.store.forgotten())  # a checkpoint from before the forget
+        if self.store is not None:  # a checkpoint from before a forget or a rename
+            self._note_item_table(self.store.labels(), self.store.forgotten())
 
         inputs = ReentrantCallbackGroup()
         self.create_subscription(TrainingScene, "training_scenes", self._on_scene, reliable_qos(10),
                                  callback_group=inputs)
         self.create_subscription(AnnotatedImage, "annotated_images", self._on_annotated, reliable_qos(50),
                                  callback_group=inputs)
-        self.create_subscription(ForgottenItems, "forgotten_items", self._on_forgotten, latched_qos(),
-                                 callback_group=inputs)
+        self.create_subscription(ItemTable, "items", self._on_item_table, latched_qos(), callback_group=inputs)
         self.status_pub = self.create_publisher(TrainerStatus, "~/status", reliable_qos(10))
         self.checkpoint_pub = self.create_publisher(TrainerStatus, "~/checkpoint", latched_qos())
         self.credit_pub = self.create_publisher(UInt32, "~/scene_queue_free", reliable_qos(10))
@@ -276,13 +275,15 @@ class ChildTrainerNode(Node):
         self._add_single(record_key(msg.camera, stamp_seconds(msg.header.stamp)), int(msg.class_id), msg.label,
                          image, mask)
 
-    def _on_forgotten(self, msg: ForgottenItems) -> None:
-        self._note_forgotten(dict(zip((int(c) for c in msg.class_ids), msg.labels)))
+    def _on_item_table(self, msg: ItemTable) -> None:
+        self._note_item_table(dict(zip((int(c) for c in msg.class_ids), msg.labels)),
+                              dict(zip((int(c) for c in msg.forgotten_class_ids), msg.forgotten_labels)))
 
-    def _note_forgotten(self, forgotten: dict[int, str]) -> None:
-        """Drop what is queued of newly forgotten items; the training loop forgets them in the
-        network between two steps (_take_forgotten)."""
+    def _note_item_table(self, labels: dict[int, str], forgotten: dict[int, str]) -> None:
+        """Take renames, and drop what is queued of newly forgotten items; the training loop
+        changes the network's table between two steps (_take_item_changes)."""
         with self._lock:
+            self._labels.update({c: label for c, label in labels.items() if c in self._labels})
             new = {c: label for c, label in forgotten.items() if c not in self._forgotten}
             if not new:
                 return
@@ -299,15 +300,24 @@ class ChildTrainerNode(Node):
         self.get_logger().info(f"forgetting item(s) {', '.join(new.values())}: {removed} single-item image(s) "
                                "dropped")
 
-    def _take_forgotten(self) -> None:
+    def _take_item_changes(self) -> dict[int, str]:
+        """Forget what was forgotten and rename what was renamed, in the network's table; returns
+        the node's class table, which the network's now agrees with."""
         with self._lock:
             pending, self._forget_pending = self._forget_pending, {}
+            labels = dict(self._labels)
         known = self.trainer.forget_classes(pending)
+        old = dict(self.trainer.state.labels)
+        renamed = self.trainer.rename_classes(labels)  # one snapshot with set_labels' below: no clash
+        if renamed:
+            self.get_logger().info("renamed " + ", ".join(f"'{old[c]}' to '{labels[c]}' (class {c})" for c in renamed))
         if known:
             self.get_logger().info(f"forgot item(s) {', '.join(pending[c] for c in known)}: out of the class "
                                    "table, a checkpoint without them follows")
+        if renamed or known:
             with self._lock:
-                self._save_requests += 1  # the server takes them out already; the next checkpoint agrees
+                self._save_requests += 1  # the server has the new table already; the next checkpoint agrees
+        return labels
 
     def _load_store(self) -> None:
         if self.store is None:
@@ -361,13 +371,11 @@ class ChildTrainerNode(Node):
         self._publish_credit()
         while not self._stop.is_set() and self.context.ok():
             self._take_new_settings()
-            self._take_forgotten()
+            labels = self._take_item_changes()
             if len(self.mixer) == 0:
                 self._stop.wait(0.2)
                 continue
             try:
-                with self._lock:
-                    labels = dict(self._labels)
                 if set(labels) - set(self.trainer.state.labels):
                     new = self.trainer.set_labels(labels)
                     self.get_logger().info(f"learning new item(s): {', '.join(labels[c] for c in new)}")

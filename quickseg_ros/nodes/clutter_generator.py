@@ -8,7 +8,7 @@ runs in worker processes (quickseg_ros.clutter.ClutterWorkers). Scenes go out on
 ``training_scenes`` at most at ``rate_hz`` and only while the trainer has room for them: it
 publishes the free slots of its scene queue on ``child_trainer/scene_queue_free`` and this
 node never sends more than that (back-pressure: a slow trainer is not flooded). An item
-forgotten (``forgotten_items``, or seen forgotten in the store) leaves the bank at once, and a
+forgotten (the item table on ``items``, or the store's list) leaves the bank at once, and a
 scene made before that still holds it is not sent.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import UInt32
 
-from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainingScene
+from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainingScene
 
 from ..clutter import ClutterConfig, ClutterWorkers, ItemView
 from ..image_conversion import ImageConversionError
@@ -109,7 +109,7 @@ class ClutterGenerator(Node):
         self.scene_pub = self.create_publisher(TrainingScene, "training_scenes", reliable_qos(10))
         self.create_subscription(AnnotatedImage, "annotated_images", self._on_annotated, reliable_qos(50))
         self.create_subscription(UInt32, "child_trainer/scene_queue_free", self._on_credit, reliable_qos(10))
-        self.create_subscription(ForgottenItems, "forgotten_items", self._on_forgotten, latched_qos())
+        self.create_subscription(ItemTable, "items", self._on_item_table, latched_qos())
         self._forget(self.store.forgotten())
         self.create_timer(1.0 / self.rate_hz, self._publish_scene, callback_group=MutuallyExclusiveCallbackGroup())
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
@@ -129,8 +129,8 @@ class ClutterGenerator(Node):
         if held:
             self.get_logger().info(f"forgot item(s) {', '.join(forgotten[c] for c in held)}: out of the bank")
 
-    def _on_forgotten(self, msg: ForgottenItems) -> None:
-        self._forget(dict(zip((int(c) for c in msg.class_ids), msg.labels)))
+    def _on_item_table(self, msg: ItemTable) -> None:
+        self._forget(dict(zip((int(c) for c in msg.forgotten_class_ids), msg.forgotten_labels)))
 
     def _add_view(self, key, class_id: int, image, mask) -> None:
         with self._lock:

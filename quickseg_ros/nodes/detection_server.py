@@ -13,8 +13,9 @@ model it started with and none waits for a load. Only the announced file's name 
 looked up in this server's ``checkpoint_dir``: a string from the graph never opens a file
 elsewhere, and a trainer writing to another folder is said at its first checkpoint, not after
 a restart. Requests run in a reentrant callback group: several clients are served at once.
-An item forgotten (``forgotten_items``) is out of every answer from then on: the model served
-is swapped for the same one with that class taken out, and so is every checkpoint loaded later.
+The cell's item table (``items``) is applied to the model served at once, and to every
+checkpoint loaded later: a renamed item is reported under its new label, a forgotten one is
+out of every answer (its class's probability 0).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
-from quickseg_msgs.msg import ForgottenItems, InstanceArray, TrainerStatus
+from quickseg_msgs.msg import InstanceArray, ItemTable, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
 
 from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors,
@@ -142,8 +143,8 @@ class DetectionServer(Node):
         self._pending: Optional[tuple[Path, str, int]] = None  # the file here, the path and version announced
         self._warmed_up = False
         self._load_wanted = threading.Event()
-        self._forgotten: frozenset = frozenset()
-        self._swap_lock = threading.Lock()  # the loader and the forgetting both swap models
+        self._item_table: Optional[tuple[dict[int, str], frozenset]] = None  # (labels, forgotten ids)
+        self._swap_lock = threading.Lock()  # the loader and the item table both swap models
         self._old_model_freed = threading.Event()
         self._stop = threading.Event()
 
@@ -154,7 +155,7 @@ class DetectionServer(Node):
         self.create_service(DetectInstances, "detect_instances", self._detect, callback_group=requests)
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos(),
                                  callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_subscription(ForgottenItems, "forgotten_items", self._on_forgotten, latched_qos(),
+        self.create_subscription(ItemTable, "items", self._on_item_table, latched_qos(),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         if self.camera:
             self.create_subscription(Image, f"{self.camera}/image_raw", self._on_frame, qos_profile_sensor_data,
@@ -196,10 +197,10 @@ class DetectionServer(Node):
         return True
 
     def _serve(self, child: ChildModel, path: Path) -> ChildModel:
-        """Swap in ``child``, the forgotten items taken out of it; returns what is served. Called
-        under _swap_lock."""
-        if not self._forgotten.isdisjoint(child.labels):
-            child = child.without_classes(self._forgotten)
+        """Swap in ``child`` as the item table has its classes (renamed, forgotten); returns what
+        is served. Called under _swap_lock."""
+        if self._item_table is not None:
+            child = child.with_item_table(*self._item_table)
         loaded = LoadedModel(child, self._detector_for, path)
         if not self._warmed_up:
             # before serving, or the first requests would pay for preparing the networks' input
@@ -213,17 +214,23 @@ class DetectionServer(Node):
             del previous
         return child
 
-    def _on_forgotten(self, msg: ForgottenItems) -> None:
-        forgotten = dict(zip((int(c) for c in msg.class_ids), msg.labels))
+    def _on_item_table(self, msg: ItemTable) -> None:
+        labels = dict(zip((int(c) for c in msg.class_ids), msg.labels))
+        forgotten = frozenset(int(c) for c in msg.forgotten_class_ids)
         with self._swap_lock:
-            self._forgotten = frozenset(forgotten)
+            self._item_table = (labels, forgotten)
             current = self.model
-            if current is None or self._forgotten.isdisjoint(current.child.labels):
+            if current is None:
                 return
-            served = [label for c, label in current.child.labels.items() if c in self._forgotten]
-            self._serve(current.child, current.path)
-        self.get_logger().info(f"forgot item(s) {', '.join(served)}: no longer reported (child version "
-                               f"{current.version})")
+            before, wanted = current.child, current.child.with_item_table(labels, forgotten)
+            if (wanted.labels, wanted.forgotten) == (before.labels, before.forgotten):
+                return  # a new item's turn: nothing the served model knows changed
+            after = self._serve(current.child, current.path).labels
+            before = before.labels
+        changes = [f"'{label}' forgotten" if c not in after else f"'{label}' renamed '{after[c]}'"
+                   for c, label in before.items() if after.get(c) != label]
+        if changes:
+            self.get_logger().info(f"item table: {', '.join(changes)} (child version {current.version})")
 
     def _detector_for(self, child: ChildModel) -> InstanceDetector:
         # the detector works at the child's input size and brings labels back to the image's

@@ -4,6 +4,7 @@
     quickseg_items list                 class ids, labels, stored images, learnt by the child
     quickseg_items teach "Duct Tape"    start teaching an item (then turn the platform)
     quickseg_items stop                 stop teaching
+    quickseg_items rename windx windex  give an item another name (a typo); what was learnt stays
     quickseg_items forget duct_tape     delete an item taught wrongly; its id is never given again
     quickseg_items review duct_tape     a PNG of every stored view of it, its mask and box drawn
                                         (from the item store itself: no annotator needed)
@@ -19,7 +20,7 @@ from pathlib import Path
 import rclpy
 from rclpy.utilities import remove_ros_args
 
-from quickseg_msgs.srv import ForgetItem, ListItems, TeachItem
+from quickseg_msgs.srv import ForgetItem, ListItems, RenameItem, TeachItem
 
 from ..paths import data_home
 from ..ros_helpers import prepare_dds
@@ -73,8 +74,9 @@ def main(args=None) -> None:
     argv = sys.argv[1:] if args is None else list(args)
     parser = argparse.ArgumentParser(prog="quickseg_items", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=("list", "teach", "stop", "forget", "review"))
-    parser.add_argument("label", nargs="?", default="", help="the item's name (teach, forget, review)")
+    parser.add_argument("command", choices=("list", "teach", "stop", "rename", "forget", "review"))
+    parser.add_argument("label", nargs="?", default="", help="the item's name (teach, rename, forget, review)")
+    parser.add_argument("new_label", nargs="?", default="", help="rename: its new name")
     parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
                         help="how long to wait for the annotator's services (default 10 s)")
     parser.add_argument("--store", type=Path, default=None, metavar="DIR",
@@ -82,19 +84,24 @@ def main(args=None) -> None:
     parser.add_argument("-o", "--output", type=Path, default=None, metavar="PNG",
                         help="review: the picture to write (default review_<label>.png here)")
     options = parser.parse_args(remove_ros_args(["quickseg_items"] + argv)[1:])
-    if options.command in ("teach", "forget", "review") and not options.label:
+    if options.command in ("teach", "rename", "forget", "review") and not options.label:
         parser.error(f"{options.command} needs the item's label")
-    if options.command == "review":
-        sys.exit(review(options.label, options.store or data_home() / "store", options.output))
     if options.command == "list" and options.label:
         parser.error("list takes no label")
+    if (options.command == "rename") != bool(options.new_label):
+        parser.error("rename needs the item's label and its new one" if options.command == "rename"
+                     else f"{options.command} takes one label")
+    if options.command == "review":
+        sys.exit(review(options.label, options.store or data_home() / "store", options.output))
     service, request = {
         "list": (ListItems, ListItems.Request()),
         "teach": (TeachItem, TeachItem.Request(label=options.label, start=True)),
         "stop": (TeachItem, TeachItem.Request(label=options.label, start=False)),
+        "rename": (RenameItem, RenameItem.Request(label=options.label, new_label=options.new_label)),
         "forget": (ForgetItem, ForgetItem.Request(label=options.label)),
     }[options.command]
-    name = {ListItems: "list_items", TeachItem: "teach_item", ForgetItem: "forget_item"}[service]
+    name = {ListItems: "list_items", TeachItem: "teach_item", RenameItem: "rename_item",
+            ForgetItem: "forget_item"}[service]
     prepare_dds()
     rclpy.init(args=["quickseg_items"] + argv)
     node = rclpy.create_node("quickseg_items")

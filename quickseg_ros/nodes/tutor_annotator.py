@@ -5,8 +5,9 @@ every frame of the cameras is annotated by the tutor (frames of the five cameras
 one call), fused, gated, stored in the item store and published on ``annotated_images``.
 Rejected frames are counted by reason. ``list_items`` answers from the store, which is the
 truth: class ids, images and the label being taught survive a restart. ``forget_item``
-(quickseg_msgs/ForgetItem) deletes an item taught wrongly from the store and publishes every
-forgotten item on ``forgotten_items`` (transient-local), for the generator, trainer and server.
+(quickseg_msgs/ForgetItem) deletes an item taught wrongly from the store, ``rename_item``
+(RenameItem) gives one another name; the store's whole item table, forgotten items included,
+goes out on ``items`` (ItemTable, transient-local) for the generator, trainer and server.
 
 Threading: camera callbacks only queue frames (bounded, oldest dropped and counted); one
 worker thread runs the tutor, so a slow tutor never blocks the executor or the services.
@@ -25,8 +26,8 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallb
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 
-from quickseg_msgs.msg import AnnotatedImage, ForgottenItems, TrainerStatus
-from quickseg_msgs.srv import ForgetItem, ListItems, TeachItem
+from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainerStatus
+from quickseg_msgs.srv import ForgetItem, ListItems, RenameItem, TeachItem
 
 from ..annotator import MASK_THRESHOLD, Annotator
 from ..fusion import GateConfig
@@ -116,12 +117,13 @@ class TutorAnnotator(Node):
                                              frame_qos, callback_group=frames)
             for camera in self.cameras}
         self.annotated_pub = self.create_publisher(AnnotatedImage, "annotated_images", reliable_qos(50))
-        self.forgotten_pub = self.create_publisher(ForgottenItems, "forgotten_items", latched_qos())
-        self._publish_forgotten()
+        self.items_pub = self.create_publisher(ItemTable, "items", latched_qos())
+        self._publish_items()
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(TeachItem, "teach_item", self._teach_item, callback_group=services)
         self.create_service(ListItems, "list_items", self._list_items, callback_group=services)
         self.create_service(ForgetItem, "forget_item", self._forget_item, callback_group=services)
+        self.create_service(RenameItem, "rename_item", self._rename_item, callback_group=services)
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos())
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
@@ -145,6 +147,12 @@ class TutorAnnotator(Node):
         except (OSError, ValueError, LabelError, AttributeError) as error:
             self.get_logger().warning(f"ignoring unreadable {path}: {error}")
 
+    def _save_teaching_logged(self) -> None:
+        try:
+            self._save_teaching()
+        except OSError as error:
+            self.get_logger().error(f"cannot save the teaching state: {error}")
+
     def _save_teaching(self) -> None:
         path = self.store_dir / TEACHING_FILE
         tmp = path.with_suffix(".json.tmp")
@@ -165,10 +173,13 @@ class TutorAnnotator(Node):
             current = self.teaching
         if request.start:
             try:
+                is_new = label not in self.store.labels().values()
                 class_id = self.store.class_id_for(label)
             except (StoreError, LabelError) as error:
                 response.success, response.message = False, str(error)
                 return response
+            if is_new:
+                self._publish_items()
             with self._lock:
                 self.teaching = (label, class_id)
             note = f" (stopped '{current[0]}')" if current and current[0] != label else ""
@@ -184,10 +195,7 @@ class TutorAnnotator(Node):
             with self._lock:
                 self.teaching = None
             response.message = f"stopped teaching '{label}'"
-        try:
-            self._save_teaching()
-        except OSError as error:
-            self.get_logger().error(f"cannot save the teaching state: {error}")
+        self._save_teaching_logged()
         response.success, response.class_id = True, class_id
         response.images_collected = self.store.count_by_class().get(class_id, 0)
         self.get_logger().info(response.message)
@@ -222,18 +230,45 @@ class TutorAnnotator(Node):
         except StoreError as error:
             response.success, response.message = False, str(error)
             return response
-        self._publish_forgotten()
+        self._publish_items()
         response.success, response.class_id, response.images_removed = True, class_id, removed
         response.message = (f"forgot '{label}' (class {class_id}): {removed} stored image(s) deleted; "
                             "teaching it again makes a new class")
         self.get_logger().info(response.message)
         return response
 
-    def _publish_forgotten(self) -> None:
-        forgotten = self.store.forgotten()
-        msg = ForgottenItems(class_ids=list(forgotten), labels=list(forgotten.values()))
+    def _rename_item(self, request, response):
+        response.class_id = 0
+        try:
+            label, new_label = normalise_label(request.label), normalise_label(request.new_label)
+            class_id = self.store.rename(label, new_label)
+        except LabelError as error:
+            response.success, response.message = False, f"refused label: {error}"
+            return response
+        except KeyError as error:
+            response.success, response.message = False, error.args[0]
+            return response
+        except StoreError as error:
+            response.success, response.message = False, str(error)
+            return response
+        with self._lock:
+            renaming_taught = self.teaching is not None and self.teaching[1] == class_id
+            if renaming_taught:  # its next frames are stored under the new name
+                self.teaching = (new_label, class_id)
+        if renaming_taught:
+            self._save_teaching_logged()
+        self._publish_items()
+        response.success, response.class_id = True, class_id
+        response.message = f"renamed '{label}' (class {class_id}) to '{new_label}'"
+        self.get_logger().info(response.message)
+        return response
+
+    def _publish_items(self) -> None:
+        labels, forgotten = self.store.labels(), self.store.forgotten()
+        msg = ItemTable(class_ids=list(labels), labels=list(labels.values()),
+                        forgotten_class_ids=list(forgotten), forgotten_labels=list(forgotten.values()))
         msg.header.stamp = self.get_clock().now().to_msg()
-        self.forgotten_pub.publish(msg)
+        self.items_pub.publish(msg)
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
         self._learnt = set(int(c) for c in msg.class_ids)
@@ -302,10 +337,12 @@ class TutorAnnotator(Node):
         self.annotate_rate.tick(len(frames))
         with self._lock:
             self.counts["annotated"] += len(frames)
+        current = self.store.labels()  # a frame queued before its item was renamed goes under the new name
         for (camera, msg, (label, class_id), image), annotation in zip(frames, annotations):
             if not annotation.accepted:
                 self._reject(annotation.rejection.split(":")[0])
                 continue
+            label = current.get(class_id, label)
             fused = annotation.fused
             record = AnnotatedRecord(image=image, mask=fused.mask, mask_box=fused.mask_box,
                                      tutor_box=fused.tutor_box or (0, 0, 0, 0), final_box=fused.final_box,
@@ -314,9 +351,9 @@ class TutorAnnotator(Node):
                                      box_score=annotation.box_score, class_id=class_id)
             try:
                 record = self.store.add(record)
-            except RecordError as error:  # its item was forgotten while the frame waited
+            except RecordError as error:  # its item was forgotten (or renamed) while the frame waited
                 self.get_logger().warning(f"not storing a '{label}' image: {error}", throttle_duration_sec=5.0)
-                self._reject("item forgotten")
+                self._reject("item forgotten or renamed meanwhile")
                 continue
             except (StoreError, OSError) as error:
                 self.get_logger().error(f"cannot store a '{label}' image: {error}", throttle_duration_sec=5.0)
