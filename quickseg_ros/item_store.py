@@ -281,18 +281,22 @@ class ItemStore:
         label, new_label = normalise_label(label), normalise_label(new_label)
         try:
             with self._write_transaction():
-                row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
-                if row is None:
-                    known = [name for (name,) in self._db.execute("SELECT label FROM classes ORDER BY id")]
-                    raise KeyError(f"no item '{label}' (items: {', '.join(known) or 'none'})")
+                class_id = self._taught_class_locked(label)
                 taken = self._db.execute("SELECT id FROM classes WHERE label=?", (new_label,)).fetchone()
                 if taken:
-                    raise LabelError(f"'{new_label}' is already an item (class {taken[0]})" if taken[0] != row[0]
+                    raise LabelError(f"'{new_label}' is already an item (class {taken[0]})" if taken[0] != class_id
                                      else f"'{label}' has that label already")
-                self._db.execute("UPDATE classes SET label=? WHERE id=?", (new_label, row[0]))
+                self._db.execute("UPDATE classes SET label=? WHERE id=?", (new_label, class_id))
         except sqlite3.Error as error:
             raise _store_error(error, self.db_path) from error
-        _log.info("item store %s: renamed '%s' (class %d) to '%s'", self.root, label, row[0], new_label)
+        _log.info("item store %s: renamed '%s' (class %d) to '%s'", self.root, label, class_id, new_label)
+        return class_id
+
+    def _taught_class_locked(self, label: str) -> int:
+        row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
+        if row is None:
+            known = [name for (name,) in self._db.execute("SELECT label FROM classes ORDER BY id")]
+            raise KeyError(f"no item '{label}' (items: {', '.join(known) or 'none'})")
         return row[0]
 
     def forget(self, label: str) -> tuple[int, int]:
@@ -306,11 +310,7 @@ class ItemStore:
         label = normalise_label(label)
         try:
             with self._write_transaction():
-                row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
-                if row is None:
-                    known = [name for (name,) in self._db.execute("SELECT label FROM classes ORDER BY id")]
-                    raise KeyError(f"no item '{label}' (items: {', '.join(known) or 'none'})")
-                class_id = row[0]
+                class_id = self._taught_class_locked(label)
                 record_ids = [r for (r,) in self._db.execute("SELECT id FROM records WHERE class_id=?", (class_id,))]
                 self._db.execute("DELETE FROM records WHERE class_id=?", (class_id,))
                 self._db.execute("DELETE FROM classes WHERE id=?", (class_id,))

@@ -222,13 +222,9 @@ class TutorAnnotator(Node):
         if teaching and teaching[0] == label:
             response.success, response.message = False, f"'{label}' is being taught: stop teaching it first"
             return response
-        try:
-            class_id, removed = self.store.forget(label)
-        except KeyError as error:
-            response.success, response.message = False, error.args[0]
-            return response
-        except StoreError as error:
-            response.success, response.message = False, str(error)
+        refusal, (class_id, removed) = _store_change(lambda: self.store.forget(label), (0, 0))
+        if refusal:
+            response.success, response.message = False, refusal
             return response
         self._publish_items()
         response.success, response.class_id, response.images_removed = True, class_id, removed
@@ -241,15 +237,12 @@ class TutorAnnotator(Node):
         response.class_id = 0
         try:
             label, new_label = normalise_label(request.label), normalise_label(request.new_label)
-            class_id = self.store.rename(label, new_label)
         except LabelError as error:
             response.success, response.message = False, f"refused label: {error}"
             return response
-        except KeyError as error:
-            response.success, response.message = False, error.args[0]
-            return response
-        except StoreError as error:
-            response.success, response.message = False, str(error)
+        refusal, class_id = _store_change(lambda: self.store.rename(label, new_label), 0)
+        if refusal:
+            response.success, response.message = False, refusal
             return response
         with self._lock:
             renaming_taught = self.teaching is not None and self.teaching[1] == class_id
@@ -406,6 +399,18 @@ class TutorAnnotator(Node):
             self._worker.join(timeout=10.0)
         self.store.close()
         return super().destroy_node()
+
+
+def _store_change(change, refused):
+    """(None, what ``change`` returns), or (the reason the store refused it, ``refused``)."""
+    try:
+        return None, change()
+    except LabelError as error:
+        return f"refused label: {error}", refused
+    except KeyError as error:
+        return error.args[0], refused
+    except StoreError as error:
+        return str(error), refused
 
 
 def main(args=None) -> None:
