@@ -60,6 +60,7 @@ bench: env
 	$(VENV)/bin/python bench/tutor_table3.py
 	$(VENV)/bin/python bench/child_learning.py
 	$(VENV)/bin/python bench/detection_speed.py
+	$(VENV)/bin/python bench/forget_item.py
 
 # Retrain the shipped tutor on `known` items only (about 45 minutes on 2 cores).
 DATA ?= ../shared/data

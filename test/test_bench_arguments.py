@@ -310,3 +310,26 @@ def test_an_item_left_out_is_not_counted_against_the_others():
     alone = semantic_scores([scene], lambda image: predicted, labels, left_out=("blue_box",))
     assert alone["per_item"] == plain["per_item"]
     assert alone["per_item_without_left_out"] == pytest.approx({"red_box": 100 * 16 / 20})
+
+
+def test_the_forgetting_bench_refuses_an_item_it_has_not_and_a_budget_too_small(capsys):
+    import forget_item
+
+    cases = [(["--after-images", "10"], "must be at least 100")]
+    if (child_learning.DATA / "rendered_dev" / "teach").is_dir():  # the item list is the dataset's
+        cases.append((["--item", "glue"], "--item must be one of the rendered items"))
+    for argv, reason in cases:
+        with pytest.raises(SystemExit) as stop:
+            forget_item.main(argv)
+        assert stop.value.code == 2 and reason in capsys.readouterr().err
+
+
+def test_the_forgetting_bench_reports_each_arm_in_a_row():
+    import forget_item
+
+    row = {"others_alone": 61.23, "others_all": 58.0, "forgotten_iou": 0.0,
+           "forgotten_pixels": {"background": 20.4, "other items": 79.6, "itself": 0.0}}
+    lines = forget_item.report_lines({"item": "windex", "date": "2026-12-24 03:23", "machine": "AMD EPYC",
+                                      "prefix_images": 10000, "after_images": 5000, "seed": 1,
+                                      "detection_size": [560, 416], "rows": {"at the forget": {"forgotten": row}}})
+    assert "| at the forget | forgotten | 61.2 | 58.0 | 0.0 | 20 / 80 / 0 |" in lines
