@@ -256,12 +256,12 @@ class ChildTrainerNode(Node):
         self._publish_credit()
 
     def _add_single(self, key, class_id: int, label: str, image, mask) -> None:
-        with self._lock:
+        with self._lock:  # under the lock that forgetting takes: an image of an item forgotten meanwhile stays out
             if key in self._seen or class_id in self._forgotten:
                 return
             self._seen.add(key)
             self._labels.setdefault(class_id, label)
-        self.mixer.add_single(image, mask, class_id)
+            self.mixer.add_single(image, mask, class_id)
 
     def _on_annotated(self, msg: AnnotatedImage) -> None:
         try:
@@ -296,7 +296,7 @@ class ChildTrainerNode(Node):
                 self.counts["scenes dropped (item forgotten)"] += len(pool) - len(kept)
                 pool.clear()
                 pool.extend(kept)
-        removed = self.mixer.remove_classes(new)
+            removed = self.mixer.remove_classes(new)
         self.get_logger().info(f"forgetting item(s) {', '.join(new.values())}: {removed} single-item image(s) "
                                "dropped")
 

@@ -124,8 +124,8 @@ class ClutterGenerator(Node):
             new = sorted(set(forgotten) - self._forgotten)
             self._forgotten.update(new)
             held = [c for c in new if self.views_by_class.pop(c, None)]
-        if new:
-            self.workers.forget_classes(new)
+            if new:
+                self.workers.forget_classes(new)
         if held:
             self.get_logger().info(f"forgot item(s) {', '.join(forgotten[c] for c in held)}: out of the bank")
 
@@ -141,8 +141,10 @@ class ClutterGenerator(Node):
         view = ItemView.from_annotation(class_id, image, mask, scale=min(1.0, self.config.size[0] / image.shape[1]))
         if view is None:
             return
-        self.workers.add_view(view)
-        with self._lock:
+        with self._lock:  # one order in the workers' inboxes: a view of an item forgotten meanwhile stays out
+            if class_id in self._forgotten:
+                return
+            self.workers.add_view(view)
             self.views_by_class[class_id] = self.views_by_class.get(class_id, 0) + 1
 
     def _poll_store(self) -> None:
