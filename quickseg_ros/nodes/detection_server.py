@@ -222,13 +222,12 @@ class DetectionServer(Node):
             current = self.model
             if current is None:
                 return
-            before, wanted = current.child, current.child.with_item_table(labels, forgotten)
-            if (wanted.labels, wanted.forgotten) == (before.labels, before.forgotten):
+            served, wanted = current.child, current.child.with_item_table(labels, forgotten)
+            if (wanted.labels, wanted.forgotten) == (served.labels, served.forgotten):
                 return  # a new item's turn: nothing the served model knows changed
-            after = self._serve(current.child, current.path).labels
-            before = before.labels
+            after = self._serve(served, current.path).labels
         changes = [f"'{label}' forgotten" if c not in after else f"'{label}' renamed '{after[c]}'"
-                   for c, label in before.items() if after.get(c) != label]
+                   for c, label in served.labels.items() if after.get(c) != label]
         if changes:
             self.get_logger().info(f"item table: {', '.join(changes)} (child version {current.version})")
 
