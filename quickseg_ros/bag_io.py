@@ -192,6 +192,11 @@ class BagWriter:
         self.close()
 
 
+def per_topic(counts: dict[str, int]) -> str:
+    """'topic: n, ...' in topic order ("" for none), as the bag tools print their counts."""
+    return ", ".join(f"{topic}: {n}" for topic, n in sorted(counts.items()))
+
+
 def unclosed_bag_hint(path: Path) -> str:
     """What to say of a bag folder that has its storage file but no metadata.yaml (its writer
     was killed), or "" for any other."""
@@ -412,4 +417,4 @@ def recover_main(argv=None) -> None:
         print(f"bag_recover: {error}", file=sys.stderr)
         sys.exit(2)
     print(f"bag_recover: {sum(counts.values())} messages into {output} "
-          f"({', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no topics'})")
+          f"({per_topic(counts) or 'no topics'})")

@@ -28,7 +28,7 @@ from rclpy.serialization import serialize_message
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CompressedImage, Image
 
-from ..bag_io import STORAGES, BagError, BagWriter
+from ..bag_io import STORAGES, BagError, BagWriter, per_topic
 from ..camera_sources import COMPRESSED_MSGTYPE, IMAGE_MSGTYPE
 from ..compressed_images import COMPRESSIONS, encode_compressed_image
 from ..image_conversion import ImageConversionError, image_msg_to_array
@@ -128,11 +128,9 @@ class BagRecorder(Node):
                 self.get_logger().error(str(error), throttle_duration_sec=10.0)
 
     def _report(self) -> None:
-        counts = ", ".join(f"{t}: {n}" for t, n in sorted(self.writer.counts.items())) or "nothing yet"
+        counts = per_topic(self.writer.counts) or "nothing yet"
         missing = sorted(self.wanted - set(self._recorded_topics))
-        left_out = ", ".join(f"{t}: {n}" for t, n in sorted(self.left_out.items()))
-        failed = ", ".join(f"{t}: {n}" for t, n in sorted(self.write_failures.items()))
-        lost = ", ".join(f"{t}: {n}" for t, n in sorted(self.writer.lost.items()))
+        left_out, failed, lost = per_topic(self.left_out), per_topic(self.write_failures), per_topic(self.writer.lost)
         self.get_logger().info(f"recorded {counts}" + (f"; waiting for {', '.join(missing)}" if missing else "")
                                + (f"; frames left out (malformed) {left_out}" if left_out else "")
                                + (f"; not written (write failed) {failed}" if failed else "")
@@ -188,19 +186,19 @@ def main(args=None) -> None:
     left_out, failed, lost = node.left_out, node.write_failures, node.writer.lost
     node.destroy_node()
     rclpy.try_shutdown()
-    for what, per_topic in (("could not be written", failed), ("were written, then lost with a failed write", lost)):
-        if per_topic:
-            print(f"bag_record: {sum(per_topic.values())} messages {what} (see the log): "
-                  f"{', '.join(f'{t}: {n}' for t, n in sorted(per_topic.items()))}", file=sys.stderr)
+    for what, by_topic in (("could not be written", failed), ("were written, then lost with a failed write", lost)):
+        if by_topic:
+            print(f"bag_record: {sum(by_topic.values())} messages {what} (see the log): "
+                  f"{per_topic(by_topic)}", file=sys.stderr)
     if unfinished is not None:
         # at least: the chunk being written when the disk filled may have reached it whole
         print(f"bag_record: at least {sum(counts.values())} messages are on disk in {options.output}; "
               f"{unfinished}", file=sys.stderr)
         sys.exit(1)
     print(f"bag_record: wrote {sum(counts.values())} messages to {options.output} "
-          f"({', '.join(f'{t}: {n}' for t, n in sorted(counts.items())) or 'no topics'})"
+          f"({per_topic(counts) or 'no topics'})"
           + (f"; left out {sum(left_out.values())} malformed frames "
-             f"({', '.join(f'{t}: {n}' for t, n in sorted(left_out.items()))})" if left_out else ""))
+             f"({per_topic(left_out)})" if left_out else ""))
 
 
 if __name__ == "__main__":
