@@ -489,6 +489,11 @@ class ChildTrainer:
         for network in [self.model] + ([self._averaged] if self._averaged is not None else []):
             network.classifier.weight[rows] = 0
             network.classifier.bias[rows] = SILENCED_BIAS
+        self._clear_moments(rows)
+
+    @torch.no_grad()
+    def _clear_moments(self, rows: torch.Tensor) -> None:
+        """The optimiser's state of these classifier rows to 0 (SGD's momentum, Adam's moments)."""
         for param in (self.model.classifier.weight, self.model.classifier.bias):
             for buffer in self.optimizer.state.get(param, {}).values():
                 if torch.is_tensor(buffer) and buffer.shape == param.shape:
@@ -616,10 +621,7 @@ class ChildTrainer:
         if self._averaged is not None:  # the average takes the fitted rows as they are
             self._averaged.classifier.weight[index] = classifier.weight[index]
             self._averaged.classifier.bias[index] = classifier.bias[index]
-        for param in (classifier.weight, classifier.bias):  # the rows' old momenta pointed elsewhere
-            for buffer in self.optimizer.state.get(param, {}).values():  # SGD's momentum, Adam's moments
-                if torch.is_tensor(buffer) and buffer.shape == param.shape:
-                    buffer[index] = 0
+        self._clear_moments(index)  # the rows' old momenta pointed elsewhere
         self.state.fitted_classes.update(rows)
         return rows
 

@@ -292,6 +292,13 @@ class ItemStore:
         _log.info("item store %s: renamed '%s' (class %d) to '%s'", self.root, label, class_id, new_label)
         return class_id
 
+    def taught_class(self, label: str) -> int:
+        """The class id of a taught item; KeyError naming the items there are for a label the
+        store has no class for (LabelError for a bad one)."""
+        label = normalise_label(label)
+        with self._lock:
+            return self._taught_class_locked(label)
+
     def _taught_class_locked(self, label: str) -> int:
         row = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
         if row is None:

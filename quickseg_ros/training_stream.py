@@ -21,8 +21,7 @@ class BatchMixer:
         self.pattern = [True] * singles_per_scenes[0] + [False] * singles_per_scenes[1]
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
-        self._singles: list[tuple[np.ndarray, np.ndarray]] = []
-        self._single_classes: list[int] = []  # parallel to _singles
+        self._singles: list[tuple[np.ndarray, np.ndarray, int]] = []  # image, labels, class id
         self._slot = 0
 
     def add_single(self, image: np.ndarray, mask: np.ndarray, class_id: int) -> None:
@@ -32,17 +31,14 @@ class BatchMixer:
         labels = np.where(cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST) > 0,
                           class_id, 0).astype(np.uint16)
         with self._lock:
-            self._singles.append((image, labels))
-            self._single_classes.append(int(class_id))
+            self._singles.append((image, labels, int(class_id)))
 
     def remove_classes(self, class_ids) -> int:
         """Forgotten items: their single-item images leave the mix. Returns how many left."""
         gone = {int(c) for c in class_ids}
         with self._lock:
-            kept = [k for k, c in enumerate(self._single_classes) if c not in gone]
-            removed = len(self._singles) - len(kept)
-            self._singles = [self._singles[k] for k in kept]
-            self._single_classes = [self._single_classes[k] for k in kept]
+            kept = [single for single in self._singles if single[2] not in gone]
+            removed, self._singles = len(self._singles) - len(kept), kept
         return removed
 
     def __len__(self) -> int:
@@ -55,7 +51,7 @@ class BatchMixer:
         with self._lock:
             if not self._singles:
                 raise LookupError("no single-item image yet")
-            image, labels = self._singles[self._rng.integers(len(self._singles))]
+            image, labels, _ = self._singles[self._rng.integers(len(self._singles))]
         return Scene(image, labels, labels, 0)
 
     def batch(self, size: int, next_scene: Callable[[], Scene]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -72,7 +68,7 @@ class BatchMixer:
                 self._slot += 1
                 pick = self._singles[self._rng.integers(len(self._singles))] if want_single else None
             if pick is not None:
-                image, label = pick
+                image, label, _ = pick
                 if self._rng.random() < 0.5:  # mirror: the cheapest augmentation that still helps
                     image, label = image[:, ::-1], label[:, ::-1]
                 singles += 1

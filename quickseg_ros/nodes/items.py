@@ -53,16 +53,17 @@ def review(label: str, store_dir: Path, output: Path | None) -> int:
         print(f"quickseg_items: no item store in '{store_dir}' (--store names it)", file=sys.stderr)
         return 2
     with ItemStore(store_dir) as store:
-        ids = {name: class_id for class_id, name in store.labels().items()}
-        if label not in ids:
-            print(f"no item '{label}' (items: {', '.join(ids) or 'none'})")
+        try:
+            class_id = store.taught_class(label)
+        except KeyError as error:
+            print(error.args[0])
             return 1
-        records = store.load_class(ids[label], max_size=640)
+        records = store.load_class(class_id, max_size=640)
     if not records:
-        print(f"'{label}' (class {ids[label]}) has no stored view yet")
+        print(f"'{label}' (class {class_id}) has no stored view yet")
         return 1
     output = output or Path(f"review_{label}.png")  # a normalised label: a plain file name
-    sheet = review_sheet(records, f"{label} (class {ids[label]}): {len(records)} stored views")
+    sheet = review_sheet(records, f"{label} (class {class_id}): {len(records)} stored views")
     if not cv2.imwrite(str(output), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
         print(f"quickseg_items: cannot write '{output}'", file=sys.stderr)
         return 2
