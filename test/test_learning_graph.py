@@ -246,6 +246,8 @@ def test_an_item_forgotten_is_out_of_the_store_the_bank_the_child_and_the_answer
     refused = subprocess.run([str(BIN / "quickseg_items"), "forget", "glue"], capture_output=True, text=True,
                              timeout=60)
     assert (refused.returncode, refused.stdout) == (1, "no item 'glue' (items: composition_book, windex, crayons)\n")
+    bad = call_service(forget, ForgetItem.Request(label="../crayons"))
+    assert not bad.success and bad.message.startswith("refused label: label is path-like"), bad.message
     image, _ = scene_image(["crayons", "windex"])
     with cell.lock:
         version_before = cell.checkpoint_msgs[-1].model_version
