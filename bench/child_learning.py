@@ -541,7 +541,8 @@ def instance_quality(child: ChildModel, tutor: TutorModel, name: str, scenes, ou
             for k in range(2):
                 detection = detector.detect(scenes[k].image)
                 picture = overlay(scenes[k].image, detection.class_labels, child.labels,
-                                  [(i.class_id, i.box) for i in detection.instances])
+                                  [(i.class_id, i.box) for i in detection.instances],
+                                  [(*i.pick, i.pick_clearance) for i in detection.instances])
                 cv2.imwrite(str(RESULTS / f"child_detections_{name}_{k}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
     out.setdefault("instances", {})[name] = results
 

@@ -80,5 +80,5 @@ def make_scenes(data_root: Path, count: int = 30, seed: int = 2024, items_per_sc
         canvas = np.clip(canvas.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         visible = {i: item for i, item in items_here.items() if (instances == i).sum() >= 150}
         instances[~np.isin(instances, list(visible) or [0])] = 0
-        scenes.append(InstanceScene(canvas, instances, visible))
+        scenes.append(InstanceScene(canvas, instances, visible, pixels_per_metre=float(pixels_per_metre)))
     return scenes

@@ -25,6 +25,9 @@ class InstanceScene:
     # instances lying with a side up that the item's teaching views never showed (the rendered
     # tote: the scans' unscanned side, which the turntable kept face down), for error analysis
     unseen_side_up: frozenset[int] = frozenset()
+    # how many pixels a metre at the items spans in the image (0 = unknown): the rendered tote's
+    # focal length over its camera's distance, for sizes such as a suction cup's in pixels
+    pixels_per_metre: float = 0.0
 
     def class_map(self, class_of_label: dict[str, int]) -> np.ndarray:
         """uint16 class ids (0 = background; an item the child does not know stays 0)."""
@@ -41,7 +44,8 @@ SHIPPED_TOTE_SCENES = Path(__file__).resolve().parent / "data" / "tote_scenes"
 def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceScene]:
     """Rendered tote scenes (true 3D occlusion): <scene>.jpg, <scene>_inst.png, <scene>.json, as
     in rendered_dev/clutter (the 30 scenes ship in quickseg_ros/data/tote_scenes); an instance
-    whose json says ``scanned_side_up: false`` goes into the scene's ``unseen_side_up``."""
+    whose json says ``scanned_side_up: false`` goes into the scene's ``unseen_side_up``; its
+    ``pixels_per_metre`` is the camera's focal length over its ``camera_distance_m``."""
     folder = Path(folder)
     scenes = []
     for meta_path in sorted(folder.glob("[0-9][0-9][0-9][0-9].json")):
@@ -50,8 +54,10 @@ def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceSc
         if instances is None:
             raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read")
         unseen = frozenset(int(i["id"]) for i in meta["instances"] if not i.get("scanned_side_up", True))
+        pixels_per_metre = meta["intrinsics"]["fx"] / meta["camera_distance_m"] if "camera_distance_m" in meta else 0.0
         scenes.append(InstanceScene(read_rgb(folder / meta["image"]), instances.astype(np.uint16),
-                                    {int(i["id"]): str(i["item"]) for i in meta["instances"]}, unseen))
+                                    {int(i["id"]): str(i["item"]) for i in meta["instances"]}, unseen,
+                                    pixels_per_metre))
     return scenes
 
 
@@ -107,6 +113,33 @@ def semantic_scores(scenes: Sequence[InstanceScene], predict: Callable[[np.ndarr
         scores["per_item_without_left_out"] = {labels[c]: 100.0 * float(rest[c])
                                                for c in sorted(present - left_out_ids)}
     return scores
+
+
+def asked_items(scene: InstanceScene, min_pixels: int = 80) -> list[tuple[str, int]]:
+    """The items a planner working through an order would ask for in ``scene``: each item
+    whose largest true instance shows at least ``min_pixels`` (the detection server's
+    ``min_instance_pixels``: what is hidden all but a sliver is not asked for), with that
+    instance's id, in the items' order."""
+    sizes = np.bincount(scene.instance_labels.ravel(), minlength=max(scene.instance_items, default=0) + 1)
+    largest: dict[str, int] = {}
+    for instance, item in scene.instance_items.items():
+        if item not in largest or sizes[instance] > sizes[largest[item]]:
+            largest[item] = instance
+    return [(item, largest[item]) for item in sorted(largest) if sizes[largest[item]] >= min_pixels]
+
+
+PICK_OUTCOMES = ("on the item", "on another item", "on the tote", "nothing found")
+
+
+def pick_outcome(scene: InstanceScene, item: str, point: Optional[tuple[int, int]]) -> str:
+    """Where a pick asked for ``item`` at ``point`` (column, row; None: nothing found) lands in
+    the scene's exact instance masks: one of PICK_OUTCOMES."""
+    if point is None:
+        return "nothing found"
+    instance = int(scene.instance_labels[point[1], point[0]])
+    if instance == 0:
+        return "on the tote"
+    return "on the item" if scene.instance_items.get(instance) == item else "on another item"
 
 
 @dataclass(frozen=True)
@@ -180,8 +213,10 @@ def tutor_box_finder(tutor, box_threshold: float = 0.3) -> Callable:
 
 
 def overlay(image: np.ndarray, class_map: np.ndarray, labels: dict[int, str],
-            boxes: Optional[Sequence[tuple[int, tuple[int, int, int, int]]]] = None) -> np.ndarray:
-    """RGB picture of a class map (and optional (class id, box) pairs) over the image."""
+            boxes: Optional[Sequence[tuple[int, tuple[int, int, int, int]]]] = None,
+            picks: Optional[Sequence[tuple[int, int, float]]] = None) -> np.ndarray:
+    """RGB picture of a class map (and optional (class id, box) pairs, and pick points (x, y,
+    clearance): a dot in a circle as wide as the clearance) over the image."""
     rng = np.random.default_rng(3)
     palette = rng.integers(40, 255, (max(labels, default=0) + 2, 3)).astype(np.uint8)
     palette[0] = 0
@@ -192,4 +227,7 @@ def overlay(image: np.ndarray, class_map: np.ndarray, labels: dict[int, str],
         cv2.rectangle(out, (x, y), (x + w - 1, y + h - 1), colour, 2)
         cv2.putText(out, labels.get(class_id, str(class_id)), (x + 2, max(12, y + 12)), cv2.FONT_HERSHEY_SIMPLEX,
                     0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    for x, y, clearance in picks or []:
+        cv2.circle(out, (int(x), int(y)), max(2, int(clearance)), (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.circle(out, (int(x), int(y)), 2, (255, 255, 255), -1, cv2.LINE_AA)
     return np.ascontiguousarray(out)

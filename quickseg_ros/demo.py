@@ -44,7 +44,8 @@ from quickseg_msgs.msg import AnnotatedImage, TrainerStatus
 from quickseg_msgs.srv import DetectInstances, TeachItem
 
 from .bringup import ProcessGraph, parse_override
-from .child_eval import Confusion, PredictedInstance, average_precision_50, load_rendered_clutter, overlay
+from .child_eval import (PICK_OUTCOMES, Confusion, PredictedInstance, asked_items, average_precision_50,
+                         load_rendered_clutter, overlay, pick_outcome)
 from .image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
 from .plots import save_panels
 from .progress import Progress
@@ -268,6 +269,7 @@ def detect_scenes(cell: Cell, scenes, labels: dict[int, str], report: Path, over
     class_of = {label: c for c, label in labels.items()}
     confusion = Confusion(max(labels) + 1)
     present, latencies, results, failures = set(), [], [], []
+    picks = dict.fromkeys(PICK_OUTCOMES, 0)  # each item present asked for: where its best instance's pick lands
     progress = Progress("detect", len(scenes), "scenes")
     for k, scene in enumerate(scenes):
         request = DetectInstances.Request(image=array_to_image_msg(scene.image, "rgb8"), min_score=0.0)
@@ -284,9 +286,13 @@ def detect_scenes(cell: Cell, scenes, labels: dict[int, str], report: Path, over
         confusion.add(truth, class_map)
         results.append([PredictedInstance(i.class_id, i.score, instance_map == i.instance_id)
                         for i in reply.result.instances])
+        for item, _ in asked_items(scene):
+            best = next((i for i in reply.result.instances if i.label == item), None)  # by descending score
+            picks[pick_outcome(scene, item, None if best is None else (best.pick_x, best.pick_y))] += 1
         if k < overlays:
             boxes = [(i.class_id, (i.x, i.y, i.width, i.height)) for i in reply.result.instances]
-            picture = np.hstack([scene.image, overlay(scene.image, class_map, labels, boxes)])
+            marks = [(i.pick_x, i.pick_y, i.pick_clearance_px) for i in reply.result.instances]
+            picture = np.hstack([scene.image, overlay(scene.image, class_map, labels, boxes, marks)])
             cv2.imwrite(str(report / f"detections_{k:02d}.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
         progress.update(k + 1, f"{len(reply.result.instances)} instances, {latencies[-1]:.0f} ms")
     ious = confusion.iou()
@@ -296,7 +302,8 @@ def detect_scenes(cell: Cell, scenes, labels: dict[int, str], report: Path, over
     return {"scenes": len(scenes), "failed_requests": failures,
             "miou": confusion.mean_iou(sorted(present)),
             "per_item_iou": {labels[c]: 100.0 * float(ious[c]) for c in sorted(present)},
-            "latency_ms_p50": float(np.median(latencies)), "latency_ms_max": float(np.max(latencies)), **ap}
+            "latency_ms_p50": float(np.median(latencies)), "latency_ms_max": float(np.max(latencies)),
+            "picks": picks, **ap}
 
 
 def tutor_report(cell: Cell, recording, report: Path) -> dict:
@@ -443,6 +450,13 @@ def main(argv=None) -> None:
     sys.exit(0 if ok else 1)
 
 
+def picks_said(picks: dict) -> str:
+    """The pick points' outcomes in words: each item present asked for, its best instance's pick."""
+    asked = sum(picks.values())
+    shares = ", ".join(f"{100.0 * n / max(asked, 1):.0f} % {outcome}" for outcome, n in picks.items())
+    return f"pick points, each item in a scene asked for ({asked}): {shares}"
+
+
 def print_table(metrics: dict, recording, report: Path) -> None:
     detection = metrics["detection"]
     lines = [f"{'item':<24} {'split':<6} {'shown':>5} {'received':>8} {'stored':>6} {'rejected':>8} {'dropped':>7} "
@@ -458,6 +472,7 @@ def print_table(metrics: dict, recording, report: Path) -> None:
     lines += ["", f"tote scenes: mIoU {detection['miou']:.1f}, mask AP50 {detection['mask_ap50']:.1f}, box AP50 "
                   f"{detection['box_ap50']:.1f} on {detection['scenes']} scenes; detection {detection['latency_ms_p50']:.0f} "
                   f"ms per request (p50, service round trip)",
+              picks_said(detection["picks"]),
               f"trainer: {trainer['images_seen']} images in {metrics['minutes']:g} min "
               f"({trainer['images_per_second']:.1f} images/s at the end), checkpoint v{trainer['model_version']}"]
     text = "\n".join(lines)

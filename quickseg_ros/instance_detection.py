@@ -31,6 +31,8 @@ class DetectedInstance:
     score: float
     box: Box  # x, y, width, height of its pixels
     pixels: int
+    pick: tuple[int, int]  # column, row of its pixel farthest from every pixel not its own (pick_point)
+    pick_clearance: float  # that pixel's distance in pixels to the nearest pixel not its own
 
 
 @dataclass
@@ -337,11 +339,12 @@ class InstanceDetector:
         class_of_instance = np.array([c for c, _, _ in found], np.uint16)
         instances = []
         for instance_id, (class_id, score, window) in enumerate(found[1:], start=1):
-            box = _label_box(instance_labels, instance_id, _scaled_window(window, (w, h), (full_w, full_h)))
-            if box is not None:  # instances are disjoint: none is lost unless the label image shrank
-                pixels, box = box
+            measured = _measure_instance(instance_labels, instance_id,
+                                         _scaled_window(window, (w, h), (full_w, full_h)))
+            if measured is not None:  # instances are disjoint: none is lost unless the label image shrank
+                pixels, box, pick, clearance = measured
                 instances.append(DetectedInstance(class_id, self.labels.get(class_id, str(class_id)), instance_id,
-                                                  score, box, pixels))
+                                                  score, box, pixels, pick, clearance))
         instances.sort(key=lambda i: -i.score)
         return Detection(instances, class_of_instance[instance_labels], instance_labels,
                          1000 * (time.perf_counter() - start))
@@ -357,13 +360,46 @@ def _scaled_window(window: tuple[int, int, int, int], size: tuple[int, int],
             min(full_w, -(-x1 * full_w // w) + 1), min(full_h, -(-y1 * full_h // h) + 1))
 
 
-def _label_box(labels: np.ndarray, value: int, window: tuple[int, int, int, int]) -> Optional[tuple[int, Box]]:
-    """(pixel count, box x, y, w, h) of the pixels equal to ``value`` in ``labels``, all of which
-    lie in ``window`` (x0, y0, x1, y1); None where there are none."""
+def _measure_instance(labels: np.ndarray, value: int,
+                      window: tuple[int, int, int, int]) -> Optional[tuple[int, Box, tuple[int, int], float]]:
+    """(pixel count, box x, y, w, h, pick point x, y, its clearance) of the pixels equal to
+    ``value`` in ``labels``, all of which lie in ``window`` (x0, y0, x1, y1); None where there
+    are none."""
     x0, y0, x1, y1 = window
     mask = labels[y0:y1, x0:x1] == value
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if not len(rows):
         return None
-    return int(np.count_nonzero(mask)), (int(cols[0] + x0), int(rows[0] + y0), int(cols[-1] - cols[0] + 1),
-                                         int(rows[-1] - rows[0] + 1))
+    top, left = int(rows[0]), int(cols[0])
+    pick_x, pick_y, clearance = pick_point(mask[top:rows[-1] + 1, left:cols[-1] + 1])
+    return (int(np.count_nonzero(mask)), (left + x0, top + y0, int(cols[-1]) - left + 1, int(rows[-1]) - top + 1),
+            (pick_x + left + x0, pick_y + top + y0), clearance)
+
+
+def clearance_map(mask: np.ndarray) -> np.ndarray:
+    """Each pixel of ``mask`` (bool)'s distance in pixels to the nearest pixel centre not in it,
+    every pixel beyond the mask's frame counting as not in it (float32; 0 off the mask)."""
+    padded = np.zeros((mask.shape[0] + 2, mask.shape[1] + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
+def pick_point(mask: np.ndarray, tolerance: float = 1.0) -> tuple[int, int, float]:
+    """Where a suction cup should go on one instance: ``mask`` (bool, cut to the instance's
+    box) -> (column, row, clearance) of its pixel farthest from every pixel that is not its
+    own, the clearance being that distance in pixels (exact Euclidean, between pixel centres).
+    Every pixel beyond the cut counts as not its own, so the image's border does too: what
+    lies beyond it is not seen. A cup of radius r pixels lies wholly on the visible item where
+    r < clearance. Of the pixels within ``tolerance`` of the largest clearance, the one
+    nearest their mean (ties in reading order): a long item's ridge is a line of equal
+    clearances, and its middle is the pick a planner wants, not one end. The mask's centroid
+    or its box's centre can lie off the item (a ring, an L, a partly hidden item); this point
+    never does. An empty mask is a ValueError."""
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        raise ValueError("pick_point of an empty mask")
+    distance = clearance_map(mask)
+    rows, cols = np.nonzero((distance >= float(distance.max()) - tolerance) & mask)  # not the pixels off it
+    nearest = int(np.argmin((rows - rows.mean()) ** 2 + (cols - cols.mean()) ** 2))
+    row, col = int(rows[nearest]), int(cols[nearest])
+    return col, row, float(distance[row, col])

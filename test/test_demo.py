@@ -41,6 +41,11 @@ def test_main_job_teaches_learns_detects_and_writes_the_report(tmp_path):
     assert detection["failed_requests"] == [] and detection["scenes"] == 4
     assert set(detection["per_item_iou"]) <= set(ITEMS) and len(detection["per_item_iou"]) >= 6
     assert detection["miou"] > 5.0, detection  # chance (8 items on a tote) is well below this
+    picks = detection["picks"]  # every item of the 4 scenes asked for, its best instance's pick point scored
+    assert set(picks) == {"on the item", "on another item", "on the tote", "nothing found"}
+    # the first 4 shipped scenes show 8, 8, 8 and 4 items with at least 80 pixels: each is asked for once
+    assert sum(picks.values()) == 28 and picks["on the item"] > 0, picks
+    assert "pick points, each item in a scene asked for (28): " in output
     assert metrics["trainer"]["images_seen"] > 500 and metrics["trainer"]["model_version"] >= 2
     assert sorted(p.name for p in report.glob("detections_*.png")) == [f"detections_{k:02d}.png" for k in range(4)]
     assert len(list(report.glob("tutor_*.png"))) == 8 and (report / "training_curve.png").stat().st_size > 10_000

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from quickseg_ros.instance_detection import (InstanceDetector, boxes_per_tile, connected_pieces, masked_mosaic,
-                                          most_likely_class, shelf_pack, split_class_pieces)
+                                          most_likely_class, pick_point, shelf_pack, split_class_pieces)
 
 
 def split_class_mask(class_mask, boxes, scores, min_pixels):
@@ -245,6 +245,11 @@ def test_instances_boxes_and_pixel_counts_are_those_of_the_label_image_at_any_sc
             rows, cols = np.flatnonzero(pixels.any(axis=1)), np.flatnonzero(pixels.any(axis=0))
             assert found.pixels == int(pixels.sum())
             assert found.box == (cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1)
+            # the pick point: on the instance, at its largest clearance in the whole label image
+            clearances = brute_force_clearances(pixels)
+            assert pixels[found.pick[1], found.pick[0]]
+            assert found.pick_clearance == pytest.approx(clearances[found.pick[1], found.pick[0]], abs=1e-4)
+            assert found.pick_clearance >= clearances.max() - 1.0 - 1e-4
         assert int((detection.instance_labels > 0).sum()) == sum(i.pixels for i in detection.instances)
 
 
@@ -257,3 +262,47 @@ def test_the_most_likely_class_is_argmax_with_ties_to_the_first():
     assert labels.dtype == np.uint16 and np.array_equal(labels, probabilities.argmax(axis=0))
     assert (labels[:5] == 3).all() and (labels[10] == 0).all()
     assert not most_likely_class(np.ones((1, 4, 4), np.float32)).any()
+
+
+def brute_force_clearances(mask: np.ndarray) -> np.ndarray:
+    """Each pixel of ``mask``'s distance to the nearest pixel centre that is not in it, the
+    frame's outside included (0 off the mask), by trying every such pixel."""
+    padded = np.pad(mask, 1)
+    out_rows, out_cols = np.nonzero(~padded)
+    clearances = np.zeros(mask.shape)
+    for row, col in zip(*np.nonzero(mask)):
+        clearances[row, col] = np.sqrt(((out_rows - row - 1) ** 2 + (out_cols - col - 1) ** 2).min())
+    return clearances
+
+
+def test_the_pick_point_is_the_middle_of_a_bars_ridge_and_on_a_ring_never_in_its_hole():
+    bar = np.ones((20, 100), bool)  # rows 9 and 10 are 10 pixels from the bar's long edges
+    assert pick_point(bar) == (49, 9, 10.0), "the ridge's middle, not its end (the first in reading order)"
+    ring = np.zeros((61, 61), np.uint8)
+    cv2.circle(ring, (30, 30), 30, 1, -1)
+    cv2.circle(ring, (30, 30), 12, 0, -1)
+    x, y, clearance = pick_point(ring.astype(bool))
+    assert ring[y, x] and 8.0 <= clearance <= 9.5, "on the ring, about half its width from either edge"
+    assert not ring[30, 30], "its centroid, the box's centre, lies in the hole"
+    ell = np.zeros((40, 40), bool)
+    ell[:, :10], ell[30:, :] = True, True  # an L: its centroid (13.7, 26.1) lies off it
+    x, y, clearance = pick_point(ell)
+    assert ell[y, x] and clearance == pytest.approx(brute_force_clearances(ell).max(), abs=1.0)
+    assert pick_point(np.ones((1, 1), bool)) == (0, 0, 1.0), "one pixel: the pixels around it are not its own"
+    with pytest.raises(ValueError, match="empty"):
+        pick_point(np.zeros((3, 3), bool))
+
+
+def test_the_pick_point_counts_what_lies_beyond_the_cut_as_not_the_items():
+    rng = np.random.default_rng(11)
+    for _ in range(30):
+        mask = np.zeros((int(rng.integers(1, 25)), int(rng.integers(1, 25))), bool)
+        for _ in range(int(rng.integers(1, 5))):
+            y, x = int(rng.integers(0, mask.shape[0])), int(rng.integers(0, mask.shape[1]))
+            mask[y:y + int(rng.integers(1, 15)), x:x + int(rng.integers(1, 15))] = True
+        x, y, clearance = pick_point(mask)
+        clearances = brute_force_clearances(mask)
+        assert mask[y, x] and clearance == pytest.approx(clearances[y, x], abs=1e-4)
+        assert clearance >= clearances.max() - 1.0 - 1e-4, "within the tolerance of the largest clearance"
+    full = np.ones((7, 7), bool)  # an item cut by the image's border on every side
+    assert pick_point(full) == (3, 3, 4.0)

@@ -24,7 +24,7 @@ def filled_messages():
     header = Header(frame_id="cam2_optical_frame")
     header.stamp.sec, header.stamp.nanosec = 1700000000, 123
     instance = Instance(class_id=3, label="duct_tape", instance_id=2, score=0.75, x=1, y=2, width=3, height=1,
-                        visible_pixels=3)
+                        visible_pixels=3, pick_x=2, pick_y=2, pick_clearance_px=1.5)
     array = InstanceArray(header=header, instances=[instance], class_labels=array_to_image_msg(labels16, "16UC1"),
                           instance_labels=array_to_image_msg(labels16, "16UC1"), model_version=7, inference_ms=12.5)
     annotated = AnnotatedImage(header=header, camera="cam2", label="windex", class_id=4,

@@ -195,6 +195,10 @@ def test_two_items_taught_from_replayed_frames_are_learnt_and_detected(cell):
     assert {i.label for i in reply.result.instances} <= set(ITEMS[:2])
     class_map = image_msg_to_array(reply.result.class_labels)
     assert class_map.shape == (240, 320) and set(np.unique(class_map)) <= {0, 1, 2}
+    instance_map = image_msg_to_array(reply.result.instance_labels)
+    for instance in reply.result.instances:  # each pick point on its own instance's pixels
+        assert instance_map[instance.pick_y, instance.pick_x] == instance.instance_id
+        assert 1.0 <= instance.pick_clearance_px <= max(instance.width, instance.height)
 
 
 def test_an_item_taught_while_training_runs_is_learnt_without_a_restart(cell):

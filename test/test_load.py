@@ -63,6 +63,8 @@ def consistent(reply, frame_id: str) -> str:
         pixels = instances == instance.instance_id
         if counts[instance.instance_id] != instance.visible_pixels or not (classes[pixels] == instance.class_id).all():
             return f"instance {instance.instance_id} disagrees with the label images"
+        if instances[instance.pick_y, instance.pick_x] != instance.instance_id or instance.pick_clearance_px < 1:
+            return f"instance {instance.instance_id}'s pick point is not on its pixels"
     return ""
 
 

@@ -18,3 +18,11 @@ int32 width
 int32 height
 # Number of pixels assigned to this instance (its visible area).
 uint32 visible_pixels
+# Where to pick it with a suction cup: the instance's pixel farthest from every pixel that is not its
+# own (other items, the background, the image's border), column and row in the source image. Unlike
+# the box's centre or the mask's centroid, it always lies on the item's visible pixels.
+int32 pick_x
+int32 pick_y
+# That pixel's distance in pixels to the nearest pixel that is not the instance's: a cup of radius r
+# pixels lies wholly on the visible item where r < pick_clearance_px.
+float32 pick_clearance_px

@@ -352,7 +352,8 @@ class DetectionServer(Node):
                 image = rgb_from_msg(latest[1], self.max_pixels)
                 labels = image_msg_to_array(result.class_labels)
                 boxes = [(i.class_id, (i.x, i.y, i.width, i.height)) for i in result.instances]
-                self.overlay_pub.publish(array_to_image_msg(overlay(image, labels, model.child.labels, boxes),
+                picks = [(i.pick_x, i.pick_y, i.pick_clearance_px) for i in result.instances]
+                self.overlay_pub.publish(array_to_image_msg(overlay(image, labels, model.child.labels, boxes, picks),
                                                             "rgb8", latest[1].header))
 
     def _health(self):

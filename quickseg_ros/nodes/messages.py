@@ -59,7 +59,8 @@ def instance_array_msg(detection, header, model_version: int) -> InstanceArray:
         x, y, w, h = found.box
         msg.instances.append(Instance(class_id=found.class_id, label=found.label, instance_id=found.instance_id,
                                       score=float(found.score), x=int(x), y=int(y), width=int(w), height=int(h),
-                                      visible_pixels=int(found.pixels)))
+                                      visible_pixels=int(found.pixels), pick_x=int(found.pick[0]),
+                                      pick_y=int(found.pick[1]), pick_clearance_px=float(found.pick_clearance)))
     msg.class_labels = array_to_image_msg(detection.class_labels, "16UC1", header)
     msg.instance_labels = array_to_image_msg(detection.instance_labels, "16UC1", header)
     msg.model_version = int(model_version)
