@@ -13,8 +13,9 @@ the centroid of the instance's pixels, the centre of its box. Each pick is score
 scene's exact instance masks: on the item asked for, and then with room for a suction cup of
 radius 10 / 15 mm (its true clearance on that instance, in the scene's pixels per metre); on
 another item; on the tote; nothing found. The same rules on the item's largest true instance
-show what a rule costs with a perfect mask. Also: the pick point's cost per detection, and
-the pick point taking the instance of largest clearance instead of the highest score. Writes
+show what a rule costs with a perfect mask. Also: the pick point's cost per detection, the
+pick point taking the instance of largest clearance instead of the highest score, and what the
+request's ``min_score`` trades (wrong picks against items found). Writes
 bench/results/pick_points.md and .json, and pick_points_<test set>_<k>.png (two scenes each).
 """
 from __future__ import annotations
@@ -43,6 +44,7 @@ from quickseg_ros.tutor import TutorModel  # noqa: E402
 FOLDER = bench.ROOT / "reports" / "bench_pick"  # each test set's child (not committed)
 CUP_RADII_MM = (10, 15)
 RULES = ("pick point", "mask centroid", "box centre")
+MIN_SCORES = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9)  # the request's min_score a planner might set
 OUTCOMES = (PICK_OUTCOMES[0], *(f"with a {r} mm cup" for r in CUP_RADII_MM), *PICK_OUTCOMES[1:])
 
 
@@ -81,6 +83,7 @@ def score_cell(name: str, detector: InstanceDetector, scenes: list[InstanceScene
     counts["child/pick point, largest clearance"] = dict.fromkeys(OUTCOMES, 0)
     asked, detection_ms, pick_ms, instances_seen, on_own_item = 0, [], [], 0, 0
     sizes_found, sizes_missed = [], []  # the largest true instance's pixels of the items asked for
+    scored_picks = []  # (the best instance's score, where its pick point landed) per item found
     for k, scene in enumerate(scenes):
         clearances = true_clearances(scene)
         radii_px = [r / 1000.0 * scene.pixels_per_metre for r in CUP_RADII_MM]
@@ -111,6 +114,7 @@ def score_cell(name: str, detector: InstanceDetector, scenes: list[InstanceScene
                     counts[f"child/{rule}"][result] += 1
                 if rule == "pick point" and point is not None:
                     picked.append((item, point, results[0] == "on the item"))
+                    scored_picks.append((best.score, results[0]))
             roomiest = max(theirs, key=lambda i: i.pick_clearance, default=None)
             for result in outcome(scene, clearances, item, roomiest.pick if roomiest else None, radii_px):
                 counts["child/pick point, largest clearance"][result] += 1
@@ -127,7 +131,11 @@ def score_cell(name: str, detector: InstanceDetector, scenes: list[InstanceScene
               f"{detection_ms[-1]:.0f} ms", flush=True)
     return {"asked": asked, "counts": counts, "detection_ms_p50": float(np.median(detection_ms)),
             "pick_ms_p50": float(np.median(pick_ms)), "pick_ms_max": float(np.max(pick_ms)),
+            # the share is steadier than either time: this shared machine's speed drifts between runs
+            "pick_share_p50": float(np.median(np.array(pick_ms) / np.array(detection_ms))),
             "instances": instances_seen, "instances_on_own_item": on_own_item,
+            "by_min_score": {f"{t:g}": {o: sum(1 for score, landed in scored_picks if score >= t and landed == o)
+                                         for o in PICK_OUTCOMES[:3]} for t in MIN_SCORES},
             "median_pixels_found": float(np.median(sizes_found)) if sizes_found else float("nan"),
             "median_pixels_missed": float(np.median(sizes_missed)) if sizes_missed else float("nan"),
             "pixels_per_metre": [float(np.min([s.pixels_per_metre for s in scenes])),
@@ -225,17 +233,29 @@ def report_lines(result: dict) -> list[str]:
             source, rule = key.split("/")
             lines.append(f"| {name} | {'the child' if source == 'child' else 'truth'} | {rule} | "
                          + " | ".join(percent(counts[o], cell["asked"]) for o in OUTCOMES) + " |")
+    lines += ["", "The request's `min_score` against wrong picks: the pick point of the best instance, where its score "
+              "reaches the threshold (else nothing is found), in percent of the items asked for.", "",
+              "| test set | min_score | on the item | on another item | on the tote | nothing found | of the picks "
+              "made, on the item |", "|---|---|---|---|---|---|---|"]
+    for name, cell in result["cells"].items():
+        for threshold, landed in cell["by_min_score"].items():
+            made = sum(landed.values())
+            lines.append(f"| {name} | {threshold} | {percent(landed['on the item'], cell['asked'])} | "
+                         f"{percent(landed['on another item'], cell['asked'])} | "
+                         f"{percent(landed['on the tote'], cell['asked'])} | "
+                         f"{percent(cell['asked'] - made, cell['asked'])} | {percent(landed['on the item'], made)} |")
     lines += ["", "| test set | child | input | items asked for | their largest instance's pixels, median: found / "
               "nothing found | scenes' pixels per metre | every reported instance's pick point on its own item | "
-              "detection ms p50 | of it the pick points, ms p50 (max) |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "detection ms p50 | of it the pick points, ms p50 (max) | their share of a detection, median |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, cell in result["cells"].items():
         low, high = cell["pixels_per_metre"]
         lines.append(f"| {name} | {cell['images_seen']} images | {cell['input'][0]}x{cell['input'][1]} | "
                      f"{cell['asked']} | {cell['median_pixels_found']:.0f} / {cell['median_pixels_missed']:.0f} | "
                      f"{low:.0f}-{high:.0f} | "
                      f"{percent(cell['instances_on_own_item'], cell['instances'])} % of {cell['instances']} | "
-                     f"{cell['detection_ms_p50']:.0f} | {cell['pick_ms_p50']:.1f} ({cell['pick_ms_max']:.1f}) |")
+                     f"{cell['detection_ms_p50']:.0f} | {cell['pick_ms_p50']:.1f} ({cell['pick_ms_max']:.1f}) | "
+                     f"{100.0 * cell['pick_share_p50']:.1f} % |")
     return lines + [""]
 
 

@@ -46,6 +46,8 @@ def test_a_perfect_child_picks_every_item_by_its_pick_point_while_the_ls_centroi
     result = pick_points.score_cell("constructed", detector, [scene], pictures=0)
     assert result["asked"] == 2 and result["instances"] == result["instances_on_own_item"] == 2
     assert result["median_pixels_found"] == (1650 + 2250) / 2
+    # both instances score 1 (the mean of a probability of 1): every threshold keeps both picks
+    assert result["by_min_score"]["0.9"] == {"on the item": 2, "on another item": 0, "on the tote": 0}
     child, truth = result["counts"]["child/pick point"], result["counts"]["truth/pick point"]
     assert child == truth and child["on the item"] == 2 and child["with a 15 mm cup"] == 1
     centroid = result["counts"]["child/mask centroid"]
@@ -54,6 +56,7 @@ def test_a_perfect_child_picks_every_item_by_its_pick_point_while_the_ls_centroi
     lines = pick_points.report_lines({"date": "d", "machine": "m", "cells": {"constructed": {
         **result, "images_seen": 10, "input": [120, 80]}}})
     assert "| constructed | the child | mask centroid | 50.0 | 50.0 | 50.0 | 0.0 | 50.0 | 0.0 |" in lines
+    assert "| constructed | 0.9 | 100.0 | 0.0 | 0.0 | 0.0 | 100.0 |" in lines
 
 
 @pytest.mark.parametrize("argv,reason", [(["--cells", "tote"], "--cells takes"), (["--images", "5"], "at least 100")])
