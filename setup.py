@@ -39,6 +39,7 @@ setup(
             "bag_recover = quickseg_ros.bag_io:recover_main",
             "bag_info = quickseg_ros.bag_io:info_main",
             "quickseg_items = quickseg_ros.nodes.items:main",
+            "quickseg_detect = quickseg_ros.nodes.detect:main",
             "quickseg_demo = quickseg_ros.demo:main",
             "train_tutor = quickseg_ros.tutor_training:main",
             "pretrain_child = quickseg_ros.child_pretraining:main",
