@@ -1,11 +1,13 @@
-"""Small ROS-side helpers shared by the nodes: message types by name, QoS, CameraInfo."""
+"""Small ROS-side helpers shared by the nodes: message types by name, QoS, CameraInfo, the shell tools' service calls."""
 from __future__ import annotations
 
 import importlib
 import os
 import re
+import sys
 from typing import Callable, Optional, Sequence
 
+import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -103,6 +105,28 @@ def prepare_dds() -> None:
     shared memory of killed participants freed (see remove_zombie_shm_segments)."""
     use_shipped_dds_profile()
     remove_zombie_shm_segments()
+
+
+class ShellService:
+    """One service of the graph, for the shell tools (quickseg_items, quickseg_detect): waits up
+    to ``timeout`` s for it, else says which node to start and exits with status 2, the tools'
+    "no server answering"; ``call`` does the same when an answer does not come."""
+
+    def __init__(self, node, srv_type, name: str, tool: str, server: str, timeout: float):
+        self.node, self.tool, self.client = node, tool, node.create_client(srv_type, name)
+        self.full_name = node.resolve_service_name(name)
+        if not self.client.wait_for_service(timeout_sec=timeout):
+            print(f"{tool}: no {self.full_name} service within {timeout:g} s: is the {server} running?",
+                  file=sys.stderr)
+            sys.exit(2)
+
+    def call(self, request, timeout: float, about: str = ""):
+        future = self.client.call_async(request)
+        rclpy.spin_until_future_complete(self.node, future, timeout_sec=timeout)
+        if not future.done():
+            print(f"{self.tool}: {self.full_name} did not answer{about}", file=sys.stderr)
+            sys.exit(2)
+        return future.result()
 
 
 def use_shipped_dds_profile() -> None:

@@ -20,7 +20,7 @@ from rclpy.utilities import remove_ros_args
 
 from quickseg_msgs.srv import DetectInstances
 
-from ..ros_helpers import prepare_dds
+from ..ros_helpers import ShellService, prepare_dds
 
 
 def instance_table(result) -> str:
@@ -100,19 +100,10 @@ def main(args=None) -> None:
     node = rclpy.create_node("quickseg_detect")
     status = 0
     try:
-        client = node.create_client(DetectInstances, "detect_instances")
-        full_name = node.resolve_service_name("detect_instances")
-        if not client.wait_for_service(timeout_sec=options.timeout):
-            print(f"quickseg_detect: no {full_name} service within {options.timeout:g} s: is the "
-                  "detection_server running?", file=sys.stderr)
-            sys.exit(2)
+        server = ShellService(node, DetectInstances, "detect_instances", "quickseg_detect", "detection_server",
+                              options.timeout)
         for name, image, request in requests:
-            future = client.call_async(request)
-            rclpy.spin_until_future_complete(node, future, timeout_sec=max(options.timeout, 60.0))
-            if not future.done():
-                print(f"quickseg_detect: {full_name} did not answer for {name}", file=sys.stderr)
-                sys.exit(2)
-            reply = future.result()
+            reply = server.call(request, timeout=max(options.timeout, 60.0), about=f" for {name}")
             if not reply.success:
                 print(f"{name}: refused: {reply.message}")
                 status = 1

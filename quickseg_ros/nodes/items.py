@@ -23,7 +23,7 @@ from rclpy.utilities import remove_ros_args
 from quickseg_msgs.srv import ForgetItem, ListItems, RenameItem, TeachItem
 
 from ..paths import data_home
-from ..ros_helpers import prepare_dds
+from ..ros_helpers import ShellService, prepare_dds
 
 
 def item_table(reply: ListItems.Response) -> str:
@@ -107,18 +107,8 @@ def main(args=None) -> None:
     rclpy.init(args=["quickseg_items"] + argv)
     node = rclpy.create_node("quickseg_items")
     try:
-        client = node.create_client(service, name)
-        full_name = node.resolve_service_name(name)
-        if not client.wait_for_service(timeout_sec=options.timeout):
-            print(f"quickseg_items: no {full_name} service within {options.timeout:g} s: is the "
-                  "tutor_annotator running?", file=sys.stderr)
-            sys.exit(2)
-        future = client.call_async(request)
-        rclpy.spin_until_future_complete(node, future, timeout_sec=max(options.timeout, 30.0))
-        if not future.done():
-            print(f"quickseg_items: {full_name} did not answer", file=sys.stderr)
-            sys.exit(2)
-        reply = future.result()
+        annotator = ShellService(node, service, name, "quickseg_items", "tutor_annotator", options.timeout)
+        reply = annotator.call(request, timeout=max(options.timeout, 30.0))
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
