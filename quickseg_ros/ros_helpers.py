@@ -1,4 +1,5 @@
-"""Small ROS-side helpers shared by the nodes: message types by name, QoS, CameraInfo, the shell tools' service calls."""
+"""Small ROS-side helpers shared by the nodes: message types by name, QoS, CameraInfo, and the
+shell tools' service calls."""
 from __future__ import annotations
 
 import importlib
