@@ -37,6 +37,7 @@ from novel_clutter import make_scenes  # noqa: E402
 from quickseg_ros.child import ChildModel  # noqa: E402
 from quickseg_ros.child_eval import (PICK_OUTCOMES, InstanceScene, asked_items, load_rendered_clutter,  # noqa: E402
                                      overlay, pick_outcome)
+from quickseg_ros.fusion import mask_box  # noqa: E402
 from quickseg_ros.instance_detection import InstanceDetector, clearance_map, pick_point  # noqa: E402
 from quickseg_ros.networks import cpu_model_name  # noqa: E402
 from quickseg_ros.tutor import TutorModel  # noqa: E402
@@ -62,9 +63,10 @@ def true_clearances(scene: InstanceScene) -> np.ndarray:
     clearances = np.zeros(scene.instance_labels.shape, np.float32)
     for instance in scene.instance_items:
         mask = scene.instance_labels == instance
-        if mask.any():
-            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-            window = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        box = mask_box(mask)
+        if box is not None:
+            x, y, w, h = box
+            window = (slice(y, y + h), slice(x, x + w))
             clearances[window] = np.where(mask[window], clearance_map(mask[window]), clearances[window])
     return clearances
 
@@ -105,10 +107,9 @@ def score_cell(name: str, detector: InstanceDetector, scenes: list[InstanceScene
             theirs = [i for i in detection.instances if i.label == item]  # target_labels=[item]
             (sizes_found if theirs else sizes_missed).append(int((scene.instance_labels == largest).sum()))
             best = max(theirs, key=lambda i: i.score, default=None)
-            for rule in RULES:
-                point = None
-                if best is not None:
-                    point = rule_points(detection.instance_labels == best.instance_id, best.box, best.pick)[rule]
+            points = (rule_points(detection.instance_labels == best.instance_id, best.box, best.pick)
+                      if best is not None else dict.fromkeys(RULES))
+            for rule, point in points.items():
                 results = outcome(scene, clearances, item, point, radii_px)
                 for result in results:
                     counts[f"child/{rule}"][result] += 1
@@ -119,8 +120,7 @@ def score_cell(name: str, detector: InstanceDetector, scenes: list[InstanceScene
             for result in outcome(scene, clearances, item, roomiest.pick if roomiest else None, radii_px):
                 counts["child/pick point, largest clearance"][result] += 1
             true_mask = scene.instance_labels == largest
-            rows, cols = np.nonzero(true_mask)
-            box = (int(cols.min()), int(rows.min()), int(cols.max() - cols.min() + 1), int(rows.max() - rows.min() + 1))
+            box = mask_box(true_mask)
             x, y, _ = pick_point(true_mask[box[1]:box[1] + box[3], box[0]:box[0] + box[2]])
             for rule, point in rule_points(true_mask, box, (x + box[0], y + box[1])).items():
                 for result in outcome(scene, clearances, item, point, radii_px):
