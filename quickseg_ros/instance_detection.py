@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence
 import cv2
 import numpy as np
 
-from .fusion import box_iou
+from .fusion import box_iou, mask_box
 
 
 Box = tuple[int, int, int, int]
@@ -367,12 +367,12 @@ def _measure_instance(labels: np.ndarray, value: int,
     are none."""
     x0, y0, x1, y1 = window
     mask = labels[y0:y1, x0:x1] == value
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if not len(rows):
+    box = mask_box(mask)
+    if box is None:
         return None
-    top, left = int(rows[0]), int(cols[0])
-    pick_x, pick_y, clearance = pick_point(mask[top:rows[-1] + 1, left:cols[-1] + 1])
-    return (int(np.count_nonzero(mask)), (left + x0, top + y0, int(cols[-1]) - left + 1, int(rows[-1]) - top + 1),
+    left, top, width, height = box
+    pick_x, pick_y, clearance = pick_point(mask[top:top + height, left:left + width])
+    return (int(np.count_nonzero(mask)), (left + x0, top + y0, width, height),
             (pick_x + left + x0, pick_y + top + y0), clearance)
 
 
