@@ -38,6 +38,8 @@ def load_calibration(path: str | Path) -> Calibration:
         spec = yaml.safe_load(path.read_text())
     except OSError as error:
         raise CalibrationError(f"cannot read calibration '{path}': {error.strerror}") from None
+    except UnicodeDecodeError:  # an image or other binary file given by mistake
+        raise CalibrationError(f"calibration '{path}' is not a text (YAML) file") from None
     except yaml.YAMLError as error:
         raise CalibrationError(f"calibration '{path}' is not valid YAML: {error}") from None
     if not isinstance(spec, dict):

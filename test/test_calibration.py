@@ -29,6 +29,13 @@ def test_bad_calibration_files_are_refused(tmp_path, text, message):
         load_calibration(tmp_path / "missing.yaml")
 
 
+def test_a_binary_file_given_as_a_calibration_is_refused(tmp_path):
+    path = tmp_path / "cam.png"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe")  # an image given by mistake
+    with pytest.raises(CalibrationError, match="is not a text"):
+        load_calibration(path)
+
+
 def test_interface_type_names_are_checked():
     assert import_message_type("sensor_msgs/msg/Image").__name__ == "Image"
     with pytest.raises(ValueError, match="is not a ROS interface type name"):
