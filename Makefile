@@ -62,6 +62,7 @@ bench: env
 	$(VENV)/bin/python bench/detection_speed.py
 	$(VENV)/bin/python bench/forget_item.py
 	$(VENV)/bin/python bench/pick_points.py
+	$(VENV)/bin/python bench/pick_3d.py
 
 # Retrain the shipped tutor on `known` items only (about 45 minutes on 2 cores).
 DATA ?= ../shared/data

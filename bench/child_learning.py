@@ -207,6 +207,14 @@ def teaching_set(tutor: TutorModel, composites_per_item: int = 24, seed: int = 5
     return taught, counts
 
 
+def save_results(stem: str, result: dict, lines: list[str]) -> None:
+    """A benchmark's results: RESULTS/<stem>.json and its report RESULTS/<stem>.md, printed too."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{stem}.json").write_text(json.dumps(result, indent=1))
+    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def item_lists() -> tuple[list[str], list[str]]:
     """The 8 rendered items (turntable views), and the 20 `novel` items."""
     rendered = sorted(p.name for p in (DATA / "rendered_dev" / "teach").iterdir() if p.is_dir())

@@ -15,7 +15,6 @@ probability 0. Writes bench/results/forget_item.md and .json.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -109,10 +108,7 @@ def main(argv=None) -> int:
         rows[after][arm] = scores(resumed.inference_network(), labels, scenes, size, args.item)
     result = {"date": started, "machine": cpu_model_name(), "item": args.item, "prefix_images": args.prefix_images,
               "after_images": args.after_images, "seed": args.seed, "detection_size": list(size), "rows": rows}
-    bench.RESULTS.mkdir(parents=True, exist_ok=True)
-    (bench.RESULTS / "forget_item.json").write_text(json.dumps(result, indent=1))
-    (bench.RESULTS / "forget_item.md").write_text("\n".join(report_lines(result)) + "\n")
-    print("\n".join(report_lines(result)))
+    bench.save_results("forget_item", result, report_lines(result))
     return 0
 
 

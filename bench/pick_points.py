@@ -21,7 +21,6 @@ bench/results/pick_points.md and .json, and pick_points_<test set>_<k>.png (two 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -176,14 +175,16 @@ def child_of(name: str, items: list[str], scenes, args) -> Path:
     return trainer.save(folder)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="pick_points", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def child_arguments(parser: argparse.ArgumentParser, seed_help: str = "the training stream's seed") -> None:
+    """The options that choose the test sets and their children (this bench's and pick_3d's)."""
     parser.add_argument("--images", type=int, default=10000, help="images each child trains on (a new child)")
     parser.add_argument("--cells", default="rendered_tote,novel_clutter", help="test sets, comma-separated")
     parser.add_argument("--retrain", action="store_true", help="train new children even where one is kept")
-    parser.add_argument("--seed", type=int, default=0, help="the training stream's seed")
-    args = parser.parse_args(argv)
+    parser.add_argument("--seed", type=int, default=0, help=seed_help)
+
+
+def chosen_cells(parser: argparse.ArgumentParser, args) -> list[str]:
+    """The test sets asked for; a usage error for others or for too few images."""
     cells = [c for c in args.cells.split(",") if c]
     if not cells or set(cells) - {"rendered_tote", "novel_clutter"}:
         parser.error(f"--cells takes rendered_tote and novel_clutter, got {args.cells!r}")
@@ -191,24 +192,35 @@ def main(argv=None) -> int:
         parser.error("--images must be at least 100")
     torch.set_num_threads(2)
     cv2.setNumThreads(1)
+    return cells
+
+
+def served_detector(name: str, items: list[str], scenes, args) -> tuple[InstanceDetector, ChildModel, int]:
+    """The test set's child (child_of) detecting as the server does: at its detection scale,
+    split by connected components; with the child and the images it trained on."""
+    path = child_of(name, items, scenes, args)
+    model = ChildModel.load(path, detection_scale=bench.DETECTION_SCALES[name])
+    detector = InstanceDetector(model.probabilities_at_input_size, None, model.labels, split="connected_components")
+    detector.warm_up((640, 480))
+    return detector, model, int(torch.load(path, map_location="cpu", weights_only=True)["images_seen"])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="pick_points", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    child_arguments(parser)
+    args = parser.parse_args(argv)
+    cells = chosen_cells(parser, args)
     rendered, novel = bench.item_lists()
     sets = {"rendered_tote": (sorted(rendered), load_rendered_clutter(bench.DATA / "rendered_dev" / "clutter")),
             "novel_clutter": (sorted(novel), make_scenes(bench.DATA, count=30))}
     result = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": cpu_model_name(), "cells": {}}
     for name in cells:
         items, scenes = sets[name]
-        path = child_of(name, items, scenes, args)
-        model = ChildModel.load(path, detection_scale=bench.DETECTION_SCALES[name])
-        detector = InstanceDetector(model.probabilities_at_input_size, None, model.labels,
-                                    split="connected_components")
-        detector.warm_up((640, 480))
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        result["cells"][name] = {**score_cell(name, detector, scenes), "images_seen": int(saved["images_seen"]),
+        detector, model, images_seen = served_detector(name, items, scenes, args)
+        result["cells"][name] = {**score_cell(name, detector, scenes), "images_seen": images_seen,
                                  "input": list(model.input_size)}
-    bench.RESULTS.mkdir(parents=True, exist_ok=True)
-    (bench.RESULTS / "pick_points.json").write_text(json.dumps(result, indent=1))
-    (bench.RESULTS / "pick_points.md").write_text("\n".join(report_lines(result)) + "\n")
-    print("\n".join(report_lines(result)))
+    bench.save_results("pick_points", result, report_lines(result))
     return 0
 
 

@@ -33,4 +33,11 @@ detection_server:
     # a second child pass on the mirrored image, averaged in: more mIoU for the time of that pass
     # (bench/results/child.md, "Test-time flip"); on where the detection has the time for it
     test_time_flip: false
+    # depth registered to the camera's image (16UC1 millimetres or 32FC1 metres, e.g. a depth
+    # camera's aligned_depth_to_color/image_raw): requests without an image then get each pick in
+    # 3D (Instance's pick_position, pick_normal), the depth frame nearest the colour frame in time
+    # within depth_sync_s; empty = none (a request can still send its own depth and camera_info)
+    depth_topic: ""
+    camera_info_topic: ""      # the camera's intrinsics for those picks; empty = <camera>/camera_info
+    depth_sync_s: 0.05
     torch_threads: 0

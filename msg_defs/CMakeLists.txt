@@ -5,6 +5,7 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
+find_package(geometry_msgs REQUIRED)
 
 include(cmake/fix_wheel_include_dirs.cmake)
 quickseg_fix_imported_python_include_dirs()
@@ -21,7 +22,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/ListItems.srv"
   "srv/ForgetItem.srv"
   "srv/RenameItem.srv"
-  DEPENDENCIES std_msgs sensor_msgs
+  DEPENDENCIES std_msgs sensor_msgs geometry_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

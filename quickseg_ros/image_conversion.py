@@ -1,6 +1,6 @@
 """Conversion between sensor_msgs/Image and numpy arrays.
 
-Supports rgb8, bgr8, mono8, mono16 and 16UC1 and rejects everything else by name. Every
+Supports rgb8, bgr8, mono8, mono16, 16UC1 and 32FC1 (depth in metres) and rejects everything else by name. Every
 field of an incoming message is checked before its data is touched, so a malformed image
 gives an ImageConversionError that says what is wrong, never a reshape traceback and never
 a silently wrong picture. The pixel limit is checked before any allocation, so a message
@@ -31,6 +31,7 @@ ENCODINGS: dict[str, EncodingInfo] = {
     "mono8": EncodingInfo(1, np.dtype(np.uint8)),
     "mono16": EncodingInfo(1, np.dtype(np.uint16)),
     "16UC1": EncodingInfo(1, np.dtype(np.uint16)),
+    "32FC1": EncodingInfo(1, np.dtype(np.float32)),
 }
 
 # 64 megapixels: far above any camera of the cell, far below what would exhaust memory.

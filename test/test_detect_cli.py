@@ -80,3 +80,58 @@ def test_against_a_real_server_it_prints_what_the_service_answers_and_draws_it(r
     assert refused.returncode == 1 and "refused: " in refused.stdout and "min_score" in refused.stdout
     camera = run("--camera")
     assert camera.returncode == 1 and "no image and no camera" in camera.stdout
+
+
+def test_with_depth_and_a_calibration_it_prints_each_pick_in_3d(ros, tmp_path):
+    from test_pick_3d_service import H, K, W, plane_depth, whole_frame_child
+
+    whole_frame_child(tmp_path / "checkpoints")
+    server = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("camera", value="")]))
+    assert wait_until(lambda: server.model is not None, timeout=30)
+    image = np.full((H, W, 3), 120, np.uint8)
+    cv2.imwrite(str(tmp_path / "tote.png"), image)
+    millimetres = np.round(plane_depth() * 1000).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "tote_depth.png"), millimetres)
+    np.save(tmp_path / "tote_depth.npy", plane_depth())
+    (tmp_path / "cam.yaml").write_text(
+        f"image_width: {W}\nimage_height: {H}\ncamera_name: cam0\ndistortion_model: plumb_bob\n"
+        f"camera_matrix: {{rows: 3, cols: 3, data: {K}}}\n"
+        "distortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n"
+        "rectification_matrix: {rows: 3, cols: 3, data: [1, 0, 0, 0, 1, 0, 0, 0, 1]}\n"
+        "projection_matrix: {rows: 3, cols: 4, data: [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]}\n")
+    info = server_camera_info(tmp_path / "cam.yaml")
+    client = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    for depth_file, encoding in ((tmp_path / "tote_depth.png", "16UC1"), (tmp_path / "tote_depth.npy", "32FC1")):
+        shown = run(tmp_path / "tote.png", "--depth", depth_file, "--camera-info", tmp_path / "cam.yaml")
+        assert shown.returncode == 0, shown.stdout + shown.stderr
+        depth = millimetres if encoding == "16UC1" else plane_depth()
+        reply = call_service(client, DetectInstances.Request(image=array_to_image_msg(image[:, :, ::-1].copy(),
+                                                                                      "rgb8"),
+                                                             depth=array_to_image_msg(depth, encoding),
+                                                             camera_info=info))
+        (instance,) = reply.result.instances
+        assert instance.pick_3d_valid
+        lines = shown.stdout.splitlines()
+        assert lines[1:3] == instance_table(reply.result).splitlines()
+        assert "pick x, y, z m" in lines[1]
+        p = instance.pick_position
+        assert f"{p.x:.3f}, {p.y:.3f}, {p.z:.3f}" in lines[2]
+    for words, reason in (((tmp_path / "tote.png", "--depth", tmp_path / "tote_depth.png"), "go together"),
+                          ((tmp_path / "tote.png", "--depth", tmp_path / "tote_depth.png", tmp_path / "tote.png",
+                            "--camera-info", tmp_path / "cam.yaml"), "2 file(s) for 1 image(s)"),
+                          ((tmp_path / "tote.png", "--depth", tmp_path / "tote.png", "--camera-info",
+                            tmp_path / "cam.yaml"), "not a one-channel 16-bit image"),
+                          ((tmp_path / "tote.png", "--depth", tmp_path / "tote_depth.png", "--camera-info",
+                            tmp_path / "tote.png"), "calibration")):
+        refused = run(*words)
+        assert refused.returncode == 2 and reason in refused.stderr, refused.stderr
+
+
+def server_camera_info(path):
+    from quickseg_ros.calibration import load_calibration
+    from quickseg_ros.ros_helpers import camera_info_msg
+    from std_msgs.msg import Header
+
+    calibration = load_calibration(path)
+    return camera_info_msg(calibration, calibration.width, calibration.height, Header())

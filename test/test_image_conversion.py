@@ -55,7 +55,7 @@ def test_big_endian_16_bit_is_byte_swapped(encoding):
 @pytest.mark.parametrize("msg, message", [
     (raw_msg("rgba8", 2, 2, 8, bytes(16)), "unsupported image encoding 'rgba8'"),
     (raw_msg("", 2, 2, 6, bytes(12)), "unsupported image encoding ''"),
-    (raw_msg("32FC1", 2, 2, 8, bytes(16)), "unsupported image encoding '32FC1'"),
+    (raw_msg("64FC1", 2, 2, 16, bytes(32)), "unsupported image encoding '64FC1'"),
     (raw_msg("mono8", 0, 4, 4, b""), "image has no pixels"),
     (raw_msg("mono8", 3, 0, 0, b""), "image has no pixels"),
     (raw_msg("rgb8", 2, 4, 11, bytes(22)), "step 11 is smaller than one row"),

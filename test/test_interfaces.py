@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ament_index_python.packages import get_package_share_directory
+from geometry_msgs.msg import Point, Vector3
 from std_msgs.msg import Header
 
 from conftest import wait_until
@@ -24,7 +25,9 @@ def filled_messages():
     header = Header(frame_id="cam2_optical_frame")
     header.stamp.sec, header.stamp.nanosec = 1700000000, 123
     instance = Instance(class_id=3, label="duct_tape", instance_id=2, score=0.75, x=1, y=2, width=3, height=1,
-                        visible_pixels=3, pick_x=2, pick_y=2, pick_clearance_px=1.5)
+                        visible_pixels=3, pick_x=2, pick_y=2, pick_clearance_px=1.5, pick_3d_valid=True,
+                        pick_position=Point(x=0.125, y=-0.25, z=0.75), pick_normal=Vector3(x=0.0, y=-0.6, z=-0.8),
+                        pick_clearance_m=0.0625, pick_flatness_m=0.001953125)
     array = InstanceArray(header=header, instances=[instance], class_labels=array_to_image_msg(labels16, "16UC1"),
                           instance_labels=array_to_image_msg(labels16, "16UC1"), model_version=7, inference_ms=12.5)
     annotated = AnnotatedImage(header=header, camera="cam2", label="windex", class_id=4,

@@ -5,6 +5,10 @@
     quickseg_detect tote.png --targets windex  only these items, by the names they were taught by
     quickseg_detect a.jpg b.jpg -o pictures/   also writes pictures/a_detections.png, ... (image | detections)
     quickseg_detect --camera                   the server's camera's latest frame (no picture)
+    quickseg_detect tote.png --depth tote_depth.png --camera-info cam0.yaml
+                                               each pick in 3D too: depth registered to the image
+                                               (16-bit PNG in mm, or .npy in metres) and the camera's
+                                               calibration (camera_calibration_parsers YAML)
 
 Exit status: 0 answered, 1 refused (the server's reason is printed), 2 no server answering or
 an image that cannot be read.
@@ -19,6 +23,7 @@ import rclpy
 from rclpy.utilities import remove_ros_args
 
 from quickseg_msgs.srv import DetectInstances
+from std_msgs.msg import Header
 
 from ..ros_helpers import ShellService, prepare_dds
 
@@ -28,13 +33,42 @@ def instance_table(result) -> str:
     if not result.instances:
         return "no instances"
     width = max(5, *(len(i.label) for i in result.instances))
+    depth = any(i.pick_3d_valid or i.pick_3d_note for i in result.instances)  # the server had depth
     lines = [f"{'id':>3}  {'label':<{width}}  {'score':>5}  {'box x, y, w, h':>19}  {'pixels':>7}  "
-             f"{'pick x, y':>9}  clearance px"]
+             f"{'pick x, y':>9}  clearance px" + ("  pick x, y, z m          normal               flatness mm"
+                                                 if depth else "")]
     for i in result.instances:
         box = f"{i.x}, {i.y}, {i.width}, {i.height}"
-        lines.append(f"{i.instance_id:>3}  {i.label:<{width}}  {i.score:>5.2f}  {box:>19}  {i.visible_pixels:>7}  "
-                     f"{f'{i.pick_x}, {i.pick_y}':>9}  {i.pick_clearance_px:>12.1f}")
+        line = (f"{i.instance_id:>3}  {i.label:<{width}}  {i.score:>5.2f}  {box:>19}  {i.visible_pixels:>7}  "
+                f"{f'{i.pick_x}, {i.pick_y}':>9}  {i.pick_clearance_px:>12.1f}")
+        if i.pick_3d_valid:
+            p, n = i.pick_position, i.pick_normal
+            line += (f"  {f'{p.x:.3f}, {p.y:.3f}, {p.z:.3f}':<23}  {f'{n.x:.2f}, {n.y:.2f}, {n.z:.2f}':<19}  "
+                     f"{1000 * i.pick_flatness_m:>11.1f}")
+        elif depth:
+            line += f"  no 3D pick: {i.pick_3d_note}"
+        lines.append(line)
     return "\n".join(lines)
+
+
+def read_depth(path: Path):
+    """A depth image file as (array, encoding): a 16-bit PNG in millimetres (16UC1), or a .npy of
+    metres (32FC1); ValueError with the reason where it is neither."""
+    import cv2
+    import numpy as np
+
+    if path.suffix.lower() == ".npy":
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise ValueError(f"cannot read depth from '{path}': {error}") from None
+        if depth.ndim != 2 or depth.dtype.kind != "f":
+            raise ValueError(f"'{path}' holds {depth.dtype} of shape {depth.shape}, not one channel of metres")
+        return depth.astype(np.float32), "32FC1"
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if depth is None or depth.ndim != 2 or depth.dtype != np.uint16:
+        raise ValueError(f"'{path}' is not a one-channel 16-bit image of millimetres (or a .npy of metres)")
+    return depth, "16UC1"
 
 
 def read_image(path: Path):
@@ -70,6 +104,10 @@ def main(args=None) -> None:
     parser.add_argument("--min-score", type=float, default=0.0, metavar="S", help="drop instances below it, in [0, 1]")
     parser.add_argument("--distance", type=float, default=0.0, metavar="M",
                         help="the camera's distance to the items in metres (camera_distance_m; 0 = the server's)")
+    parser.add_argument("--depth", nargs="+", type=Path, default=[], metavar="FILE",
+                        help="depth registered to each image, in order (16-bit PNG in mm, or .npy in metres)")
+    parser.add_argument("--camera-info", type=Path, default=None, metavar="YAML",
+                        help="the camera's calibration for --depth (camera_calibration_parsers YAML)")
     parser.add_argument("-o", "--output", type=Path, default=None, metavar="DIR",
                         help="write <image>_detections.png for each image file here")
     parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
@@ -77,11 +115,27 @@ def main(args=None) -> None:
     options = parser.parse_args(remove_ros_args(["quickseg_detect"] + argv)[1:])
     if bool(options.images) == options.camera:
         parser.error("give image files or --camera (not both)")
+    if options.depth and len(options.depth) != len(options.images):
+        parser.error(f"--depth gives {len(options.depth)} file(s) for {len(options.images)} image(s): one for each")
+    if bool(options.depth) != (options.camera_info is not None):
+        parser.error("--depth and --camera-info go together")
     from ..image_conversion import array_to_image_msg
+
+    camera_info = None
+    if options.camera_info is not None:
+        from ..calibration import CalibrationError, load_calibration
+        from ..ros_helpers import camera_info_msg
+
+        try:
+            calibration = load_calibration(options.camera_info)
+        except CalibrationError as error:
+            print(f"quickseg_detect: {error}", file=sys.stderr)
+            sys.exit(2)
+        camera_info = camera_info_msg(calibration, calibration.width, calibration.height, Header())
 
     requests = []  # (name, its image or None, the request)
     targets = [t for t in options.targets.split(",") if t.strip()]
-    for path in options.images or [None]:
+    for index, path in enumerate(options.images or [None]):
         image = None
         if path is not None:
             image = read_image(path)
@@ -92,6 +146,13 @@ def main(args=None) -> None:
                                           camera_distance_m=options.distance)
         if image is not None:
             request.image = array_to_image_msg(image, "rgb8")
+        if options.depth:
+            try:
+                request.depth = array_to_image_msg(*read_depth(options.depth[index]))
+            except ValueError as error:
+                print(f"quickseg_detect: {error}", file=sys.stderr)
+                sys.exit(2)
+            request.camera_info = camera_info
         requests.append((str(path) if path else "the camera's latest frame", image, request))
     if options.output is not None:
         options.output.mkdir(parents=True, exist_ok=True)

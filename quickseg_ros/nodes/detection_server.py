@@ -16,12 +16,19 @@ a restart. Requests run in a reentrant callback group: several clients are serve
 The cell's item table (``items``) is applied to the model served at once, and to every
 checkpoint loaded later: a renamed item is reported under its new label, a forgotten one is
 out of every answer (its class's probability 0).
+
+With depth registered to the colour image, each instance's pick also comes in 3D
+(pick_geometry): from the request's ``depth`` and ``camera_info``, or, for a request without
+an image, from ``depth_topic`` (the depth frame nearest the colour frame in time, within
+``depth_sync_s``) and ``camera_info_topic``. Depth from the topics that cannot be used leaves
+the answer 2D with the reason; a request's own unusable depth is refused.
 """
 from __future__ import annotations
 
 import threading
 import time
 import weakref
+from collections import deque
 from pathlib import Path, PurePath
 from typing import Callable, Optional
 
@@ -30,7 +37,7 @@ import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 
 from quickseg_msgs.msg import InstanceArray, ItemTable, TrainerStatus
 from quickseg_msgs.srv import DetectInstances
@@ -39,15 +46,16 @@ from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, 
                      check_detection_scale, check_edge_radius, check_smoothing_sigma, checkpoint_files,
                      scale_at_distance)
 from ..child_eval import overlay, tutor_box_finder
-from ..image_conversion import ImageConversionError, array_to_image_msg
+from ..image_conversion import ImageConversionError, array_to_image_msg, image_msg_to_array
 from ..instance_detection import InstanceDetector, check_instance_split
 from ..item_store import LabelError, normalise_label
 from ..memory import return_freed_memory
 from ..networks import weight_precision
 from ..paths import data_home
+from ..pick_geometry import DepthError, PinholeCamera, check_registered, depth_in_metres, surface_picks
 from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
-from .messages import instance_array_msg, rgb_from_msg
+from .messages import instance_array_msg, rgb_from_msg, stamp_seconds
 
 
 def target_labels(requested) -> list[str]:
@@ -128,6 +136,17 @@ class DetectionServer(Node):
                                            "The child also sees each image mirrored, the two passes' class "
                                            "probabilities averaged: a little more accuracy for a second child "
                                            "pass (bench/results/child.md)"))
+        self.depth_topic = str(declare(self, "depth_topic", "", "Depth registered to the camera's image (16UC1 mm "
+                                       "or 32FC1 m, e.g. cam0/aligned_depth_to_color/image_raw): picks in 3D "
+                                       "for requests without an image; empty = none"))
+        self.camera_info_topic = str(declare(self, "camera_info_topic", "", "The camera's intrinsics for those "
+                                             "picks; empty = <camera>/camera_info"))
+        if not self.camera_info_topic and self.camera:
+            self.camera_info_topic = f"{self.camera}/camera_info"
+        self.depth_sync_s = float(declare(self, "depth_sync_s", 0.05, "Largest time between a colour frame's "
+                                          "stamp and the depth frame's paired with it"))
+        if not (np.isfinite(self.depth_sync_s) and self.depth_sync_s >= 0):
+            raise ValueError(f"depth_sync_s must be 0 or a positive number of seconds, got {self.depth_sync_s:g}")
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
@@ -138,6 +157,8 @@ class DetectionServer(Node):
         self.model: Optional[LoadedModel] = None
         self._lock = threading.Lock()
         self._latest_frame: Optional[tuple[float, Image]] = None
+        self._depth_frames: deque = deque(maxlen=8)  # the latest depth Images, to pair by stamp
+        self._camera_info: Optional[CameraInfo] = None
         self.served, self.failed = 0, 0
         self.request_rate = RateMeter()
         self._pending: Optional[tuple[Path, str, int]] = None  # the file here, the path and version announced
@@ -160,6 +181,14 @@ class DetectionServer(Node):
         if self.camera:
             self.create_subscription(Image, f"{self.camera}/image_raw", self._on_frame, qos_profile_sensor_data,
                                      callback_group=MutuallyExclusiveCallbackGroup())
+        if self.depth_topic and not self.camera:
+            self.get_logger().warning(f"depth_topic '{self.depth_topic}' is not read: it serves the camera's frames, "
+                                      f"and no camera is set (requests can still send their own depth)")
+        if self.camera and self.depth_topic:
+            self.create_subscription(Image, self.depth_topic, self._on_depth, qos_profile_sensor_data,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
+            self.create_subscription(CameraInfo, self.camera_info_topic, self._on_camera_info,
+                                     qos_profile_sensor_data, callback_group=MutuallyExclusiveCallbackGroup())
         self.detections_pub = self.create_publisher(InstanceArray, "detections", reliable_qos(5))
         self.overlay_pub = self.create_publisher(Image, "detections/overlay", reliable_qos(5))
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
@@ -271,17 +300,30 @@ class DetectionServer(Node):
         with self._lock:
             self._latest_frame = (time.monotonic(), msg)
 
+    def _on_depth(self, msg: Image) -> None:
+        with self._lock:
+            self._depth_frames.append(msg)
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        with self._lock:
+            self._camera_info = msg
+
     def _detect(self, request, response):
         start = time.perf_counter()
         model = self.model  # this request's model, whatever is swapped in meanwhile
         try:
             targets = target_labels(request.target_labels)
-            response.result, size = self.detect(request.image, targets, float(request.min_score), model,
-                                                float(request.camera_distance_m))
+            response.result, size, depth_note = self.detect(request.image, targets, float(request.min_score), model,
+                                                            float(request.camera_distance_m), request.depth,
+                                                            request.camera_info)
             response.success = True
-            found = len(response.result.instances)
-            response.message = (f"{found} instance(s) by child version {response.result.model_version}, "
+            instances = response.result.instances
+            response.message = (f"{len(instances)} instance(s) by child version {response.result.model_version}, "
                                 f"its input {size[0]}x{size[1]}")
+            if depth_note:
+                response.message += f"; 2D only: {depth_note}"
+            elif depth_note is not None and instances:
+                response.message += f"; {sum(i.pick_3d_valid for i in instances)} pick(s) in 3D"
             unknown = sorted(set(targets) - set(model.child.labels.values()))
             if unknown:
                 response.message += f"; not learnt: {', '.join(unknown)}"
@@ -300,9 +342,13 @@ class DetectionServer(Node):
         self.get_logger().debug(f"request served in {1000 * (time.perf_counter() - start):.0f} ms")
         return response
 
-    def detect(self, image_msg: Image, target_labels: list[str], min_score: float,
-               model: Optional[LoadedModel], camera_distance_m: float = 0.0) -> tuple[InstanceArray, tuple[int, int]]:
-        """The detections, and the child's input size they were made at."""
+    def detect(self, image_msg: Image, target_labels: list[str], min_score: float, model: Optional[LoadedModel],
+               camera_distance_m: float = 0.0, depth_msg: Optional[Image] = None,
+               camera_info: Optional[CameraInfo] = None,
+               camera_frame: bool = False) -> tuple[InstanceArray, tuple[int, int], Optional[str]]:
+        """The detections, the child's input size they were made at, and why the picks are 2D
+        only ("" where they are in 3D; None where no depth was given or configured).
+        ``camera_frame``: ``image_msg`` is the camera's (streaming), its depth from the topics."""
         if model is None:
             raise ValueError("no child model yet: teach an item and let the trainer write a checkpoint")
         if not 0.0 <= min_score <= 1.0:
@@ -314,7 +360,10 @@ class DetectionServer(Node):
                                  "(the distance at which its detection_scale holds): set it, or send 0")
             scale = scale_at_distance(self.detection_scale, self.reference_distance_m, camera_distance_m)
             detector, size = model.detector_at(scale)
-        if image_msg.width == 0 and image_msg.height == 0 and len(image_msg.data) == 0:
+        if not _has_pixels(image_msg):
+            if depth_msg is not None and _has_pixels(depth_msg):
+                raise DepthError("the request gives depth but no image: send the image it is registered to, "
+                                 "or neither (the server's depth_topic is then used)")
             with self._lock:
                 latest = self._latest_frame
             if not self.camera:
@@ -325,10 +374,52 @@ class DetectionServer(Node):
             if age > self.frame_stale_s:
                 raise ValueError(f"the request has no image and the latest '{self.camera}' frame is "
                                  f"{age:.1f} s old (stale)")
-            image_msg = latest[1]
+            image_msg, camera_frame = latest[1], True
+        if camera_frame:
+            depth, depth_note = self._depth_from_topics(image_msg)
+        else:
+            depth, depth_note = self._depth_from_request(depth_msg, camera_info, image_msg)
         image = rgb_from_msg(image_msg, self.max_pixels)
         detection = detector.detect(image, target_labels or None, min_score)
-        return instance_array_msg(detection, image_msg.header, model.version), size
+        surfaces = None if depth is None else surface_picks(detection.instances, detection.instance_labels, *depth)
+        return instance_array_msg(detection, image_msg.header, model.version, surfaces), size, depth_note
+
+    def _depth_from_request(self, depth_msg: Optional[Image], camera_info: Optional[CameraInfo],
+                            image_msg: Image):
+        """((depth in metres, camera), "") from a request's depth and camera_info, (None, None)
+        where it gave none; DepthError (the request refused: the caller's mistake, said at once)
+        for depth that cannot be used."""
+        if depth_msg is None or not _has_pixels(depth_msg):
+            return None, None
+        if camera_info is None or not any(camera_info.k):
+            raise DepthError("the request's depth needs its camera_info (the camera's K) to place picks in 3D")
+        depth, camera = _depth_array(depth_msg, self.max_pixels), _camera_model(camera_info)
+        check_registered(depth, camera, (image_msg.width, image_msg.height))
+        return (depth, camera), ""
+
+    def _depth_from_topics(self, image_msg: Image):
+        """The depth frame nearest ``image_msg`` in time and the latest camera_info, as
+        ((depth in metres, camera), ""), or (None, why not); (None, None) with no depth_topic."""
+        if not self.depth_topic:
+            return None, None
+        with self._lock:
+            frames, info = list(self._depth_frames), self._camera_info
+        if not frames:
+            return None, f"no depth frame has come on '{self.depth_topic}'"
+        if info is None:
+            return None, f"no camera_info has come on '{self.camera_info_topic}'"
+        stamp = stamp_seconds(image_msg.header.stamp)
+        nearest = min(frames, key=lambda frame: abs(stamp_seconds(frame.header.stamp) - stamp))
+        apart = abs(stamp_seconds(nearest.header.stamp) - stamp)
+        if apart > self.depth_sync_s:
+            return None, (f"no depth frame within {self.depth_sync_s:g} s of the colour frame (the nearest is "
+                          f"{apart:.3f} s apart)")
+        try:
+            depth, camera = _depth_array(nearest, self.max_pixels), _camera_model(info)
+            check_registered(depth, camera, (image_msg.width, image_msg.height))
+        except DepthError as error:
+            return None, str(error)
+        return (depth, camera), ""
 
     def _stream_loop(self) -> None:
         last_stamp = None
@@ -341,7 +432,7 @@ class DetectionServer(Node):
                 continue
             last_stamp = latest[1].header.stamp
             try:
-                result, _ = self.detect(latest[1], [], 0.0, model)
+                result, _, _ = self.detect(latest[1], [], 0.0, model, camera_frame=True)
             except Exception as error:
                 self.get_logger().warning(f"streaming detection failed: {error}", throttle_duration_sec=5.0)
                 continue
@@ -362,8 +453,12 @@ class DetectionServer(Node):
             latest = self._latest_frame
             values = {"requests": self.served, "failed": self.failed, "requests per s": self.request_rate.rate(),
                       "model version": model.version if model else 0}
+            depth = self._depth_frames[-1] if self._depth_frames else None
         if latest is not None:
             values["frame age s"] = time.monotonic() - latest[0]
+        if self.depth_topic and latest is not None:  # pairing needs a lag within depth_sync_s
+            values["depth lag s"] = ("no depth frame" if depth is None else
+                                     stamp_seconds(latest[1].header.stamp) - stamp_seconds(depth.header.stamp))
         if model is None:
             return Diagnostics.WARN, "no child model yet", values
         if self.camera and (latest is None or time.monotonic() - latest[0] > self.frame_stale_s):
@@ -377,6 +472,21 @@ class DetectionServer(Node):
         if self._streamer is not None:
             self._streamer.join(timeout=5.0)
         return super().destroy_node()
+
+
+def _has_pixels(msg: Image) -> bool:
+    return not (msg.width == 0 and msg.height == 0 and len(msg.data) == 0)
+
+
+def _depth_array(msg: Image, max_pixels: int) -> np.ndarray:
+    try:
+        return depth_in_metres(image_msg_to_array(msg, max_pixels), msg.encoding)
+    except ImageConversionError as error:
+        raise DepthError(f"depth image: {error}") from None
+
+
+def _camera_model(info: CameraInfo) -> PinholeCamera:
+    return PinholeCamera.from_camera_info(info.width, info.height, info.k, info.d, info.distortion_model)
 
 
 def main(args=None) -> None:

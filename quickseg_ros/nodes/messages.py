@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+from geometry_msgs.msg import Point, Vector3
 from quickseg_msgs.msg import AnnotatedImage, Instance, InstanceArray, TrainingScene
 
 from ..image_conversion import array_to_image_msg, image_msg_to_array, to_rgb
@@ -52,15 +53,24 @@ def training_scene_msg(image: np.ndarray, class_labels: np.ndarray, grid_size: i
     return msg
 
 
-def instance_array_msg(detection, header, model_version: int) -> InstanceArray:
+def instance_array_msg(detection, header, model_version: int, surfaces=None) -> InstanceArray:
+    """``surfaces``: pick_geometry.surface_picks of the detection's instances, where it had depth."""
     msg = InstanceArray()
     msg.header = header
-    for found in detection.instances:
+    for index, found in enumerate(detection.instances):
         x, y, w, h = found.box
-        msg.instances.append(Instance(class_id=found.class_id, label=found.label, instance_id=found.instance_id,
-                                      score=float(found.score), x=int(x), y=int(y), width=int(w), height=int(h),
-                                      visible_pixels=int(found.pixels), pick_x=int(found.pick[0]),
-                                      pick_y=int(found.pick[1]), pick_clearance_px=float(found.pick_clearance)))
+        instance = Instance(class_id=found.class_id, label=found.label, instance_id=found.instance_id,
+                            score=float(found.score), x=int(x), y=int(y), width=int(w), height=int(h),
+                            visible_pixels=int(found.pixels), pick_x=int(found.pick[0]),
+                            pick_y=int(found.pick[1]), pick_clearance_px=float(found.pick_clearance))
+        if surfaces is not None:
+            surface, instance.pick_3d_note = surfaces[index]
+            if surface is not None:
+                instance.pick_3d_valid = True
+                instance.pick_position = Point(x=surface.position[0], y=surface.position[1], z=surface.position[2])
+                instance.pick_normal = Vector3(x=surface.normal[0], y=surface.normal[1], z=surface.normal[2])
+                instance.pick_clearance_m, instance.pick_flatness_m = surface.clearance_m, surface.flatness_m
+        msg.instances.append(instance)
     msg.class_labels = array_to_image_msg(detection.class_labels, "16UC1", header)
     msg.instance_labels = array_to_image_msg(detection.instance_labels, "16UC1", header)
     msg.model_version = int(model_version)
