@@ -30,7 +30,8 @@ MIN_SEAT_RADIUS_PX = 4.0
 OUTLIER_SIGMAS = 3.0
 OUTLIER_FLOOR_M = 0.002
 # planes of three points tried for the robust start, and the points each is judged on: with a
-# third of the seat off the plane, 64 triples all miss it once in a million
+# third of the seat off the plane, a triple is all on it with odds (2/3)^3, and 64 triples all
+# miss it about once in 6 billion
 HYPOTHESES = 64
 JUDGED_POINTS = 256
 
