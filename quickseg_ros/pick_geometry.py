@@ -228,3 +228,34 @@ def surface_picks(instances, instance_labels: np.ndarray, depth_m: np.ndarray,
     instance_id, pick, pick_clearance), in their order."""
     return [surface_pick(depth_m, instance_labels, found.instance_id, found.pick, found.pick_clearance, camera)
             for found in instances]
+
+
+def approach_orientation(normal: Sequence[float]) -> tuple[float, float, float, float]:
+    """A quaternion (x, y, z, w) for a suction tool at the pick: its z axis along -``normal``
+    (into the surface, the approach), its x axis the camera's x laid onto the surface (the
+    camera's y where x is nearly along the normal), y completing a right-handed frame."""
+    approach = -np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    across = np.array([1.0, 0.0, 0.0]) if abs(approach[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x_axis = across - (across @ approach) * approach
+    x_axis /= np.linalg.norm(x_axis)
+    rotation = np.stack([x_axis, np.cross(approach, x_axis), approach], axis=1)  # columns: the tool's axes
+    return _quaternion(rotation)
+
+
+def _quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix (Shepperd's method: the largest of the four first)."""
+    m = rotation
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > max(m[0, 0], m[1, 1], m[2, 2]):
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
+    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = (s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] >= m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = ((m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s)
+    return tuple(float(v) for v in q)

@@ -162,3 +162,44 @@ def rclpy_duration(seconds):
     from rclpy.duration import Duration
 
     return Duration(nanoseconds=int(seconds * 1e9))
+
+
+def test_streaming_with_depth_publishes_each_pick_as_a_tools_pose(ros, tmp_path):
+    from geometry_msgs.msg import PoseArray
+
+    from quickseg_msgs.msg import InstanceArray
+    from test_pick_geometry import rotation_of
+
+    whole_frame_child(tmp_path / "checkpoints")
+    ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("camera", value="cam6"),
+        Parameter("depth_topic", value="cam6/depth/image_raw"), Parameter("stream", value=True),
+        Parameter("stream_rate_hz", value=5.0)]))
+    probe = ros.node("rviz")
+    detections, picks = [], []
+    probe.create_subscription(InstanceArray, "/detections", detections.append, 10)
+    probe.create_subscription(PoseArray, "/detections/picks", picks.append, 10)
+    frames = probe.create_publisher(Image, "/cam6/image_raw", 10)
+    depths = probe.create_publisher(Image, "/cam6/depth/image_raw", 10)
+    infos = probe.create_publisher(CameraInfo, "/cam6/camera_info", 10)
+    depth = array_to_image_msg(plane_depth(), "32FC1")
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not any(p.poses for p in picks):
+        frame = colour()
+        frame.header.stamp, frame.header.frame_id = probe.get_clock().now().to_msg(), "cam6_optical_frame"
+        depth.header = frame.header
+        info = camera_info()
+        info.header = frame.header
+        infos.publish(info)
+        depths.publish(depth)
+        frames.publish(frame)
+        time.sleep(0.2)
+    posed = next(p for p in picks if p.poses)
+    assert posed.header.frame_id == "cam6_optical_frame"
+    assert wait_until(lambda: any(d.header.stamp == posed.header.stamp for d in detections))
+    (instance,) = next(d for d in detections if d.header.stamp == posed.header.stamp).instances
+    check_3d(instance, 1e-5)
+    (pose,) = posed.poses
+    assert pose.position == instance.pick_position
+    q = pose.orientation
+    np.testing.assert_allclose(rotation_of((q.x, q.y, q.z, q.w))[:, 2], -NORMAL, atol=1e-4)  # into the surface

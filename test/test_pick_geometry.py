@@ -214,3 +214,27 @@ def test_a_depth_cameras_noise_along_the_rays_does_not_turn_a_small_seat_steep()
         axis = np.linalg.svd(points - points.mean(0))[2][2]
         orthogonal.append(min(angle_deg(axis, normal), angle_deg(-axis, normal)))
     assert np.median(errors) < 10.0 and np.median(orthogonal) > 4 * np.median(errors), (errors, orthogonal)
+
+
+def rotation_of(q):
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@pytest.mark.parametrize("normal", [(0, 0, -1), (0.3, -0.2, -0.93), (-0.99, 0.1, -0.1), (0.0, 0.98, -0.2),
+                                    (0.0, 0.0, 1.0), (0.6, 0.6, -0.53)])
+def test_the_approach_orientation_points_the_tools_z_into_the_surface(normal):
+    from quickseg_ros.pick_geometry import approach_orientation
+
+    q = approach_orientation(normal)
+    assert np.linalg.norm(q) == pytest.approx(1.0)
+    rotation = rotation_of(q)
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation[:, 2], -unit(normal), atol=1e-9)  # the approach
+    if abs(unit(normal)[0]) < 0.9:
+        # the camera's x laid onto the surface: in the plane of that x and the approach, on its side
+        assert abs(rotation[:, 0] @ np.cross(rotation[:, 2], (1.0, 0.0, 0.0))) < 1e-9 and rotation[0, 0] > 0
+    assert approach_orientation((0, 0, -1)) == pytest.approx((0.0, 0.0, 0.0, 1.0))  # looking straight down on it

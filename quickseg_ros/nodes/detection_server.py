@@ -21,7 +21,9 @@ With depth registered to the colour image, each instance's pick also comes in 3D
 (pick_geometry): from the request's ``depth`` and ``camera_info``, or, for a request without
 an image, from ``depth_topic`` (the depth frame nearest the colour frame in time, within
 ``depth_sync_s``) and ``camera_info_topic``. Depth from the topics that cannot be used leaves
-the answer 2D with the reason; a request's own unusable depth is refused.
+the answer 2D with the reason; a request's own unusable depth is refused. Streaming with depth
+also publishes ``detections/picks`` (geometry_msgs/PoseArray, for RViz and planners): each 3D
+pick as a suction tool's pose, its z axis into the surface.
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
+from geometry_msgs.msg import Pose, PoseArray
 from sensor_msgs.msg import CameraInfo, Image
 
 from quickseg_msgs.msg import InstanceArray, ItemTable, TrainerStatus
@@ -52,7 +55,8 @@ from ..item_store import LabelError, normalise_label
 from ..memory import return_freed_memory
 from ..networks import weight_precision
 from ..paths import data_home
-from ..pick_geometry import DepthError, PinholeCamera, check_registered, depth_in_metres, surface_picks
+from ..pick_geometry import (DepthError, PinholeCamera, approach_orientation, check_registered, depth_in_metres,
+                             surface_picks)
 from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos, run_node
 from ..tutor import SHIPPED_TUTOR, CheckpointError, TutorModel
 from .messages import instance_array_msg, rgb_from_msg, stamp_seconds
@@ -191,6 +195,8 @@ class DetectionServer(Node):
                                      qos_profile_sensor_data, callback_group=MutuallyExclusiveCallbackGroup())
         self.detections_pub = self.create_publisher(InstanceArray, "detections", reliable_qos(5))
         self.overlay_pub = self.create_publisher(Image, "detections/overlay", reliable_qos(5))
+        self.picks_pub = (self.create_publisher(PoseArray, "detections/picks", reliable_qos(5))
+                          if self.stream and self.camera and self.depth_topic else None)
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
         self._loader = threading.Thread(target=self._load_loop, name="model_loader", daemon=True)
@@ -437,6 +443,8 @@ class DetectionServer(Node):
                 self.get_logger().warning(f"streaming detection failed: {error}", throttle_duration_sec=5.0)
                 continue
             self.detections_pub.publish(result)
+            if self.picks_pub is not None:
+                self.picks_pub.publish(pick_poses(result))
             if self.overlay_pub.get_subscription_count():
                 from ..image_conversion import image_msg_to_array
 
@@ -472,6 +480,19 @@ class DetectionServer(Node):
         if self._streamer is not None:
             self._streamer.join(timeout=5.0)
         return super().destroy_node()
+
+
+def pick_poses(result: InstanceArray) -> PoseArray:
+    """The 3D picks of a detection as suction tool poses (z into the surface), in its frame."""
+    poses = PoseArray(header=result.header)
+    for instance in result.instances:
+        if instance.pick_3d_valid:
+            normal = instance.pick_normal
+            x, y, z, w = approach_orientation((normal.x, normal.y, normal.z))
+            pose = Pose(position=instance.pick_position)
+            pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = x, y, z, w
+            poses.poses.append(pose)
+    return poses
 
 
 def _has_pixels(msg: Image) -> bool:
