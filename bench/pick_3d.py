@@ -180,7 +180,8 @@ def errors(found, truth_position, truth_normal):
     if found is None:
         return None
     position, normal = found
-    angle = np.degrees(np.arccos(np.clip(abs(float(unit(normal) @ truth_normal)), -1, 1)))
+    # signed: a normal turned away from the camera would send the tool in from behind the surface
+    angle = np.degrees(np.arccos(np.clip(float(unit(normal) @ truth_normal), -1, 1)))
     return 1000 * float(np.linalg.norm(np.asarray(position) - truth_position)), float(angle)
 
 

@@ -11,7 +11,7 @@
                                                calibration (camera_calibration_parsers YAML)
 
 Exit status: 0 answered, 1 refused (the server's reason is printed), 2 no server answering or
-an image that cannot be read.
+an image, depth file or calibration that cannot be read.
 """
 from __future__ import annotations
 
