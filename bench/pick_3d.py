@@ -47,8 +47,8 @@ from quickseg_ros.child_eval import InstanceScene, asked_items, load_rendered_cl
 from quickseg_ros.fusion import mask_box  # noqa: E402
 from quickseg_ros.instance_detection import InstanceDetector, pick_point  # noqa: E402
 from quickseg_ros.networks import cpu_model_name  # noqa: E402
-from quickseg_ros.pick_geometry import (MIN_POINTS, MIN_SEAT_RADIUS_PX, PinholeCamera, depth_in_metres,  # noqa: E402
-                                        fit_plane, surface_pick)
+from quickseg_ros.pick_geometry import (MIN_POINTS, PinholeCamera, depth_in_metres, fit_plane,  # noqa: E402
+                                        seat_pixels, surface_pick)
 
 METHODS = ("the pick pixel's depth, 5x5 normal", "least-squares plane of the seat",
            "robust plane of the seat (the server's)")
@@ -164,9 +164,8 @@ def naive_pick(depth_m: np.ndarray, pick: tuple[int, int], camera: PinholeCamera
 def plain_seat_pick(depth_m, labels, instance_id, pick, clearance, camera):
     """A least-squares plane of the seat (no points dropped), met by the pick pixel's ray."""
     x, y = pick
-    radius = max(clearance, MIN_SEAT_RADIUS_PX)
-    rows, columns = np.nonzero(labels == instance_id)
-    near = ((rows - y) ** 2 + (columns - x) ** 2 < radius * radius) & np.isfinite(depth_m[rows, columns])
+    rows, columns = seat_pixels(labels, instance_id, pick, clearance)
+    near = np.isfinite(depth_m[rows, columns])
     if near.sum() < MIN_POINTS:
         return None
     plane = fit_plane(camera.rays(columns[near], rows[near]), depth_m[rows[near], columns[near]].astype(np.float64))

@@ -175,9 +175,29 @@ def robust_plane(rays: np.ndarray, depth: np.ndarray, hypotheses: int = HYPOTHES
         spread = 1.4826 * float(np.median(np.abs(residual[kept] - np.median(residual[kept]))))
         inside = np.abs(residual) <= max(OUTLIER_SIGMAS * spread, OUTLIER_FLOOR_M)
         if (inside == kept).all():
-            break
+            return plane, kept
         kept = inside
-    return (plane, kept) if kept.sum() >= MIN_POINTS else None
+    if kept.sum() < MIN_POINTS:  # still dropping points after the last round: the plane of those kept
+        return None
+    plane = fit_plane(rays[kept], depth[kept])
+    return None if plane is None else (plane, kept)
+
+
+def seat_pixels(instance_labels: np.ndarray, instance_id: int, pick: tuple[int, int],
+                clearance_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, columns) of an instance's seat: its own pixels nearer the pick than its clearance
+    (or MIN_SEAT_RADIUS_PX). The clearance is a distance between pixel centres, the root of a
+    whole number, so the disc is taken on that number: OpenCV's float distances differ in their
+    last bits from call to call, and a ring of pixels at exactly the clearance came and went."""
+    column, row = int(pick[0]), int(pick[1])
+    limit = max(round(float(clearance_px) ** 2), MIN_SEAT_RADIUS_PX ** 2)  # squared pixels, exact
+    reach = int(np.ceil(np.sqrt(limit)))
+    height, width = instance_labels.shape
+    x0, x1 = max(0, column - reach), min(width, column + reach + 1)
+    y0, y1 = max(0, row - reach), min(height, row + reach + 1)
+    rows, columns = np.mgrid[y0:y1, x0:x1]
+    seat = ((rows - row) ** 2 + (columns - column) ** 2 < limit) & (instance_labels[y0:y1, x0:x1] == instance_id)
+    return rows[seat], columns[seat]
 
 
 def surface_pick(depth_m: np.ndarray, instance_labels: np.ndarray, instance_id: int, pick: tuple[int, int],
@@ -188,17 +208,10 @@ def surface_pick(depth_m: np.ndarray, instance_labels: np.ndarray, instance_id: 
     of the pick. Returns (the pick, "") or (None, the reason: too few depth points, the surface
     seen edge-on)."""
     column, row = int(pick[0]), int(pick[1])
-    radius = max(float(clearance_px), MIN_SEAT_RADIUS_PX)
-    reach = int(np.ceil(radius))
-    height, width = instance_labels.shape
-    x0, x1 = max(0, column - reach), min(width, column + reach + 1)
-    y0, y1 = max(0, row - reach), min(height, row + reach + 1)
-    rows, columns = np.mgrid[y0:y1, x0:x1]
-    within = (rows - row) ** 2 + (columns - column) ** 2 < radius * radius
-    seat = within & (instance_labels[y0:y1, x0:x1] == instance_id)
-    depth = depth_m[y0:y1, x0:x1][seat]
+    rows, columns = seat_pixels(instance_labels, instance_id, pick, clearance_px)
+    depth = depth_m[rows, columns]
     valid = np.isfinite(depth)
-    rows, columns, depth = rows[seat][valid], columns[seat][valid], depth[valid]
+    rows, columns, depth = rows[valid], columns[valid], depth[valid]
     if len(depth) < MIN_POINTS:
         return None, f"{len(depth)} depth point(s) on its seat, fewer than {MIN_POINTS}"
     if len(depth) > MAX_POINTS:  # evenly thinned: the fit's cost stays flat on a large seat

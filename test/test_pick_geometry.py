@@ -238,3 +238,23 @@ def test_the_approach_orientation_points_the_tools_z_into_the_surface(normal):
         # the camera's x laid onto the surface: in the plane of that x and the approach, on its side
         assert abs(rotation[:, 0] @ np.cross(rotation[:, 2], (1.0, 0.0, 0.0))) < 1e-9 and rotation[0, 0] > 0
     assert approach_orientation((0, 0, -1)) == pytest.approx((0.0, 0.0, 0.0, 1.0))  # looking straight down on it
+
+
+def test_the_seat_is_the_same_whatever_the_last_bits_of_the_clearance():
+    """OpenCV's float distances differ in their last bits from call to call: the seat, taken on
+    the clearance's whole squared number of pixels, must not."""
+    from quickseg_ros.pick_geometry import seat_pixels
+
+    labels = np.zeros((H, W), np.uint16)
+    labels[30:90, 40:120] = 2
+    exact = float(np.float32(np.sqrt(125.0)))  # the distance from (80, 60) to the pixel (91, 58)
+    seats = [seat_pixels(labels, 2, (80, 60), clearance)
+             for clearance in (exact, np.nextafter(exact, 0, dtype=np.float32), np.nextafter(exact, 20, dtype=np.float32))]
+    for rows, columns in seats[1:]:
+        assert np.array_equal(rows, seats[0][0]) and np.array_equal(columns, seats[0][1])
+    squared = (seats[0][0] - 60) ** 2 + (seats[0][1] - 80) ** 2
+    rows, columns = np.mgrid[0:H, 0:W]
+    assert squared.max() == 122  # 125 (the clearance's own pixel distance) is left out, and nothing else
+    assert len(squared) == np.count_nonzero(((rows - 60) ** 2 + (columns - 80) ** 2 < 125) & (labels == 2))
+    thin, _ = seat_pixels(labels, 2, (80, 60), 1.0)  # a thin seat: its own pixels within MIN_SEAT_RADIUS_PX
+    assert len(thin) == np.count_nonzero((rows - 60) ** 2 + (columns - 80) ** 2 < 16)
