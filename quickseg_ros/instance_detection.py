@@ -399,7 +399,10 @@ def pick_point(mask: np.ndarray, tolerance: float = 1.0) -> tuple[int, int, floa
     if not mask.any():
         raise ValueError("pick_point of an empty mask")
     distance = clearance_map(mask)
-    rows, cols = np.nonzero((distance >= float(distance.max()) - tolerance) & mask)  # not the pixels off it
+    # OpenCV's float distances differ in their last bits from call to call: a pixel exactly
+    # ``tolerance`` below the largest is a tie every time, so the same mask gives the same point
+    ties = distance >= float(distance.max()) - tolerance - 1e-3
+    rows, cols = np.nonzero(ties & mask)  # not the pixels off it
     nearest = int(np.argmin((rows - rows.mean()) ** 2 + (cols - cols.mean()) ** 2))
     row, col = int(rows[nearest]), int(cols[nearest])
     return col, row, float(distance[row, col])

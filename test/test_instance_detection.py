@@ -306,3 +306,19 @@ def test_the_pick_point_counts_what_lies_beyond_the_cut_as_not_the_items():
         assert clearance >= clearances.max() - 1.0 - 1e-4, "within the tolerance of the largest clearance"
     full = np.ones((7, 7), bool)  # an item cut by the image's border on every side
     assert pick_point(full) == (3, 3, 4.0)
+
+
+def test_the_pick_point_is_the_same_whether_the_distances_come_a_bit_low_or_high(monkeypatch):
+    """OpenCV's float distances differ in their last bits from call to call; a pixel exactly a
+    pixel below the largest clearance must be a tie every time, or the point moves."""
+    import quickseg_ros.instance_detection as detection
+
+    mask = np.zeros((30, 40), bool)
+    mask[1:5, 0:17], mask[11:17, 3:20], mask[25:27, 0:22] = True, True, True
+    exact = detection.clearance_map(mask)
+    expected = pick_point(mask)[:2]
+    top = exact.max()
+    for direction in (-np.inf, np.inf):  # every distance but the largest a last bit lower, then higher
+        nudged = np.where(exact < top, np.nextafter(exact, direction, dtype=np.float32), exact).astype(np.float32)
+        monkeypatch.setattr(detection, "clearance_map", lambda _mask, nudged=nudged: nudged)
+        assert pick_point(mask)[:2] == expected, direction
