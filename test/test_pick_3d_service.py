@@ -203,3 +203,39 @@ def test_streaming_with_depth_publishes_each_pick_as_a_tools_pose(ros, tmp_path)
     assert pose.position == instance.pick_position
     q = pose.orientation
     np.testing.assert_allclose(rotation_of((q.x, q.y, q.z, q.w))[:, 2], -NORMAL, atol=1e-4)  # into the surface
+
+
+def test_a_recorded_depth_cameras_bag_replays_into_3d_picks(ros, processes, tmp_path):
+    """An engineer's bag replay: colour, aligned depth and camera_info recorded with the same
+    stamps, played back by bag_play, paired by the server without an image in the request."""
+    from rclpy.serialization import serialize_message
+
+    from quickseg_ros.bag_io import BagWriter
+
+    bag = tmp_path / "depth_session"
+    millimetres = np.round(plane_depth() * 1000).astype(np.uint16)
+    with BagWriter(bag) as writer:
+        topics = {"/cam7/image_raw": "sensor_msgs/msg/Image", "/cam7/camera_info": "sensor_msgs/msg/CameraInfo",
+                  "/cam7/aligned_depth_to_color/image_raw": "sensor_msgs/msg/Image"}
+        for topic, msgtype in topics.items():
+            writer.add_topic(topic, msgtype)
+        for k in range(15):
+            stamp_ns = 1_700_000_000_000_000_000 + k * 200_000_000  # 5 Hz
+            frame, depth, info = colour(), array_to_image_msg(millimetres, "16UC1"), camera_info()
+            for msg in (frame, depth, info):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+                msg.header.frame_id = "cam7_color_optical_frame"
+            for topic, msg in zip(topics, (frame, info, depth)):
+                writer.write(topic, stamp_ns, serialize_message(msg))
+    whole_frame_child(tmp_path / "checkpoints")
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("camera", value="cam7"),
+        Parameter("depth_topic", value="cam7/aligned_depth_to_color/image_raw")]))
+    player = processes.start("bag_play", str(bag), "--wait-for-subscribers", "20")
+    assert wait_until(lambda: node._camera_info is not None and len(node._depth_frames) >= 3, timeout=40)
+    detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    reply = call_service(detect, DetectInstances.Request())
+    assert reply.success and reply.message.endswith("1 pick(s) in 3D"), reply.message
+    assert reply.result.header.frame_id == "cam7_color_optical_frame"
+    check_3d(reply.result.instances[0], 0.002)
+    processes.stop(player, timeout=30)
