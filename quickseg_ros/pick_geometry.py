@@ -133,11 +133,12 @@ def fit_plane(rays: np.ndarray, depth: np.ndarray) -> Optional[np.ndarray]:
     return solution if rank == 3 else None
 
 
-def depth_residuals(plane: np.ndarray, rays: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """Each point's depth minus the plane's along its ray (metres; infinite where the ray misses it)."""
-    inverse = rays @ plane
+def depth_residuals(planes: np.ndarray, rays: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Each point's depth minus the plane's along its ray (metres; infinite where the ray misses
+    it). ``planes``: one w (3,), giving (N,), or several as columns (3, K), giving (N, K)."""
+    inverse = rays @ planes
     with np.errstate(divide="ignore"):
-        return np.where(inverse > 0, depth - 1.0 / inverse, np.inf)
+        return np.where(inverse > 0, depth.reshape((-1,) + (1,) * (inverse.ndim - 1)) - 1.0 / inverse, np.inf)
 
 
 def robust_plane(rays: np.ndarray, depth: np.ndarray, hypotheses: int = HYPOTHESES,
@@ -159,9 +160,7 @@ def robust_plane(rays: np.ndarray, depth: np.ndarray, hypotheses: int = HYPOTHES
     if usable.any():
         planes = np.linalg.solve(matrices[usable], (1.0 / depth[triples[usable]])[..., None])[..., 0]
         judged = np.arange(count) if count <= JUDGED_POINTS else rng.choice(count, JUDGED_POINTS, replace=False)
-        inverse = rays[judged] @ planes.T
-        with np.errstate(divide="ignore"):
-            residuals = np.abs(np.where(inverse > 0, depth[judged, None] - 1.0 / inverse, np.inf))
+        residuals = np.abs(depth_residuals(planes.T, rays[judged], depth[judged]))
         best = planes[int(np.argmin(np.median(residuals, axis=0)))]
         distance = np.abs(depth_residuals(best, rays, depth))
         kept = distance <= max(OUTLIER_SIGMAS * 1.4826 * float(np.median(distance)), OUTLIER_FLOOR_M)

@@ -11,6 +11,7 @@ import torch
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 
+import test_pick_geometry
 from conftest import call_service, wait_until
 from quickseg_msgs.srv import DetectInstances
 from quickseg_ros.child import ChildConfig, ChildTrainer
@@ -36,9 +37,7 @@ def whole_frame_child(path_dir):
 
 
 def plane_depth():
-    rows, columns = np.mgrid[0:H, 0:W]
-    rays = CAMERA.rays(columns, rows)
-    return ((NORMAL @ POINT) / (rays @ NORMAL)).reshape(H, W).astype(np.float32)
+    return test_pick_geometry.plane_depth(CAMERA, NORMAL, POINT, (H, W))
 
 
 def camera_info(k=K, width=W, height=H):
@@ -48,8 +47,7 @@ def camera_info(k=K, width=W, height=H):
 
 
 def expected_pick(pick_x, pick_y):
-    ray = CAMERA.rays(np.array([pick_x]), np.array([pick_y]))[0]
-    return ray * (NORMAL @ POINT) / (ray @ NORMAL)
+    return test_pick_geometry.true_pick(CAMERA, NORMAL, POINT, (pick_x, pick_y))
 
 
 def check_3d(instance, tolerance):
@@ -168,8 +166,6 @@ def test_streaming_with_depth_publishes_each_pick_as_a_tools_pose(ros, tmp_path)
     from geometry_msgs.msg import PoseArray
 
     from quickseg_msgs.msg import InstanceArray
-    from test_pick_geometry import rotation_of
-
     whole_frame_child(tmp_path / "checkpoints")
     ros.add(DetectionServer(context=ros.context, parameter_overrides=[
         Parameter("checkpoint_dir", value=str(tmp_path / "checkpoints")), Parameter("camera", value="cam6"),
@@ -202,7 +198,7 @@ def test_streaming_with_depth_publishes_each_pick_as_a_tools_pose(ros, tmp_path)
     (pose,) = posed.poses
     assert pose.position == instance.pick_position
     q = pose.orientation
-    np.testing.assert_allclose(rotation_of((q.x, q.y, q.z, q.w))[:, 2], -NORMAL, atol=1e-4)  # into the surface
+    np.testing.assert_allclose(test_pick_geometry.rotation_of((q.x, q.y, q.z, q.w))[:, 2], -NORMAL, atol=1e-4)  # into the surface
 
 
 def test_a_recorded_depth_cameras_bag_replays_into_3d_picks(ros, processes, tmp_path):
