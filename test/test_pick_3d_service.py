@@ -235,3 +235,10 @@ def test_a_recorded_depth_cameras_bag_replays_into_3d_picks(ros, processes, tmp_
     assert reply.result.header.frame_id == "cam7_color_optical_frame"
     check_3d(reply.result.instances[0], 0.002)
     processes.stop(player, timeout=30)
+
+
+def test_a_bad_depth_sync_is_refused_at_start(ros, tmp_path):
+    for value in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="depth_sync_s must be 0 or a positive number of seconds"):
+            DetectionServer(context=ros.context, parameter_overrides=[
+                Parameter("checkpoint_dir", value=str(tmp_path)), Parameter("depth_sync_s", value=value)])
