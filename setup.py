@@ -40,6 +40,7 @@ setup(
             "bag_info = quickseg_ros.bag_io:info_main",
             "quickseg_items = quickseg_ros.nodes.items:main",
             "quickseg_detect = quickseg_ros.nodes.detect:main",
+            "quickseg_score = quickseg_ros.nodes.score:main",
             "quickseg_demo = quickseg_ros.demo:main",
             "train_tutor = quickseg_ros.tutor_training:main",
             "pretrain_child = quickseg_ros.child_pretraining:main",

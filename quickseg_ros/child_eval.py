@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from .fusion import box_iou, mask_box
+from .paths import file_in_folder
 from .tutor_data import read_rgb
 
 
@@ -50,12 +51,19 @@ def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceSc
     scenes = []
     for meta_path in sorted(folder.glob("[0-9][0-9][0-9][0-9].json")):
         meta = json.loads(meta_path.read_text())
-        instances = cv2.imread(str(folder / meta["instance_map"]), cv2.IMREAD_UNCHANGED)
-        if instances is None:
-            raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read")
+        # the json's file names are read from a file: checked before they become paths
+        instance_path = file_in_folder(folder, meta["instance_map"], meta_path.name)
+        instances = cv2.imread(str(instance_path), cv2.IMREAD_UNCHANGED)
+        if instances is None or instances.ndim != 2:
+            raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read as one channel: '{instance_path}'")
+        image = read_rgb(file_in_folder(folder, meta["image"], meta_path.name))
+        if image.shape[:2] != instances.shape:
+            raise ValueError(f"{meta_path.name}: its image is {image.shape[1]}x{image.shape[0]}, its instance map "
+                             f"{instances.shape[1]}x{instances.shape[0]}")
         unseen = frozenset(int(i["id"]) for i in meta["instances"] if not i.get("scanned_side_up", True))
-        pixels_per_metre = meta["intrinsics"]["fx"] / meta["camera_distance_m"] if "camera_distance_m" in meta else 0.0
-        scenes.append(InstanceScene(read_rgb(folder / meta["image"]), instances.astype(np.uint16),
+        pixels_per_metre = (meta["intrinsics"]["fx"] / meta["camera_distance_m"]
+                            if "camera_distance_m" in meta and "intrinsics" in meta else 0.0)
+        scenes.append(InstanceScene(image, instances.astype(np.uint16),
                                     {int(i["id"]): str(i["item"]) for i in meta["instances"]}, unseen,
                                     pixels_per_metre))
     return scenes
@@ -164,34 +172,49 @@ def average_precision_50(scenes: Sequence[InstanceScene], detect: Callable[[np.n
                 truth_masks.setdefault(class_of_label[item], []).append(mask)
         for class_id, masks in truth_masks.items():
             truths[class_id] = truths.get(class_id, 0) + len(masks)
-        predictions = sorted(detect(scene.image), key=lambda p: -p.score)
-        for kind in ("mask", "box"):
-            taken = {c: [False] * len(m) for c, m in truth_masks.items()}
-            for prediction in predictions:
-                candidates = truth_masks.get(prediction.class_id, [])
-                best, best_iou = -1, 0.5
-                for k, truth in enumerate(candidates):
-                    if taken[prediction.class_id][k]:
-                        continue
-                    if kind == "mask":
-                        union = np.logical_or(truth, prediction.mask).sum()
-                        value = np.logical_and(truth, prediction.mask).sum() / union if union else 0.0
-                    else:
-                        value = box_iou(mask_box(truth), mask_box(prediction.mask))
-                    if value >= best_iou:
-                        best, best_iou = k, value
-                if best >= 0:
-                    taken[prediction.class_id][best] = True
-                records[kind].setdefault(prediction.class_id, []).append((prediction.score, best >= 0))
+        predictions = [(p.class_id, p.score, p.mask) for p in detect(scene.image)]
+        for kind, hits in match_at_50(truth_masks, predictions).items():
+            for class_id, score, hit in hits:
+                records[kind].setdefault(class_id, []).append((score, hit))
     result = {}
     for kind in ("mask", "box"):
-        aps = [_average_precision(records[kind].get(c, []), n) for c, n in sorted(truths.items())]
+        aps = [ap_from_matches(records[kind].get(c, []), n) for c, n in sorted(truths.items())]
         result[f"{kind}_ap50"] = 100.0 * float(np.mean(aps)) if aps else float("nan")
     return result
 
 
-def _average_precision(scored: list[tuple[float, bool]], positives: int) -> float:
-    """Area under the precision envelope (all-point interpolation, as VOC 2010+ and COCO)."""
+def match_at_50(truth_masks: dict, predictions: Sequence[tuple]) -> dict[str, list[tuple]]:
+    """One scene's predictions (class, score, bool mask) matched to its true instances (class ->
+    masks), by mask IoU and by box IoU: by descending score, each takes the unmatched true
+    instance of its class with the highest IoU >= 0.5. Returns kind -> [(class, score, hit)]."""
+    ordered = sorted(predictions, key=lambda p: -p[1])
+    matched = {}
+    for kind in ("mask", "box"):
+        taken = {c: [False] * len(m) for c, m in truth_masks.items()}
+        hits = []
+        for class_id, score, predicted in ordered:
+            candidates = truth_masks.get(class_id, [])
+            best, best_iou = -1, 0.5
+            for k, truth in enumerate(candidates):
+                if taken[class_id][k]:
+                    continue
+                if kind == "mask":
+                    union = np.logical_or(truth, predicted).sum()
+                    value = np.logical_and(truth, predicted).sum() / union if union else 0.0
+                else:
+                    value = box_iou(mask_box(truth), mask_box(predicted))
+                if value >= best_iou:
+                    best, best_iou = k, value
+            if best >= 0:
+                taken[class_id][best] = True
+            hits.append((class_id, score, best >= 0))
+        matched[kind] = hits
+    return matched
+
+
+def ap_from_matches(scored: list[tuple[float, bool]], positives: int) -> float:
+    """Average precision (0..1) of (score, hit) pairs against ``positives`` true instances: the
+    area under the precision envelope (all-point interpolation, as VOC 2010+ and COCO)."""
     if positives == 0:
         return float("nan")
     if not scored:

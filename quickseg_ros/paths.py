@@ -29,3 +29,17 @@ def data_home() -> Path:
     import os
 
     return Path(os.environ.get("QUICKSEG_HOME") or Path.home() / ".quickseg")
+
+
+def file_in_folder(folder: Path, name, what: str) -> Path:
+    """``folder / name`` for a file name read from a file a user gave (a labels file, a scene's
+    json), which must not become a path unchecked: ValueError where it is empty, absolute, or
+    climbs out of the folder ('..')."""
+    from pathlib import PurePosixPath, PureWindowsPath
+
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"{what}: the file name is empty or not a string: {name!r}")
+    for flavour in (PurePosixPath(name), PureWindowsPath(name)):
+        if flavour.is_absolute() or flavour.drive or ".." in flavour.parts:
+            raise ValueError(f"{what}: '{name}' is not a file name inside '{folder}' (absolute, or climbs out with '..')")
+    return Path(folder) / PurePosixPath(name.replace("\\", "/"))

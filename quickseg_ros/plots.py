@@ -53,3 +53,18 @@ def _save(figure, path: Path) -> Path:
     figure.savefig(path)
     plt.close(figure)
     return path
+
+
+def save_bars(path: Path, names: Sequence[str], values: Sequence[float], xlabel: str, title: str) -> Path:
+    """One horizontal bar per name (a score per item), the first at the bottom, its value beside it."""
+    figure, axes = plt.subplots(figsize=(7, 0.8 + 0.32 * max(1, len(names))), dpi=110)
+    positions = range(len(names))
+    axes.barh(list(positions), list(values), color="#3b7dd8")
+    for position, value in zip(positions, values):
+        axes.text(value + 0.5, position, f"{value:.1f}", va="center", fontsize=8)
+    axes.set_yticks(list(positions), list(names), fontsize=8)
+    axes.set_xlim(0, 105)
+    axes.set_xlabel(xlabel)
+    axes.set_title(title)
+    axes.grid(axis="x", alpha=0.3)
+    return _save(figure, path)
