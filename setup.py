@@ -38,6 +38,7 @@ setup(
             "bag_play = quickseg_ros.nodes.bag_play:main",
             "bag_recover = quickseg_ros.bag_io:recover_main",
             "bag_info = quickseg_ros.bag_io:info_main",
+            "bag_export = quickseg_ros.bag_export:main",
             "quickseg_items = quickseg_ros.nodes.items:main",
             "quickseg_detect = quickseg_ros.nodes.detect:main",
             "quickseg_score = quickseg_ros.nodes.score:main",

@@ -52,3 +52,23 @@ def load_calibration(path: str | Path) -> Calibration:
         width, height, str(spec.get("distortion_model", "plumb_bob")),
         _matrix(spec, "distortion_coefficients", 0), _matrix(spec, "camera_matrix", 9),
         _matrix(spec, "rectification_matrix", 9), _matrix(spec, "projection_matrix", 12))
+
+
+def calibration_of(camera_info) -> Calibration:
+    """The Calibration a sensor_msgs/CameraInfo holds (rclpy's or a rosbags message alike)."""
+    return Calibration(int(camera_info.width), int(camera_info.height), str(camera_info.distortion_model),
+                       [float(v) for v in camera_info.d], [float(v) for v in camera_info.k],
+                       [float(v) for v in camera_info.r], [float(v) for v in camera_info.p])
+
+
+def calibration_yaml(calibration: Calibration, camera_name: str) -> str:
+    """camera_calibration_parsers' YAML of a calibration, as load_calibration (and ROS) reads it."""
+    def matrix(rows: int, cols: int, data: list[float]) -> dict:
+        return {"rows": rows, "cols": cols, "data": [float(v) for v in data]}
+
+    return yaml.safe_dump({
+        "image_width": calibration.width, "image_height": calibration.height, "camera_name": camera_name,
+        "camera_matrix": matrix(3, 3, calibration.k), "distortion_model": calibration.distortion_model,
+        "distortion_coefficients": matrix(1, len(calibration.d), calibration.d),
+        "rectification_matrix": matrix(3, 3, calibration.r), "projection_matrix": matrix(3, 4, calibration.p)},
+        sort_keys=False)
