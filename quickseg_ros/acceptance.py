@@ -435,6 +435,18 @@ class AnswerScores:
         }
 
 
+def strict_json(value):
+    """``value`` with every NaN or infinity as None, for JSON that every reader takes (NaN is not
+    JSON: jq and most parsers outside Python refuse it)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
+
+
 def _mean(values) -> float:
     values = [v for v in values if math.isfinite(v)]
     return float(np.mean(values)) if values else float("nan")

@@ -13,7 +13,8 @@ import pytest
 pytestmark = pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")
 
 from quickseg_ros.acceptance import (AnnotationError, AnswerScores, ServedInstance, decode_rle, encode_rle,
-                                     error_codes, load_coco, load_labelled, polygon_mask, report_markdown)
+                                     error_codes, load_coco, load_labelled, polygon_mask, report_markdown,
+                                     strict_json)
 from quickseg_ros.child_eval import SHIPPED_TOTE_SCENES, InstanceScene, PredictedInstance, average_precision_50
 
 
@@ -242,6 +243,9 @@ def test_an_answer_of_another_size_or_refused_is_said_and_a_missed_item_is_nothi
     assert summary["picks"]["nothing found"] == 2 and summary["miou"] == 0.0 and summary["mask_ap50"] == 0.0
     assert summary["refused"] == [{"image": "broken", "reason": "image: truncated buffer"}]
     assert math.isnan(summary["times_ms"]["round_trip_ms"]["p50"])
+    # score.json is strict JSON: no NaN, which jq and most parsers outside Python refuse
+    strict = json.loads(json.dumps(strict_json(summary), allow_nan=False))
+    assert strict["times_ms"]["round_trip_ms"]["p50"] is None and strict["miou"] == 0.0
 
 
 def test_error_codes_name_each_kind_of_pixel():

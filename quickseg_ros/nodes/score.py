@@ -76,8 +76,8 @@ def main(args=None) -> None:
     import cv2
     import numpy as np
 
-    from ..acceptance import AnnotationError, AnswerScores, ServedInstance, error_picture, load_labelled, \
-        report_markdown
+    from ..acceptance import (AnnotationError, AnswerScores, ServedInstance, error_picture, load_labelled,
+                              report_markdown, strict_json)
     from ..child_eval import overlay
     from ..image_conversion import ImageConversionError, array_to_image_msg, image_msg_to_array
     from ..progress import Progress
@@ -165,7 +165,7 @@ def main(args=None) -> None:
 
         try:
             (options.output / "score.md").write_text(report)
-            (options.output / "score.json").write_text(json.dumps(summary, indent=1))
+            (options.output / "score.json").write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False))
             items = sorted(summary["items"].items(), key=lambda kv: kv[1]["iou"])
             save_bars(options.output / "per_item_iou.png", [label for label, _ in items],
                       [item["iou"] for _, item in items], "IoU %", f"quickseg_score: {options.labels.name}")
