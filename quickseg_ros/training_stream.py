@@ -7,7 +7,8 @@ are in the very next batch's choices.
 from __future__ import annotations
 
 import threading
-from typing import Callable
+from collections import Counter
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -80,3 +81,56 @@ class BatchMixer:
                     label = cv2.resize(label, (width, height), interpolation=cv2.INTER_NEAREST)
             images[i], labels[i] = image, label
         return images, labels, singles
+
+
+class ValidationPool:
+    """The synthetic scenes held out to validate the child on, in which every item taught shows.
+
+    It fills with the scenes offered (each ``validation_every``-th the trainer receives) up to
+    ``capacity``. Once full, a scene offered still comes in where it shows an item that fewer
+    than ``min_scenes`` of the pool's scenes show: an item taught since the pool filled. It takes
+    the place of the scene whose rarest item is the most common, so no other item falls below
+    ``min_scenes`` for it. A pool that only filled once would never validate an item taught an
+    hour in, and its validation mIoU would say nothing of the item a person has just taught."""
+
+    def __init__(self, capacity: int, min_scenes: Optional[int] = None):
+        if capacity < 0:
+            raise ValueError(f"capacity must be 0 or more, got {capacity}")
+        self.capacity = capacity
+        self.min_scenes = max(1, capacity // 6) if min_scenes is None else int(min_scenes)
+        self._scenes: list[Scene] = []
+        self._classes: list[frozenset] = []
+
+    def __len__(self) -> int:
+        return len(self._scenes)
+
+    def scenes(self) -> list[Scene]:
+        return list(self._scenes)
+
+    def offer(self, scene: Scene) -> bool:
+        """True where the pool took the scene (it is then held out, not trained on)."""
+        classes = frozenset(scene.class_ids)
+        if len(self._scenes) < self.capacity:
+            self._scenes.append(scene)
+            self._classes.append(classes)
+            return True
+        if not self._scenes:
+            return False
+        counts = Counter(c for shown in self._classes for c in shown)
+        if all(counts[c] >= self.min_scenes for c in classes):
+            return False  # nothing in it that the pool lacks
+        # the scene whose rarest item is the most common; the oldest of equals
+        rarest = [min((counts[c] for c in shown), default=len(self._scenes) + 1) for shown in self._classes]
+        k = max(range(len(rarest)), key=lambda i: (rarest[i], -i))
+        if rarest[k] <= self.min_scenes:
+            return False  # every scene holds an item the pool cannot spare
+        self._scenes[k], self._classes[k] = scene, classes
+        return True
+
+    def remove_classes(self, class_ids) -> int:
+        """Forgotten items: the scenes showing them leave the pool. Returns how many left."""
+        gone = {int(c) for c in class_ids}
+        kept = [(s, c) for s, c in zip(self._scenes, self._classes) if gone.isdisjoint(c)]
+        removed = len(self._scenes) - len(kept)
+        self._scenes, self._classes = [s for s, _ in kept], [c for _, c in kept]
+        return removed

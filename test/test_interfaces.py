@@ -40,7 +40,8 @@ def filled_messages():
                           class_labels=array_to_image_msg(labels16, "16UC1"), grid_size=4, class_ids=[1, 3])
     status = TrainerStatus(header=header, iteration=10, images_seen=40, loss=0.5, images_per_second=5.5,
                            class_ids=[1, 2], class_labels=["windex", "duct_tape"], model_version=2,
-                           checkpoint_path="/tmp/x.pt", validation_miou=math.nan)
+                           checkpoint_path="/tmp/x.pt", validation_miou=math.nan,
+                           validation_class_iou=[87.5, math.nan])
     return [instance, array, annotated, scene, status]
 
 
@@ -82,6 +83,7 @@ def test_services_answer_over_the_graph(ros):
 
     def list_items(_request, response):
         response.class_ids, response.labels, response.image_counts, response.learnt = [5], ["windex"], [60], [True]
+        response.validation_iou = [91.5]
         return response
 
     def detect(request, response):
@@ -105,7 +107,8 @@ def test_services_answer_over_the_graph(ros):
     taught = call(TeachItem, "/teach_item", TeachItem.Request(label="windex", start=True))
     assert (taught.success, taught.message, taught.class_id, taught.images_collected) == (True, "teaching windex", 5, 60)
     items = call(ListItems, "/list_items", ListItems.Request())
-    assert (list(items.labels), list(items.image_counts), list(items.learnt)) == (["windex"], [60], [True])
+    assert (list(items.labels), list(items.image_counts), list(items.learnt), list(items.validation_iou)) == (
+        ["windex"], [60], [True], [91.5])
     detection = call(DetectInstances, "/detect_instances",
                      DetectInstances.Request(target_labels=["windex"], min_score=0.5))
     assert not detection.success and detection.message == "no model yet (min_score 0.5)"

@@ -13,10 +13,12 @@ BIN = Path(sys.executable).parent
 
 def test_the_item_table_has_a_line_per_item_in_class_order():
     reply = ListItems.Response(class_ids=[1, 4], labels=["windex", "composition_book"], image_counts=[60, 7],
-                               learnt=[True, False])
-    assert item_table(reply) == ("class  label             images  learnt\n"
-                                 "    1  windex                60  yes\n"
-                                 "    4  composition_book       7  no")
+                               learnt=[True, False], validation_iou=[87.25, float("nan")])
+    assert item_table(reply) == ("class  label             images  learnt  validation IoU\n"
+                                 "    1  windex                60  yes               87.2\n"
+                                 "    4  composition_book       7  no                   -")
+    reply.validation_iou = []  # an annotator older than the field
+    assert item_table(reply).splitlines()[1] == "    1  windex                60  yes                  -"
     assert item_table(ListItems.Response()) == "no items taught yet"
 
 

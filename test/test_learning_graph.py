@@ -7,6 +7,7 @@ The tests run in file order on one graph: each step builds on the one before.
 """
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -94,7 +95,9 @@ class Cell:
         self.trainer = subprocess.Popen(
             [str(BIN / "child_trainer"), "--ros-args", "-p", f"checkpoint_dir:={self.checkpoints}",
              "-p", f"store_dir:={self.store_dir}", "-p", "width:=160", "-p", "height:=120",
-             "-p", "checkpoint_interval_s:=6.0", "-p", "validation_interval_s:=10.0", "-p", "torch_threads:=1"],
+             "-p", "checkpoint_interval_s:=6.0", "-p", "validation_interval_s:=10.0", "-p", "torch_threads:=1",
+             # a validation pool full long before the third item comes
+             "-p", "validation_scenes:=4", "-p", "validation_every:=2"],
             stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy())
         return self.trainer
 
@@ -212,6 +215,19 @@ def test_an_item_taught_while_training_runs_is_learnt_without_a_restart(cell):
     detects(cell, ["crayons", "windex"])
     assert cell.trainer.pid == pid and cell.trainer.poll() is None
     assert "learning new item(s): crayons" in cell.trainer_output()
+
+    # the validation scenes (4, full within seconds) take the new item in, so the operator
+    # sees it being learnt: its IoU in the trainer's status, and in list_items at a checkpoint
+    def validated(msg) -> bool:
+        ious = dict(zip(msg.class_labels, msg.validation_class_iou))
+        return all(math.isfinite(ious.get(label, math.nan)) for label in ITEMS[:3])
+    assert wait_until(lambda: (status := cell.latest_status()) is not None and validated(status), timeout=90), \
+        cell.trainer_output()
+    assert wait_until(lambda: validated(cell.checkpoint_msgs[-1]), timeout=30), cell.trainer_output()
+    def listed_validated() -> bool:  # the annotator hears the same checkpoint a moment later, or sooner
+        listed = call_service(cell.list_items, ListItems.Request())
+        return len(listed.validation_iou) == 3 and all(0.0 <= iou <= 100.0 for iou in listed.validation_iou)
+    assert wait_until(listed_validated, timeout=10, interval=0.5)
 
 
 def test_a_killed_trainer_resumes_with_its_class_table_while_detection_keeps_answering(cell):

@@ -1,8 +1,10 @@
-"""Training batches mix single-item images and synthetic scenes 1:3."""
+"""Training batches mix single-item images and synthetic scenes 1:3; the validation pool keeps
+every item taught in view."""
 import numpy as np
+import pytest
 
 from quickseg_ros.clutter import Scene
-from quickseg_ros.training_stream import BatchMixer
+from quickseg_ros.training_stream import BatchMixer, ValidationPool
 
 
 def scene_source():
@@ -49,3 +51,37 @@ def test_a_forgotten_items_single_images_leave_the_mix():
     assert single_classes == {5}
     assert mixer.remove_classes([5]) == 1 and len(mixer) == 0
     assert mixer.batch(4, next_scene)[2] == 0, "no single-item image left: scenes fill every slot"
+
+
+def labelled_scene(*class_ids):
+    """A scene showing these classes (a stripe each)."""
+    labels = np.zeros((4, 8), np.uint16)
+    for k, class_id in enumerate(class_ids):
+        labels[:, k] = class_id
+    return Scene(np.zeros((4, 8, 3), np.uint8), labels, labels, 3)
+
+
+def test_the_validation_pool_fills_then_takes_in_an_item_taught_later_without_starving_the_others():
+    pool = ValidationPool(6, min_scenes=2)
+    for classes in ((1, 2), (1, 2), (1, 3), (2, 3), (1, 2, 3), (1, 2)):
+        assert pool.offer(labelled_scene(*classes))
+    assert len(pool) == 6
+    assert not pool.offer(labelled_scene(1, 2)), "nothing in it that the pool lacks: it is trained on"
+    # item 4, taught once the pool was full, comes in where the rarest item is the most common:
+    # scene 0 (1, 2): 1 and 2 show in 5 scenes each, item 3 in 3
+    assert pool.offer(labelled_scene(4, 1))
+    assert [s.class_ids for s in pool.scenes()] == [[1, 4], [1, 2], [1, 3], [2, 3], [1, 2, 3], [1, 2]]
+    assert pool.offer(labelled_scene(4))  # 4 in one scene still: the next most redundant, scene 1, goes
+    assert [s.class_ids for s in pool.scenes()][1] == [4]
+    # item 5: scenes 0 and 1 hold item 4, now in 2 scenes; (1, 3) is the oldest of those whose rarest
+    # item shows in 3
+    assert pool.offer(labelled_scene(5, 4))
+    assert [s.class_ids for s in pool.scenes()] == [[1, 4], [4], [4, 5], [2, 3], [1, 2, 3], [1, 2]]
+    # the pool never trades an item it holds at min_scenes for a new one
+    tight = ValidationPool(2, min_scenes=1)
+    assert tight.offer(labelled_scene(1)) and tight.offer(labelled_scene(2))
+    assert not tight.offer(labelled_scene(3)), "every scene holds an item the pool cannot spare"
+    assert tight.remove_classes([2]) == 1 and [s.class_ids for s in tight.scenes()] == [[1]]
+    assert ValidationPool(0).offer(labelled_scene(1)) is False
+    with pytest.raises(ValueError, match="capacity must be 0 or more"):
+        ValidationPool(-1)

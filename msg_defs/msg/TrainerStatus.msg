@@ -20,3 +20,7 @@ uint32 model_version
 string checkpoint_path
 # Mean IoU in percent on the last validation pass (NaN = not validated yet).
 float32 validation_miou
+# Each item's IoU in percent on that validation pass, parallel to class_ids (NaN = not in the
+# validation scenes yet). The scenes are synthetic: an optimistic measure, whose rise says an item
+# taught is being learnt. An item taught later enters the validation scenes within minutes.
+float32[] validation_class_iou

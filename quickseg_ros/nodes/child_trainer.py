@@ -43,7 +43,7 @@ from ..networks import cpu_has_bf16
 from ..paths import data_home
 from ..ros_helpers import Diagnostics, RateMeter, declare, judge_parameter_changes, latched_qos, reliable_qos, run_node
 from ..tutor import CheckpointError
-from ..training_stream import BatchMixer
+from ..training_stream import BatchMixer, ValidationPool
 from .messages import annotated_image_arrays, record_key, rgb_from_msg, stamp_seconds
 
 
@@ -137,7 +137,8 @@ class ChildTrainerNode(Node):
                                                                           "the training loop's next write"))
         self.scene_queue_size = int(declare(self, "scene_queue_size", 16, "Scenes waiting to be trained on"))
         self.validation_every = int(declare(self, "validation_every", 10, "Every n-th scene is kept for validation"))
-        self.validation_scenes = int(declare(self, "validation_scenes", 24, "Scenes in the validation pool"))
+        self.validation_scenes = int(declare(self, "validation_scenes", 24, "Scenes in the validation pool; "
+                                                                                   "an item taught later still enters it"))
         self.validation_interval_s = float(declare(self, "validation_interval_s", 30.0, "Seconds between "
                                                                                          "validation passes"))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
@@ -147,6 +148,8 @@ class ChildTrainerNode(Node):
             raise ValueError("checkpoint_interval_s > 0 and keep_checkpoints >= 1 are required")
         if not 0 < self.save_timeout_s <= 3600:  # also refuses NaN
             raise ValueError(f"save_timeout_s must be in (0, 3600], got {self.save_timeout_s}")
+        if self.validation_scenes < 0:
+            raise ValueError(f"validation_scenes must be 0 or more, got {self.validation_scenes}")
         if threads > 0:
             torch.set_num_threads(threads)
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -172,7 +175,7 @@ class ChildTrainerNode(Node):
 
         self._lock = threading.Lock()
         self._scenes: collections.deque = collections.deque()
-        self._validation: list[Scene] = []
+        self._validation = ValidationPool(self.validation_scenes)
         self._labels: dict[int, str] = dict(self.trainer.state.labels)
         self._seen: set = set()
         self.scenes_received = 0
@@ -180,6 +183,7 @@ class ChildTrainerNode(Node):
         self._losses: collections.deque = collections.deque(maxlen=50)
         self.train_rate = RateMeter(window_s=10.0)
         self.validation_miou = float("nan")
+        self.validation_class_iou: dict[int, float] = {}  # class id -> IoU %, the items the pool shows
         self.history: list[tuple[float, float, float]] = []  # (time, loss, validation mIoU)
         self.last_checkpoint: Optional[Path] = resumed
         self._scene_size_warned = False
@@ -245,10 +249,8 @@ class ChildTrainerNode(Node):
                 self.counts["scenes dropped (item forgotten)"] += 1
                 return
             self.scenes_received += 1
-            if self.validation_every > 0 and self.scenes_received % self.validation_every == 0 \
-                    and len(self._validation) < self.validation_scenes:
-                self._validation.append(scene)
-            else:
+            if not (self.validation_every > 0 and self.scenes_received % self.validation_every == 0
+                    and self._validation.offer(scene)):
                 if len(self._scenes) >= self.scene_queue_size:
                     self._scenes.popleft()
                     self.counts["scenes dropped (queue full)"] += 1
@@ -291,11 +293,11 @@ class ChildTrainerNode(Node):
             self._forget_pending.update(new)
             for class_id in new:
                 self._labels.pop(class_id, None)
-            for pool in (self._scenes, self._validation):
-                kept = [scene for scene in pool if self._forgotten.isdisjoint(scene.class_ids)]
-                self.counts["scenes dropped (item forgotten)"] += len(pool) - len(kept)
-                pool.clear()
-                pool.extend(kept)
+            kept = [scene for scene in self._scenes if self._forgotten.isdisjoint(scene.class_ids)]
+            self.counts["scenes dropped (item forgotten)"] += len(self._scenes) - len(kept)
+            self._scenes.clear()
+            self._scenes.extend(kept)
+            self.counts["scenes dropped (item forgotten)"] += self._validation.remove_classes(new)
             removed = self.mixer.remove_classes(new)
         self.get_logger().info(f"forgetting item(s) {', '.join(new.values())}: {removed} single-item image(s) "
                                "dropped")
@@ -412,7 +414,7 @@ class ChildTrainerNode(Node):
 
     def _validate(self) -> None:
         with self._lock:
-            scenes = list(self._validation)
+            scenes = self._validation.scenes()
         if not scenes:
             return
         self.trainer.refresh_batchnorm()  # what the checkpoints carry: validation measures them
@@ -428,6 +430,8 @@ class ChildTrainerNode(Node):
         self.trainer.model.train()
         if present:
             self.validation_miou = confusion.mean_iou(sorted(present))
+            ious = confusion.iou()
+            self.validation_class_iou = {c: 100.0 * float(ious[c]) for c in sorted(present)}
 
     def _save_pending(self) -> bool:
         with self._lock:
@@ -488,6 +492,8 @@ class ChildTrainerNode(Node):
         msg.model_version = version if path else 0
         msg.checkpoint_path = str(path or "")
         msg.validation_miou = float(self.validation_miou)
+        class_iou = dict(self.validation_class_iou)
+        msg.validation_class_iou = [class_iou.get(c, float("nan")) for c in table]
         return msg
 
     def _publish_status(self) -> None:

@@ -1,7 +1,8 @@
 """quickseg_items: the cell's items from a shell, through the tutor annotator's services (what
 `ros2 service call` would do on a full ROS 2 install; PyPI has no ros2 CLI).
 
-    quickseg_items list                 class ids, labels, stored images, learnt by the child
+    quickseg_items list                 class ids, labels, stored images, learnt by the child and
+                                        its IoU on the trainer's synthetic validation scenes
     quickseg_items teach "Duct Tape"    start teaching an item (then turn the platform)
     quickseg_items stop                 stop teaching
     quickseg_items rename windx windex  give an item another name (a typo); what was learnt stays
@@ -14,6 +15,7 @@ Exit status: 0 done, 1 refused (the reason is printed), 2 no annotator answering
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -31,9 +33,12 @@ def item_table(reply: ListItems.Response) -> str:
     if not reply.class_ids:
         return "no items taught yet"
     width = max(5, *(len(label) for label in reply.labels))
-    lines = [f"{'class':>5}  {'label':<{width}}  {'images':>6}  learnt"]
-    for class_id, label, images, learnt in zip(reply.class_ids, reply.labels, reply.image_counts, reply.learnt):
-        lines.append(f"{class_id:>5}  {label:<{width}}  {images:>6}  {'yes' if learnt else 'no'}")
+    lines = [f"{'class':>5}  {'label':<{width}}  {'images':>6}  learnt  validation IoU"]
+    ious = list(reply.validation_iou) or [math.nan] * len(reply.class_ids)  # an older annotator sends none
+    for class_id, label, images, learnt, iou in zip(reply.class_ids, reply.labels, reply.image_counts, reply.learnt,
+                                                    ious):
+        shown = "-" if math.isnan(iou) else f"{iou:.1f}"
+        lines.append(f"{class_id:>5}  {label:<{width}}  {images:>6}  {'yes' if learnt else 'no':<6}  {shown:>14}")
     return "\n".join(lines)
 
 

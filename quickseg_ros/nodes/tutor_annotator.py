@@ -102,6 +102,7 @@ class TutorAnnotator(Node):
         self._last_frame: dict[str, float] = {}
         self._started = time.monotonic()  # a camera is not stale before stale_after_s have passed at all
         self._learnt: set[int] = set()
+        self._validation_iou: dict[int, float] = {}  # class id -> IoU % at the newest checkpoint
         self._in_flight = 0  # frames taken from the queue whose record is not stored (or refused) yet
         self._paused_warned = False
         self.annotate_rate = RateMeter()
@@ -208,6 +209,7 @@ class TutorAnnotator(Node):
         response.labels = list(labels.values())
         response.image_counts = [int(counts.get(c, 0)) for c in labels]
         response.learnt = [c in self._learnt for c in labels]
+        response.validation_iou = [float(self._validation_iou.get(c, float("nan"))) for c in labels]
         return response
 
     def _forget_item(self, request, response):
@@ -265,6 +267,8 @@ class TutorAnnotator(Node):
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
         self._learnt = set(int(c) for c in msg.class_ids)
+        # a trainer older than the field sends none: nothing measured
+        self._validation_iou = dict(zip((int(c) for c in msg.class_ids), msg.validation_class_iou))
 
     # ------------------------------------------------------------------ frames
     def _on_frame(self, camera: str, msg: Image) -> None:
