@@ -202,8 +202,10 @@ def load_coco(path: Path, image_folder: Optional[Path] = None) -> LabelledImages
         if entry["id"] in images:
             raise AnnotationError(f"image id {entry['id']} is given twice")
         images[entry["id"]] = entry
-    masks: dict[int, list[tuple[str, np.ndarray]]] = {i: [] for i in images}
-    pixels_of: dict[int, np.ndarray] = {}
+    # per image, painted as its annotations come: its pixels, instance labels, the pixels already
+    # taken, and each instance's item (masks are not kept: a few hundred images would fill RAM)
+    painted: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, str]]] = {}
+    overlapping = 0
     for annotation in data.get("annotations", []):
         where = f"annotation {annotation.get('id')!r}" if isinstance(annotation, dict) else "an annotation"
         if not isinstance(annotation, dict):
@@ -213,28 +215,26 @@ def load_coco(path: Path, image_folder: Optional[Path] = None) -> LabelledImages
             raise AnnotationError(f"{where}: image_id {image_id!r} is not among the images")
         if category_id not in labels:
             raise AnnotationError(f"{where}: category_id {category_id!r} is not among the categories")
-        if image_id not in pixels_of:
-            pixels_of[image_id] = _read_image(folder, images[image_id])
-        height, width = pixels_of[image_id].shape[:2]
-        mask = _annotation_mask(annotation.get("segmentation"), height, width, where)
+        if image_id not in painted:
+            image = _read_image(folder, images[image_id])
+            painted[image_id] = (image, np.zeros(image.shape[:2], np.uint16), np.zeros(image.shape[:2], bool), {})
+        image, instance_labels, covered, items = painted[image_id]
+        mask = _annotation_mask(annotation.get("segmentation"), *image.shape[:2], where)
         if not mask.any():
             notes.append(f"{where} ({labels[category_id]}) covers no pixel: left out")
             continue
-        masks[image_id].append((labels[category_id], mask))
+        if len(items) == np.iinfo(np.uint16).max:
+            raise AnnotationError(f"{where}: image {image_id} holds more than 65535 annotations")
+        overlapping += int(np.count_nonzero(covered & mask))
+        covered |= mask
+        items[len(items) + 1] = labels[category_id]
+        instance_labels[mask] = len(items)
     scenes, names = [], []
-    overlapping = 0
     for image_id, entry in images.items():
-        image = pixels_of.get(image_id)
-        if image is None:
+        if image_id not in painted:  # a tote holding none of the items
             image = _read_image(folder, entry)
-        instance_labels = np.zeros(image.shape[:2], np.uint16)
-        covered = np.zeros(image.shape[:2], bool)
-        items = {}
-        for k, (label, mask) in enumerate(masks[image_id], start=1):
-            overlapping += int(np.count_nonzero(covered & mask))
-            covered |= mask
-            instance_labels[mask] = k
-            items[k] = label
+            painted[image_id] = (image, np.zeros(image.shape[:2], np.uint16), None, {})
+        image, instance_labels, _, items = painted.pop(image_id)
         kept = set(np.unique(instance_labels).tolist()) - {0}
         hidden = sorted(set(items) - kept)
         if hidden:

@@ -130,6 +130,12 @@ def export_frames(bag: Path, output: Path, topics: Optional[Sequence[str]] = Non
         chosen = sorted(t for t, (msgtype, _) in present.items() if msgtype in EXPORTED_MSGTYPES)
         if not chosen:
             raise BagError(f"bag '{bag}' has no Image, CompressedImage or CameraInfo topic")
+    folders: dict[str, str] = {}
+    for topic in chosen:
+        other = folders.setdefault(topic_folder(topic), topic)
+        if other != topic:
+            raise BagError(f"topics {other} and {topic} would share the folder '{topic_folder(topic)}': "
+                           "export them one at a time (--topics)")
     output = Path(output)
     for topic in chosen:
         if present[topic][0] != CAMERA_INFO_MSGTYPE:

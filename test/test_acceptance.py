@@ -114,6 +114,18 @@ def test_coco_labels_become_scenes_by_item_name_polygons_and_run_lengths_alike(t
     assert f"{overlap} pixel(s) lie in more than one annotation: each went to the later one" in labelled.notes
 
 
+def test_an_image_without_annotations_is_an_empty_tote_and_a_mask_wholly_covered_is_said(tmp_path):
+    images = tote_images(tmp_path, 2)
+    square = [[10, 10, 20, 10, 20, 20, 10, 20]]
+    labelled = load_coco(write_coco(tmp_path, images, [
+        {"id": 1, "image_id": 10, "category_id": 1, "segmentation": square},
+        {"id": 2, "image_id": 10, "category_id": 2, "segmentation": [[5, 5, 30, 5, 30, 30, 5, 30]]}]))
+    covered, empty = labelled.scenes
+    assert covered.instance_items == {2: "windex"} and set(np.unique(covered.instance_labels)) == {0, 2}
+    assert "imgs/tote_0.png: 1 annotation(s) wholly under later ones: left out" in labelled.notes
+    assert empty.instance_items == {} and not empty.instance_labels.any() and empty.image[0, 0, 0] == 80
+
+
 @pytest.mark.parametrize("change, reason", [
     (lambda d: d["images"][0].update(file_name="../outside.png"), "not a file name inside"),
     (lambda d: d["images"][0].update(file_name="/etc/passwd"), "not a file name inside"),

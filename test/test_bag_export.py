@@ -142,6 +142,17 @@ def test_every_nth_frame_at_most_n_of_a_chosen_topic_and_leftovers_of_a_killed_e
         export_frames(bag, out, every=0)
 
 
+def test_two_topics_that_would_share_a_folder_are_refused(tmp_path):
+    bag = tmp_path / "clash"
+    with BagWriter(bag) as writer:
+        for topic in ("/cam/a_b", "/cam/a/b"):
+            writer.add_topic(topic, "sensor_msgs/msg/Image")
+            writer.write(topic, T0, serialize_message(array_to_image_msg(np.zeros((4, 4), np.uint8), "mono8")))
+    with pytest.raises(BagError, match="would share the folder 'cam_a_b': export them one at a time"):
+        export_frames(bag, tmp_path / "frames")
+    assert len(export_frames(bag, tmp_path / "frames", ["/cam/a/b"]).files) == 1
+
+
 def test_the_command_says_what_it_wrote_and_refuses_what_it_cannot_read(cell_bag, tmp_path):
     bag, _ = cell_bag
     out = tmp_path / "frames"
