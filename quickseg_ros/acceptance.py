@@ -415,7 +415,8 @@ class AnswerScores:
         wrong = matrix.sum() - tp.sum()
         split = {"item missed": int(matrix[1:, 0].sum()), "false item": int(matrix[0, 1:].sum()),
                  "another item": int(wrong - matrix[1:, 0].sum() - matrix[0, 1:].sum())}
-        times = {key: [i[key] for i in self.images if math.isfinite(i[key])] for key in ("round_trip_ms", "inference_ms")}
+        times = {key: [i[key] for i in self.images if math.isfinite(i[key])]
+                 for key in ("round_trip_ms", "inference_ms")}
         return {
             "images": len(self.images), "refused": [{"image": n, "reason": r} for n, r in self.refused],
             "miou": float(np.mean([items[label]["iou"] for label in items])) if items else float("nan"),

@@ -120,8 +120,9 @@ def export_frames(bag: Path, output: Path, topics: Optional[Sequence[str]] = Non
     if topics:
         missing = [t for t in topics if t not in present]
         if missing:
+            exportable = [t for t, (msgtype, _) in sorted(present.items()) if msgtype in EXPORTED_MSGTYPES]
             raise BagError(f"bag '{bag}' has no topic {', '.join(missing)}; its image and camera_info topics: "
-                           f"{', '.join(t for t, (m, _) in sorted(present.items()) if m in EXPORTED_MSGTYPES) or 'none'}")
+                           f"{', '.join(exportable) or 'none'}")
         wrong = [f"{t} ({present[t][0]})" for t in topics if present[t][0] not in EXPORTED_MSGTYPES]
         if wrong:
             raise BagError(f"not image or camera_info topics: {', '.join(wrong)}")

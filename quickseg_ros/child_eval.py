@@ -55,7 +55,8 @@ def load_rendered_clutter(folder: Path = SHIPPED_TOTE_SCENES) -> list[InstanceSc
         instance_path = file_in_folder(folder, meta["instance_map"], meta_path.name)
         instances = cv2.imread(str(instance_path), cv2.IMREAD_UNCHANGED)
         if instances is None or instances.ndim != 2:
-            raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read as one channel: '{instance_path}'")
+            raise FileNotFoundError(f"instance map of {meta_path.name} cannot be read as one channel: "
+                                    f"'{instance_path}'")
         image = read_rgb(file_in_folder(folder, meta["image"], meta_path.name))
         if image.shape[:2] != instances.shape:
             raise ValueError(f"{meta_path.name}: its image is {image.shape[1]}x{image.shape[0]}, its instance map "

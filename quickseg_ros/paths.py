@@ -41,5 +41,6 @@ def file_in_folder(folder: Path, name, what: str) -> Path:
         raise ValueError(f"{what}: the file name is empty or not a string: {name!r}")
     for flavour in (PurePosixPath(name), PureWindowsPath(name)):
         if flavour.is_absolute() or flavour.drive or ".." in flavour.parts:
-            raise ValueError(f"{what}: '{name}' is not a file name inside '{folder}' (absolute, or climbs out with '..')")
+            raise ValueError(f"{what}: '{name}' is not a file name inside '{folder}' "
+                             "(absolute, or climbs out with '..')")
     return Path(folder) / PurePosixPath(name.replace("\\", "/"))

@@ -109,7 +109,8 @@ def test_coco_labels_become_scenes_by_item_name_polygons_and_run_lengths_alike(t
     window[8:30, 12:30] = True
     assert np.array_equal(first.instance_labels == 1, duct & ~window)
     assert np.array_equal(first.instance_labels == 3, window)
-    assert np.count_nonzero(second.instance_labels == 1) == 50 and (second.instance_labels == 1).T.ravel()[100:150].all()
+    assert np.count_nonzero(second.instance_labels == 1) == 50
+    assert (second.instance_labels == 1).T.ravel()[100:150].all(), "runs go down the columns"
     overlap = int(np.count_nonzero(duct & window) + np.count_nonzero(tape & window))
     assert f"{overlap} pixel(s) lie in more than one annotation: each went to the later one" in labelled.notes
 
@@ -209,7 +210,8 @@ def test_answers_are_scored_by_item_name_with_every_number_known():
     codes = scores.add("tote", scene, answer, instances, round_trip_ms=20.0, inference_ms=15.0)
     summary = scores.summary()
     windex_iou = 100.0 * 50 / (200 + 100 - 50)
-    assert summary["items"]["duct_tape"]["iou"] == 100.0 and summary["items"]["windex"]["iou"] == pytest.approx(windex_iou)
+    assert summary["items"]["duct_tape"]["iou"] == 100.0
+    assert summary["items"]["windex"]["iou"] == pytest.approx(windex_iou)
     assert summary["miou"] == pytest.approx((100.0 + windex_iou) / 2)
     # AP50: duct_tape's one answer hits; windex's (IoU 1/3) misses both of its true instances
     assert summary["items"]["duct_tape"]["mask_ap50"] == 100.0 and summary["items"]["windex"]["mask_ap50"] == 0.0

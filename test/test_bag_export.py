@@ -55,7 +55,8 @@ def cell_bag(tmp_path, request):
         for k in range(6):
             image = rng.integers(0, 256, (48, 64, 3), np.uint8)
             written["colour"].append(image)
-            writer.write("/tote_cam/image_raw", T0 + k, serialize_message(stamped(array_to_image_msg(image, "rgb8"), k)))
+            raw = stamped(array_to_image_msg(image, "rgb8"), k)
+            writer.write("/tote_cam/image_raw", T0 + k, serialize_message(raw))
             fmt, data = encode_compressed_image(image, "rgb8", "jpeg")
             written["jpeg"].append(data)
             writer.write("/tote_cam/image_raw/compressed", T0 + k,
@@ -113,8 +114,9 @@ def test_every_frame_becomes_a_file_that_reads_back_as_recorded(cell_bag, tmp_pa
     assert reason.startswith("not a readable sensor_msgs/msg/CameraInfo: ")
     with open(out / "frames.csv") as index:
         rows = list(csv.DictReader(index))
-    assert len(rows) == 6 + 6 + 1 + 1 and {r["file"] for r in rows} == {
-        str(p.relative_to(out)) for p in out.rglob("*") if p.is_file() and p.suffix != ".yaml" and p.name != "frames.csv"}
+    frames = {str(p.relative_to(out)) for p in out.rglob("*")
+              if p.is_file() and p.suffix != ".yaml" and p.name != "frames.csv"}
+    assert len(rows) == 6 + 6 + 1 + 1 and {r["file"] for r in rows} == frames
     first = next(r for r in rows if r["file"] == "tote_cam_depth_image_raw/000000_1700000000.250000000.png")
     assert (first["topic"], first["stamp"], first["bag_time_ns"], first["frame_id"], first["encoding"],
             first["width"], first["height"]) == ("/tote_cam/depth/image_raw", "1700000000.250000000", str(T0 + 1),

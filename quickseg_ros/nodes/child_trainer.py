@@ -137,8 +137,8 @@ class ChildTrainerNode(Node):
                                                                           "the training loop's next write"))
         self.scene_queue_size = int(declare(self, "scene_queue_size", 16, "Scenes waiting to be trained on"))
         self.validation_every = int(declare(self, "validation_every", 10, "Every n-th scene is kept for validation"))
-        self.validation_scenes = int(declare(self, "validation_scenes", 24, "Scenes in the validation pool; "
-                                                                                   "an item taught later still enters it"))
+        self.validation_scenes = int(declare(self, "validation_scenes", 24,
+                                             "Scenes in the validation pool; an item taught later still enters it"))
         self.validation_interval_s = float(declare(self, "validation_interval_s", 30.0, "Seconds between "
                                                                                          "validation passes"))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
