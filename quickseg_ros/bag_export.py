@@ -138,6 +138,7 @@ def export_frames(bag: Path, output: Path, topics: Optional[Sequence[str]] = Non
             raise BagError(f"topics {other} and {topic} would share the folder '{topic_folder(topic)}': "
                            "export them one at a time (--topics)")
     output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)  # camera_info alone writes into it directly
     for topic in chosen:
         if present[topic][0] != CAMERA_INFO_MSGTYPE:
             folder = output / topic_folder(topic)

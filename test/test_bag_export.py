@@ -136,6 +136,8 @@ def test_every_nth_frame_at_most_n_of_a_chosen_topic_and_leftovers_of_a_killed_e
     assert sorted(p.name for p in (out / "tote_cam_image_raw").iterdir()) == [
         "000000_1700000000.000000000.png", "000002_1700000000.500000000.png"]
     assert topic_folder("/a/b_c/d") == "a_b_c_d" and topic_folder("/") == "root"
+    alone = export_frames(bag, tmp_path / "calibration", ["/tote_cam/camera_info"])  # no frame folder made
+    assert alone.files == [] and load_calibration(tmp_path / "calibration" / "tote_cam_camera_info.yaml").k[0] == 60.0
     with pytest.raises(BagError, match="has no topic /nope; its image and camera_info topics: /tote_cam/camera_info"):
         export_frames(bag, out, ["/nope"])
     with pytest.raises(BagError, match=r"not image or camera_info topics: /chatter \(std_msgs/msg/String\)"):
