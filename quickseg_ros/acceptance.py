@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
-from .child_eval import (PICK_OUTCOMES, InstanceScene, ap_from_matches, asked_items, load_rendered_clutter,
+from .child_eval import (PICK_OUTCOMES, Confusion, InstanceScene, ap_from_matches, asked_items, load_rendered_clutter,
                          match_at_50, pick_outcome)
 from .item_store import LabelError, normalise_label
 from .paths import file_in_folder
@@ -318,7 +318,7 @@ class AnswerScores:
 
     def __init__(self):
         self.names = [""]  # label index -> item label; 0 = background
-        self.confusion = np.zeros((1, 1), np.int64)  # true label index x answered label index, pixels
+        self.confusion = Confusion(1)  # true label index x answered label index, pixels
         self.matches: dict[str, dict] = {"mask": {}, "box": {}}  # kind -> label -> [(score, hit)]
         self.truths: dict[str, int] = {}  # label -> true instances
         self.picks: dict[str, dict[str, int]] = {}  # label -> outcome -> count
@@ -328,8 +328,8 @@ class AnswerScores:
     def _index(self, label: str) -> int:
         if label not in self.names:
             self.names.append(label)
-            grown = np.zeros((len(self.names),) * 2, np.int64)
-            grown[:-1, :-1] = self.confusion
+            grown = Confusion(len(self.names))
+            grown.matrix[:-1, :-1] = self.confusion.matrix
             self.confusion = grown
         return self.names.index(label)
 
@@ -354,17 +354,11 @@ class AnswerScores:
             raise ValueError(f"{name}: the answer's labels are {instance_labels.shape[1]}x{instance_labels.shape[0]}, "
                              f"the image {scene.instance_labels.shape[1]}x{scene.instance_labels.shape[0]}")
         truth, answer = self.label_maps(scene, instance_labels, instances)
-        n = len(self.names)
-        scene_confusion = np.bincount((truth * n + answer).ravel(), minlength=n * n).reshape(n, n)
-        self.confusion += scene_confusion
+        scene_confusion = Confusion(len(self.names))
+        scene_confusion.add(truth, answer)
+        self.confusion.matrix += scene_confusion.matrix
         present = sorted(set(np.unique(truth).tolist()) - {0})
-        tp = np.diag(scene_confusion)[present]
-        union = scene_confusion.sum(0)[present] + scene_confusion.sum(1)[present] - tp
-        truth_masks: dict[str, list[np.ndarray]] = {}
-        for instance_id, item in scene.instance_items.items():
-            mask = scene.instance_labels == instance_id
-            if mask.any():
-                truth_masks.setdefault(item, []).append(mask)
+        truth_masks = scene.item_masks()
         for item, item_masks in truth_masks.items():
             self.truths[item] = self.truths.get(item, 0) + len(item_masks)
         predictions = [(i.label, i.score, instance_labels == i.instance_id) for i in instances]
@@ -377,7 +371,7 @@ class AnswerScores:
             counts = self.picks.setdefault(item, dict.fromkeys(PICK_OUTCOMES, 0))
             counts[outcome] += 1
         codes = error_codes(truth, answer)
-        self.images.append({"name": name, "miou": 100.0 * float(np.mean(tp / union)) if present else float("nan"),
+        self.images.append({"name": name, "miou": scene_confusion.mean_iou(present),
                             "wrong_percent": 100.0 * float(np.count_nonzero(codes > 1)) / codes.size,
                             "instances": len(instances), "round_trip_ms": round_trip_ms, "inference_ms": inference_ms})
         return codes
@@ -387,16 +381,15 @@ class AnswerScores:
 
     def summary(self) -> dict:
         """Everything scored, as plain numbers (percent) for a report or a JSON file."""
-        matrix = self.confusion
-        tp = np.diag(matrix).astype(np.float64)
-        union = matrix.sum(0) + matrix.sum(1) - tp
+        matrix = self.confusion.matrix
+        ious = self.confusion.iou()
         truth_pixels = matrix.sum(1)
         taught = [k for k in range(1, len(self.names)) if truth_pixels[k] > 0]
         items = {}
         for k in taught:
             label = self.names[k]
             picks = self.picks.get(label, dict.fromkeys(PICK_OUTCOMES, 0))
-            items[label] = {"iou": 100.0 * tp[k] / union[k], "true_pixels": int(truth_pixels[k]),
+            items[label] = {"iou": 100.0 * float(ious[k]), "true_pixels": int(truth_pixels[k]),
                             "answered_pixels": int(matrix[:, k].sum()),
                             "true_instances": self.truths.get(label, 0),
                             "mask_ap50": 100.0 * ap_from_matches(self.matches["mask"].get(label, []),
@@ -412,7 +405,7 @@ class AnswerScores:
                 picks[outcome] += count
         asked = sum(picks.values())
         items_px = matrix[1:].sum() if len(matrix) > 1 else 0
-        wrong = matrix.sum() - tp.sum()
+        wrong = matrix.sum() - np.trace(matrix)
         split = {"item missed": int(matrix[1:, 0].sum()), "false item": int(matrix[0, 1:].sum()),
                  "another item": int(wrong - matrix[1:, 0].sum() - matrix[0, 1:].sum())}
         times = {key: [i[key] for i in self.images if math.isfinite(i[key])]

@@ -38,6 +38,15 @@ class InstanceScene:
                 lut[instance_id] = class_of_label.get(item, 0)
         return lut[self.instance_labels]
 
+    def item_masks(self) -> dict[str, list[np.ndarray]]:
+        """Each item's true instances as bool masks (an instance with no pixel left is none)."""
+        masks: dict[str, list[np.ndarray]] = {}
+        for instance_id, item in self.instance_items.items():
+            mask = self.instance_labels == instance_id
+            if mask.any():
+                masks.setdefault(item, []).append(mask)
+        return masks
+
 
 SHIPPED_TOTE_SCENES = Path(__file__).resolve().parent / "data" / "tote_scenes"
 
@@ -166,11 +175,8 @@ def average_precision_50(scenes: Sequence[InstanceScene], detect: Callable[[np.n
     records = {"mask": {}, "box": {}}  # kind -> class -> list of (score, is_true_positive)
     truths: dict[int, int] = {}
     for scene in scenes:
-        truth_masks: dict[int, list[np.ndarray]] = {}
-        for instance_id, item in scene.instance_items.items():
-            mask = scene.instance_labels == instance_id
-            if item in class_of_label and mask.any():
-                truth_masks.setdefault(class_of_label[item], []).append(mask)
+        truth_masks = {class_of_label[item]: masks for item, masks in scene.item_masks().items()
+                       if item in class_of_label}
         for class_id, masks in truth_masks.items():
             truths[class_id] = truths.get(class_id, 0) + len(masks)
         predictions = [(p.class_id, p.score, p.mask) for p in detect(scene.image)]
