@@ -94,6 +94,17 @@ def write_picture(path: Path, image, result) -> bool:
     return bool(cv2.imwrite(str(path), cv2.cvtColor(np.hstack([image, drawn]), cv2.COLOR_RGB2BGR)))
 
 
+def add_request_options(parser: argparse.ArgumentParser) -> None:
+    """--min-score, --distance and --timeout: how the shell tools that ask detect_instances
+    (quickseg_detect, quickseg_score) fill their requests and wait for the server."""
+    parser.add_argument("--min-score", type=float, default=0.0, metavar="S",
+                        help="drop instances below it, in [0, 1] (min_score; default 0: every instance)")
+    parser.add_argument("--distance", type=float, default=0.0, metavar="M",
+                        help="the camera's distance to the items in metres (camera_distance_m; 0 = the server's)")
+    parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                        help="how long to wait for the server's service (default 10 s)")
+
+
 def main(args=None) -> None:
     argv = sys.argv[1:] if args is None else list(args)
     parser = argparse.ArgumentParser(prog="quickseg_detect", description=__doc__,
@@ -101,17 +112,13 @@ def main(args=None) -> None:
     parser.add_argument("images", nargs="*", type=Path, help="image files (any OpenCV reads: PNG, JPEG, ...)")
     parser.add_argument("--camera", action="store_true", help="no image: the server's camera's latest frame")
     parser.add_argument("--targets", default="", metavar="LABELS", help="only these items, comma-separated")
-    parser.add_argument("--min-score", type=float, default=0.0, metavar="S", help="drop instances below it, in [0, 1]")
-    parser.add_argument("--distance", type=float, default=0.0, metavar="M",
-                        help="the camera's distance to the items in metres (camera_distance_m; 0 = the server's)")
     parser.add_argument("--depth", nargs="+", type=Path, default=[], metavar="FILE",
                         help="depth registered to each image, in order (16-bit PNG in mm, or .npy in metres)")
     parser.add_argument("--camera-info", type=Path, default=None, metavar="YAML",
                         help="the camera's calibration for --depth (camera_calibration_parsers YAML)")
     parser.add_argument("-o", "--output", type=Path, default=None, metavar="DIR",
                         help="write <image>_detections.png for each image file here")
-    parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                        help="how long to wait for the server's service (default 10 s)")
+    add_request_options(parser)
     options = parser.parse_args(remove_ros_args(["quickseg_detect"] + argv)[1:])
     if bool(options.images) == options.camera:
         parser.error("give image files or --camera (not both)")

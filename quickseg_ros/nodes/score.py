@@ -37,6 +37,7 @@ from rclpy.utilities import remove_ros_args
 from quickseg_msgs.srv import DetectInstances
 
 from ..ros_helpers import ShellService, prepare_dds
+from .detect import add_request_options
 
 
 def picture_name(index: int, name: str) -> str:
@@ -56,16 +57,11 @@ def main(args=None) -> None:
                         help="write score.md, score.json, per_item_iou.png and errors/*.png here")
     parser.add_argument("--pictures", type=int, default=12, metavar="N",
                         help="with -o: error pictures of the N images answered worst (default 12, 0 = none)")
-    parser.add_argument("--min-score", type=float, default=0.0, metavar="S",
-                        help="the requests' min_score, in [0, 1] (default 0: every instance)")
-    parser.add_argument("--distance", type=float, default=0.0, metavar="M",
-                        help="the requests' camera_distance_m (0 = the server's own camera)")
     parser.add_argument("--require-miou", type=float, default=None, metavar="P",
                         help="exit 1 unless the mIoU reaches P percent")
     parser.add_argument("--require-picks", type=float, default=None, metavar="P",
                         help="exit 1 unless P percent of the picks land on the item asked for")
-    parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                        help="how long to wait for the server's service (default 10 s)")
+    add_request_options(parser)
     options = parser.parse_args(remove_ros_args(["quickseg_score"] + argv)[1:])
     if options.pictures < 0:
         parser.error("--pictures must be 0 or more")
