@@ -15,22 +15,17 @@ from pathlib import Path
 
 import yaml
 
+from quickseg_ros.calibration import Calibration, calibration_yaml
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def calibration_yaml(camera: str, intrinsics: dict) -> dict:
+def ideal_calibration(intrinsics: dict) -> Calibration:
+    """The renderer's ideal pinhole (no distortion) as a calibration."""
     fx, fy, cx, cy = (intrinsics[k] for k in ("fx", "fy", "cx", "cy"))
-    return {
-        "image_width": intrinsics["width"],
-        "image_height": intrinsics["height"],
-        "camera_name": camera,
-        "camera_matrix": {"rows": 3, "cols": 3, "data": [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]},
-        "distortion_model": "plumb_bob",
-        "distortion_coefficients": {"rows": 1, "cols": 5, "data": [0.0] * 5},
-        "rectification_matrix": {"rows": 3, "cols": 3, "data": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]},
-        "projection_matrix": {"rows": 3, "cols": 4,
-                              "data": [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]},
-    }
+    return Calibration(intrinsics["width"], intrinsics["height"], "plumb_bob", [0.0] * 5,
+                       [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                       [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0])
 
 
 def main() -> None:
@@ -62,8 +57,8 @@ def main() -> None:
 
     (args.out / "calibration").mkdir()
     for camera in cameras:
-        with open(args.out / "calibration" / f"{camera}.yaml", "w") as f:
-            yaml.safe_dump(calibration_yaml(camera, intrinsics), f, sort_keys=False)
+        (args.out / "calibration" / f"{camera}.yaml").write_text(calibration_yaml(ideal_calibration(intrinsics),
+                                                                                  camera))
     recording = {
         "name": "quickseg sample turntable recording",
         "description": "5 cameras around a rotating platform, one item at a time, 12 platform steps per revolution",
