@@ -399,9 +399,7 @@ class DetectionServer(Node):
             return None, None
         if camera_info is None or not any(camera_info.k):
             raise DepthError("the request's depth needs its camera_info (the camera's K) to place picks in 3D")
-        depth, camera = _depth_array(depth_msg, self.max_pixels), _camera_model(camera_info)
-        check_registered(depth, camera, (image_msg.width, image_msg.height))
-        return (depth, camera), ""
+        return _registered_depth(depth_msg, camera_info, image_msg, self.max_pixels), ""
 
     def _depth_from_topics(self, image_msg: Image):
         """The depth frame nearest ``image_msg`` in time and the latest camera_info, as
@@ -421,11 +419,9 @@ class DetectionServer(Node):
             return None, (f"no depth frame within {self.depth_sync_s:g} s of the colour frame (the nearest is "
                           f"{apart:.3f} s apart)")
         try:
-            depth, camera = _depth_array(nearest, self.max_pixels), _camera_model(info)
-            check_registered(depth, camera, (image_msg.width, image_msg.height))
+            return _registered_depth(nearest, info, image_msg, self.max_pixels), ""
         except DepthError as error:
             return None, str(error)
-        return (depth, camera), ""
 
     def _stream_loop(self) -> None:
         last_stamp = None
@@ -499,15 +495,17 @@ def _has_pixels(msg: Image) -> bool:
     return not (msg.width == 0 and msg.height == 0 and len(msg.data) == 0)
 
 
-def _depth_array(msg: Image, max_pixels: int) -> np.ndarray:
+def _registered_depth(depth_msg: Image, info: CameraInfo, image_msg: Image,
+                      max_pixels: int) -> tuple[np.ndarray, PinholeCamera]:
+    """(depth in metres, camera) for the colour image ``image_msg``; DepthError saying why where
+    the depth cannot be read or is not registered to it."""
     try:
-        return depth_in_metres(image_msg_to_array(msg, max_pixels), msg.encoding)
+        depth = depth_in_metres(image_msg_to_array(depth_msg, max_pixels), depth_msg.encoding)
     except ImageConversionError as error:
         raise DepthError(f"depth image: {error}") from None
-
-
-def _camera_model(info: CameraInfo) -> PinholeCamera:
-    return PinholeCamera.from_camera_info(info.width, info.height, info.k, info.d, info.distortion_model)
+    camera = PinholeCamera.from_camera_info(info.width, info.height, info.k, info.d, info.distortion_model)
+    check_registered(depth, camera, (image_msg.width, image_msg.height))
+    return depth, camera
 
 
 def main(args=None) -> None:
