@@ -144,6 +144,9 @@ def test_an_image_without_annotations_is_an_empty_tote_and_a_mask_wholly_covered
     (lambda d: d["annotations"][0].update(segmentation={"size": [48, 60], "counts": "0"}), "RLE is of size"),
     (lambda d: d["annotations"][0].update(segmentation={"size": [48, 64], "counts": [5]}), "annotation 1: RLE runs"),
     (lambda d: d.pop("categories"), "needs lists 'images' and 'categories'"),
+    (lambda d: d["annotations"].append("x"), "an annotation is not an object"),
+    (lambda d: d["images"].append({"file_name": "a.png"}), "an image entry needs an integer 'id'"),
+    (lambda d: d["categories"].append({"name": "x"}), "a category needs an integer 'id'"),
 ])
 def test_labels_that_cannot_be_scored_against_are_refused_with_the_reason(tmp_path, change, reason):
     data = {"images": tote_images(tmp_path, 1), "categories": [{"id": 1, "name": "duct_tape"}],
@@ -185,6 +188,13 @@ def test_a_folder_of_scenes_loads_as_the_shipped_tote_and_its_file_names_are_che
         load_labelled(folder)
     with pytest.raises(AnnotationError, match="holds no scenes"):
         load_labelled(tmp_path)
+    with pytest.raises(AnnotationError, match="a scene folder holds its own images: give no image folder"):
+        load_labelled(SHIPPED_TOTE_SCENES, tmp_path)
+    meta["instance_map"] = "0000_inst.png"
+    (folder / "0000.json").write_text(json.dumps(meta))
+    cv2.imwrite(str(folder / "0000_inst.png"), np.zeros((48, 64), np.uint16))
+    with pytest.raises(AnnotationError, match="0000.json: its image is 640x480, its instance map 64x48"):
+        load_labelled(folder)
 
 
 def square_scene():

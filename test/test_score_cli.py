@@ -40,7 +40,17 @@ def test_usage_and_unreadable_labels_are_said_plainly(tmp_path):
     assert outside.returncode == 2 and "'../tote.png' is not a file name inside" in outside.stderr
     gate = run(tmp_path / "labels.json", "--require-miou", "150")
     assert gate.returncode == 2 and "--require-miou is a percentage, in [0, 100]: got 150" in gate.stderr
+    pictures = run(tmp_path / "labels.json", "--pictures", "-1")
+    assert pictures.returncode == 2 and "--pictures must be 0 or more" in pictures.stderr
     assert picture_name(3, "totes/left bin #2.jpg") == "003_left_bin__2.png"
+
+
+def test_an_output_folder_that_cannot_be_made_is_said_before_any_request(tmp_path):
+    image = np.zeros((48, 64, 3), np.uint8)
+    labels_file = coco_of([image], [[("red", np.pad(np.ones((10, 10), bool), ((0, 38), (0, 54))))]], tmp_path)
+    (tmp_path / "taken").write_text("a file, not a folder")
+    blocked = run(labels_file, "-o", tmp_path / "taken", "--timeout", "1")
+    assert blocked.returncode == 2 and f"cannot write into '{tmp_path / 'taken'}'" in blocked.stderr
 
 
 def square_tote(rng):
