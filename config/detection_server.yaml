@@ -3,6 +3,9 @@ detection_server:
   ros__parameters:
     tutor_checkpoint: ""       # empty = the shipped tutor
     checkpoint_dir: ""         # newest child_NNNNNN.pt here is served at start; empty = $QUICKSEG_HOME/checkpoints
+    # a checkpoint pinned at start: a version ("12") or a .pt file's name in checkpoint_dir; empty =
+    # the pin a serve_checkpoint call left there (pinned_*.pt), if any, else the trainer's newest
+    serve_checkpoint: ""
     camera: cam0               # latest frame for requests without an image; streaming input
     stream: false
     stream_rate_hz: 2.0

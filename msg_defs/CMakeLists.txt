@@ -22,6 +22,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/ListItems.srv"
   "srv/ForgetItem.srv"
   "srv/RenameItem.srv"
+  "srv/ServeCheckpoint.srv"
   DEPENDENCIES std_msgs sensor_msgs geometry_msgs
 )
 

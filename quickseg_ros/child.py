@@ -222,6 +222,9 @@ class TrainerState:
     fitted_classes: set[int] = field(default_factory=set)
     # forgotten items (the store's forget): out of ``labels``, their rows silenced for good
     forgotten_classes: set[int] = field(default_factory=set)
+    # the newest validation before a checkpoint, carried in it for a person choosing one:
+    # {"miou": %, "class_iou": {class id: %}, "iteration": the step it was measured at}
+    validation: dict = field(default_factory=dict)
 
 
 # A forgotten class's classifier row: zero weights and this bias, so its logit never competes
@@ -637,6 +640,7 @@ class ChildTrainer:
             "schedule_start": self.state.schedule_start,
             "fitted_classes": sorted(self.state.fitted_classes),
             "forgotten_classes": sorted(self.state.forgotten_classes),
+            "validation": dict(self.state.validation),
             # what inference loads: the weights' average where there is one, the training
             # network's own weights beside it to train on from
             "state_dict": self.inference_network().state_dict(), "optimizer": self.optimizer.state_dict(),
@@ -677,6 +681,7 @@ class ChildTrainer:
         fitted = payload.get("fitted_classes", range(trainer.model.num_classes))
         trainer.state.fitted_classes = {int(k) for k in fitted}
         trainer.state.forgotten_classes = {int(k) for k in payload.get("forgotten_classes", ())}
+        trainer.state.validation = dict(payload.get("validation", {}))
         return trainer
 
     def retune(self, **settings) -> dict[str, tuple]:

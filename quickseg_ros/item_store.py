@@ -379,7 +379,7 @@ class ItemStore:
                 for path, data in ((image_path, image_jpeg), (mask_path, mask_png)):
                     target = path
                     written.append(path)
-                    _write_file_atomically(path, data)
+                    write_file_atomically(path, data)
                 target = self.db_path
                 height, width = record.mask.shape
                 self._db.execute(
@@ -554,7 +554,7 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[os.write(fd, view):]
 
 
-def _write_file_atomically(path: Path, data: bytes) -> None:
+def write_file_atomically(path: Path, data: bytes) -> None:
     """path holds data or is untouched: temp file in the same folder, fsync, rename, fsync folder."""
     temp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}{TEMP_SUFFIX}")
     try:

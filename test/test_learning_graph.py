@@ -26,7 +26,8 @@ from conftest import RosGraph, call_service, wait_until
 from learning_scenes import scene_image, write_mini_recording
 from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainerStatus
 from quickseg_msgs.srv import DetectInstances, ForgetItem, ListItems, RenameItem, TeachItem
-from quickseg_ros.child import ChildModel, checkpoint_files
+from quickseg_ros.checkpoint_choice import summarise
+from quickseg_ros.child import ChildModel, checkpoint_files, checkpoint_name
 from quickseg_ros.fusion import box_iou
 from quickseg_ros.image_conversion import array_to_image_msg, image_msg_to_array
 from quickseg_ros.item_store import ItemStore
@@ -224,6 +225,11 @@ def test_an_item_taught_while_training_runs_is_learnt_without_a_restart(cell):
     assert wait_until(lambda: (status := cell.latest_status()) is not None and validated(status), timeout=90), \
         cell.trainer_output()
     assert wait_until(lambda: validated(cell.checkpoint_msgs[-1]), timeout=30), cell.trainer_output()
+    # the checkpoint file carries the validation it was announced with, for quickseg_models list
+    announced = cell.checkpoint_msgs[-1]
+    written = summarise(cell.checkpoints / checkpoint_name(announced.model_version))
+    assert written.version == announced.model_version and written.error == ""
+    assert written.validation_miou == pytest.approx(announced.validation_miou, abs=1e-3)
     def listed_validated() -> bool:  # the annotator hears the same checkpoint a moment later, or sooner
         listed = call_service(cell.list_items, ListItems.Request())
         return len(listed.validation_iou) == 3 and all(0.0 <= iou <= 100.0 for iou in listed.validation_iou)

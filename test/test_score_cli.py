@@ -3,6 +3,7 @@ calls: its usage and file errors, and against a real detection server serving a 
 learnt red and blue squares, scores that must be what the server's own answers give, a perfect
 score on labels that are those answers, and its acceptance gate."""
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -186,6 +187,33 @@ def test_against_a_real_server_it_scores_what_the_server_answers(ros, tmp_path, 
     assert f"met: mIoU {summary['miou']:.1f} % against the 40 % required" in strict.stdout
     shown = summary["pick_on_item_percent"]
     assert f"NOT MET: picks on the item asked for {shown:.1f} % against the 100 % required" in strict.stdout
+
+
+def test_a_gate_on_answers_from_two_models_is_not_met(ros, tmp_path, square_child):
+    folder = tmp_path / "checkpoints"
+    shutil.copytree(square_child, folder)
+    server = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(folder)), Parameter("camera", value="")]))
+    assert wait_until(lambda: server.model is not None, timeout=30)
+    second = ChildTrainer.resume(folder / "child_000001.pt").save(folder)
+    answer = server.detect
+
+    def answer_then_take_the_next_checkpoint(*args, **kwargs):  # as a trainer's checkpoint mid-score
+        result = answer(*args, **kwargs)
+        if server.model.version == 1:
+            assert server._load(second)
+        return result
+    server.detect = answer_then_take_the_next_checkpoint
+    rng = np.random.default_rng(3)
+    totes = [square_tote(rng) for _ in range(3)]
+    truth = [[(NAMES[c], labels == c) for c in NAMES if (labels == c).any()] for _, labels in totes]
+    labels_file = coco_of([image for image, _ in totes], truth, tmp_path)
+    gated = run(labels_file, "--require-miou", "0")
+    assert gated.returncode == 1, gated.stdout + gated.stderr
+    assert ("NOT MET: the answers came from 2 models (v1, v2): the trainer wrote a checkpoint while scoring. "
+            "Pin one first (quickseg_models serve 2), then score again") in gated.stdout
+    again = run(labels_file, "--require-miou", "0")  # every answer from version 2 now
+    assert again.returncode == 0 and "NOT MET" not in again.stdout, again.stdout
 
 
 def test_no_server_answering_is_exit_status_2(tmp_path):

@@ -432,6 +432,9 @@ class ChildTrainerNode(Node):
             self.validation_miou = confusion.mean_iou(sorted(present))
             ious = confusion.iou()
             self.validation_class_iou = {c: 100.0 * float(ious[c]) for c in sorted(present)}
+            self.trainer.state.validation = {"miou": float(self.validation_miou),
+                                             "class_iou": dict(self.validation_class_iou),
+                                             "iteration": int(self.trainer.state.iteration)}
 
     def _save_pending(self) -> bool:
         with self._lock:

@@ -17,6 +17,13 @@ The cell's item table (``items``) is applied to the model served at once, and to
 checkpoint loaded later: a renamed item is reported under its new label, a forgotten one is
 out of every answer (its class's probability 0).
 
+A cell can pin the model it serves instead (``serve_checkpoint``, quickseg_msgs/ServeCheckpoint;
+``quickseg_models serve``): a version that passed its acceptance test, or a roll back after a
+teaching turn that went wrong. The pin is a copy, ``pinned_<name>``, in ``checkpoint_dir``
+(checkpoint_choice): the trainer's pruning never removes it, and a restarted server serves it
+again. While it holds, the trainer's checkpoints are noted, not served; an empty choice follows
+the newest again.
+
 With depth registered to the colour image, each instance's pick also comes in 3D
 (pick_geometry): from the request's ``depth`` and ``camera_info``, or, for a request without
 an image, from ``depth_topic`` (the depth frame nearest the colour frame in time, within
@@ -43,8 +50,9 @@ from geometry_msgs.msg import Pose, PoseArray
 from sensor_msgs.msg import CameraInfo, Image
 
 from quickseg_msgs.msg import InstanceArray, ItemTable, TrainerStatus
-from quickseg_msgs.srv import DetectInstances
+from quickseg_msgs.srv import DetectInstances, ServeCheckpoint
 
+from ..checkpoint_choice import ChoiceError, chosen_file, pin, pinned_file, pinned_source, unpin
 from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors,
                      check_detection_scale, check_edge_radius, check_smoothing_sigma, checkpoint_files,
                      scale_at_distance)
@@ -99,6 +107,9 @@ class DetectionServer(Node):
         tutor = declare(self, "tutor_checkpoint", "", "Tutor checkpoint (boxes of instances); empty = shipped")
         checkpoint_dir = declare(self, "checkpoint_dir", "", "Newest child_NNNNNN.pt here is loaded at start; "
                                                              "empty = $QUICKSEG_HOME/checkpoints")
+        choice = str(declare(self, "serve_checkpoint", "", "A checkpoint to pin at start: a version ('12') or a "
+                             ".pt file's name in checkpoint_dir; empty = the pin a serve_checkpoint call left "
+                             "there, if any, else the trainer's newest")).strip()
         self.camera = declare(self, "camera", "cam0", "Camera whose latest frame serves requests without an "
                                                       "image, and the streaming input; empty = none")
         self.stream = bool(declare(self, "stream", False, "Detect continuously on the camera's frames"))
@@ -172,12 +183,18 @@ class DetectionServer(Node):
         self._swap_lock = threading.Lock()  # the loader and the item table both swap models
         self._old_model_freed = threading.Event()
         self._stop = threading.Event()
+        self._pinned: Optional[Path] = None  # the pin served, while one holds
+        self._newest_announced = 0  # the newest version the trainer has announced
+        self._choice_lock = threading.Lock()  # one serve_checkpoint call at a time
 
-        for path in reversed(checkpoint_files(self.checkpoint_dir)):
-            if self._load(path):
-                break
+        if not self._serve_pin_at_start(choice):
+            for path in reversed(checkpoint_files(self.checkpoint_dir)):
+                if self._load(path):
+                    break
         requests = ReentrantCallbackGroup()
         self.create_service(DetectInstances, "detect_instances", self._detect, callback_group=requests)
+        self.create_service(ServeCheckpoint, "serve_checkpoint", self._serve_checkpoint,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos(),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(ItemTable, "items", self._on_item_table, latched_qos(),
@@ -207,14 +224,18 @@ class DetectionServer(Node):
             self._streamer.start()
 
     # ------------------------------------------------------------------ models
+    def _open_child(self, path: Path) -> ChildModel:
+        """The child of a checkpoint, at this server's settings; CheckpointError where it does not load."""
+        return ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma,
+                               test_time_flip=self.test_time_flip, edge_radius=self.edge_radius)
+
     def _load(self, path: Path, announced: str = "", announced_version: Optional[int] = None) -> bool:
-        """Serve the checkpoint at ``path``; ``announced``, ``announced_version``: what the trainer
-        said of it."""
+        """Serve the trainer's checkpoint at ``path`` (unless a pin holds); ``announced``,
+        ``announced_version``: what the trainer said of it."""
         same_folder = (f"give the trainer and this server the same checkpoint_dir "
                        f"(this server's: '{self.checkpoint_dir}')")
         try:
-            child = ChildModel.load(path, detection_scale=self.detection_scale, smoothing_sigma=self.smoothing_sigma,
-                                    test_time_flip=self.test_time_flip, edge_radius=self.edge_radius)
+            child = self._open_child(path)
         except CheckpointError as error:
             hint = f" (announced as '{announced}'): {same_folder}" if announced and not path.exists() else ""
             self.get_logger().error(f"not using checkpoint: {error}{hint}")
@@ -224,12 +245,112 @@ class DetectionServer(Node):
                                     f"{announced_version} was announced as '{announced}': {same_folder}")
             return False
         with self._swap_lock:
+            if self._pinned is not None:  # pinned while it loaded
+                self.get_logger().info(f"child version {child.version} not served: pinned to "
+                                       f"'{pinned_source(self._pinned)}'")
+                return False
             child = self._serve(child, path)
+        self._log_serving(child, path)
+        return True
+
+    def _log_serving(self, child: ChildModel, path: Path) -> None:
         self.get_logger().info(f"serving child version {child.version} ({len(child.labels)} items) from '{path}' "
                                f"at {child.input_size[0]}x{child.input_size[1]} in {weight_precision(child.model)}"
                                + (", with a test-time flip" if child.test_time_flip else "")
                                + ("" if self.tutor else ", instances split by connected components (no tutor)"))
+
+    def _serve_pin_at_start(self, choice: str) -> bool:
+        """Serve the ``serve_checkpoint`` parameter's choice, else the pin left in the folder;
+        False where neither is set. A choice or a pin that does not load stops the server
+        (ValueError): serving the newest instead would ignore what the cell chose."""
+        source = chosen_file(self.checkpoint_dir, choice) if choice else pinned_file(self.checkpoint_dir)
+        if source is None:
+            return False
+        try:
+            child = self._open_child(source)
+        except CheckpointError as error:
+            fix = ("choose another" if choice else
+                   f"remove '{source}' to follow the trainer's newest, or set serve_checkpoint")
+            raise ValueError(f"the checkpoint pinned does not load: {error}; {fix}") from None
+        self._pinned = pin(source)  # the parameter's choice is kept as the folder's pin too
+        with self._swap_lock:
+            child = self._serve(child, self._pinned)
+        self._log_serving(child, self._pinned)
+        self.get_logger().info(f"pinned to '{pinned_source(self._pinned)}': the trainer's checkpoints are not "
+                               f"served until serve_checkpoint is called with an empty choice")
         return True
+
+    def _serve_checkpoint(self, request, response):
+        with self._choice_lock:
+            try:
+                response.message = (self._served_summary() if request.query_only
+                                    else self._choose(request.checkpoint.strip()))
+                response.success = True
+            except (ChoiceError, CheckpointError, OSError) as error:
+                response.success = False
+                response.message = f"refused: {error}; {self._served_summary()}"
+        model = self.model
+        response.model_version = model.version if model else 0
+        response.checkpoint = self._served_name(model)
+        response.pinned = self._pinned is not None
+        response.newest_version = self._newest_announced
+        said = f"serve_checkpoint '{request.checkpoint.strip()}': {response.message}"
+        if request.query_only:
+            pass
+        elif response.success:  # rclpy refuses one call site logging at two severities
+            self.get_logger().info(said)
+        else:
+            self.get_logger().warning(said)
+        return response
+
+    def _choose(self, choice: str) -> str:
+        """Pin the checkpoint ``choice`` names, or follow the newest for "". Raises (the served
+        model left as it was) where the choice names nothing, does not load, or cannot be copied."""
+        if not choice:
+            return self._follow_newest()
+        source = chosen_file(self.checkpoint_dir, choice)
+        child = self._open_child(source)
+        with self._swap_lock:
+            pinned = pin(source)  # a full disk raises here, before anything is swapped
+            self._pinned = pinned
+            self._serve(child, pinned)
+        self._log_serving(child, pinned)
+        return f"pinned: {self._served_summary()}"
+
+    def _follow_newest(self) -> str:
+        if self._pinned is None:
+            return f"not pinned: {self._served_summary()}"
+        for path in reversed(checkpoint_files(self.checkpoint_dir)):
+            try:
+                child = self._open_child(path)
+            except CheckpointError as error:
+                self.get_logger().error(f"not using checkpoint: {error}")
+                continue
+            break
+        else:
+            child = None
+        with self._swap_lock:
+            unpin(self.checkpoint_dir)
+            self._pinned = None
+            if child is not None:
+                self._serve(child, path)
+        if child is None:
+            return f"following the trainer's newest; none loads yet: {self._served_summary()}"
+        self._log_serving(child, path)
+        return f"following the trainer's newest: {self._served_summary()}"
+
+    def _served_name(self, model: Optional[LoadedModel]) -> str:
+        if model is None:
+            return ""
+        return pinned_source(model.path) if model.path == self._pinned else model.path.name
+
+    def _served_summary(self) -> str:
+        model = self.model
+        newest = f"the trainer's newest announced: {self._newest_announced or 'none yet'}"
+        if model is None:
+            return f"no child model served yet; {newest}"
+        held = ", pinned" if self._pinned is not None and model.path == self._pinned else ""
+        return f"serving version {model.version} from '{self._served_name(model)}'{held}; {newest}"
 
     def _serve(self, child: ChildModel, path: Path) -> ChildModel:
         """Swap in ``child`` as the item table has its classes (renamed, forgotten); returns what
@@ -275,6 +396,9 @@ class DetectionServer(Node):
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
         if not msg.checkpoint_path:
+            return
+        self._newest_announced = max(self._newest_announced, int(msg.model_version))
+        if self._pinned is not None:  # noted (diagnostics, serve_checkpoint), not served
             return
         current = self.model
         if current is not None and msg.model_version <= current.version:
@@ -324,8 +448,9 @@ class DetectionServer(Node):
                                                             request.camera_info)
             response.success = True
             instances = response.result.instances
-            response.message = (f"{len(instances)} instance(s) by child version {response.result.model_version}, "
-                                f"its input {size[0]}x{size[1]}")
+            pinned = " (pinned)" if model is not None and model.path == self._pinned else ""
+            response.message = (f"{len(instances)} instance(s) by child version {response.result.model_version}"
+                                f"{pinned}, its input {size[0]}x{size[1]}")
             if depth_note:
                 response.message += f"; 2D only: {depth_note}"
             elif depth_note is not None and instances:
@@ -456,7 +581,9 @@ class DetectionServer(Node):
         with self._lock:
             latest = self._latest_frame
             values = {"requests": self.served, "failed": self.failed, "requests per s": self.request_rate.rate(),
-                      "model version": model.version if model else 0}
+                      "model version": model.version if model else 0,
+                      "pinned": pinned_source(self._pinned) if self._pinned is not None else "no",
+                      "newest version announced": self._newest_announced}
             depth = self._depth_frames[-1] if self._depth_frames else None
         if latest is not None:
             values["frame age s"] = time.monotonic() - latest[0]
@@ -467,6 +594,8 @@ class DetectionServer(Node):
             return Diagnostics.WARN, "no child model yet", values
         if self.camera and (latest is None or time.monotonic() - latest[0] > self.frame_stale_s):
             return Diagnostics.WARN, f"camera '{self.camera}' is stale", values
+        if self._pinned is not None:
+            return Diagnostics.OK, f"serving pinned version {model.version}", values
         return Diagnostics.OK, f"serving version {model.version}", values
 
     def destroy_node(self):

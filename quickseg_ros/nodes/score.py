@@ -156,6 +156,10 @@ def main(args=None) -> None:
             met = math.isfinite(value) and value >= wanted
             print(f"{'met' if met else 'NOT MET'}: {what} {value:.1f} % against the {wanted:g} % required")
             status = status if met else 1
+    mixed = mixed_versions(versions)
+    if mixed and (options.require_miou is not None or options.require_picks is not None):
+        print(f"NOT MET: {mixed}")
+        status = 1
     if options.output is not None:
         from ..plots import save_bars
 
@@ -174,6 +178,15 @@ def main(args=None) -> None:
             sys.exit(2)
         print(f"wrote {options.output / 'score.md'}, score.json, per_item_iou.png and {len(worst)} error picture(s)")
     sys.exit(status)
+
+
+def mixed_versions(versions) -> str:
+    """Why a gate cannot pass on answers from several models ("" where they came from one)."""
+    if len(versions) <= 1:
+        return ""
+    shown = ", ".join(f"v{v}" for v in sorted(versions))
+    return (f"the answers came from {len(versions)} models ({shown}): the trainer wrote a checkpoint while "
+            f"scoring. Pin one first (quickseg_models serve {max(versions)}), then score again")
 
 
 if __name__ == "__main__":
