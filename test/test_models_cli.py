@@ -84,8 +84,8 @@ def test_a_pin_holds_through_new_checkpoints_pruning_and_a_restart_until_follow(
     listed = run("list", "--dir", folder).stdout.splitlines()
     assert [line.split()[0] for line in listed[1:]] == ["child_000001.pt", "child_000002.pt", "child_000003.pt",
                                                          "child_000004.pt", "pinned_child_000001.pt"]
-    assert listed[1].endswith("served") and listed[4].endswith("newest")
-    assert listed[5].endswith("pin of child_000001.pt")
+    assert listed[1].split()[-1] == "-", "no note: the pin's copy is what is served"
+    assert listed[4].endswith("newest") and listed[5].endswith("served, pin of child_000001.pt")
 
     # pruned by the trainer (its newest kept), then the server restarts: the pin is served again
     for old in ("child_000001.pt", "child_000002.pt"):

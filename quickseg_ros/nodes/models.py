@@ -85,12 +85,13 @@ def main(args=None) -> None:
     from quickseg_msgs.srv import ServeCheckpoint
 
     if options.command == "list":
-        from ..checkpoint_choice import checkpoint_table
+        from ..checkpoint_choice import PINNED_PREFIX, checkpoint_table
 
         # the served one marked, where a server answers soon; the folder is listed either way
         wait = 5.0 if options.timeout is None else options.timeout
         reply = ask_server(ServeCheckpoint.Request(query_only=True), wait, argv, required=False)
-        print(checkpoint_table(directory, served=reply.checkpoint if reply is not None else ""))
+        served = "" if reply is None else (PINNED_PREFIX + reply.checkpoint if reply.pinned else reply.checkpoint)
+        print(checkpoint_table(directory, served=served))  # a pin is served from its copy
         if reply is None:
             print("(no detection server answered: the one served is not marked)")
         return
