@@ -155,7 +155,8 @@ def checkpoint_table(directory: Path, served: str = "") -> str:
     if not paths:
         return f"no checkpoints in '{directory}'"
     rows = [summarise(p) for p in paths]
-    newest = checkpoint_files(directory)[-1].name if checkpoint_files(directory) else ""
+    trainers = checkpoint_files(directory)
+    newest = trainers[-1].name if trainers else ""
     width = max(4, *(len(r.name) for r in rows))
     lines = [f"{'file':<{width}}  version  written              images  items  validation mIoU  note"]
     for row in rows:
