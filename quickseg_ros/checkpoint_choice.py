@@ -89,7 +89,7 @@ def pin(source: Path) -> Path:
 
 def unpin(directory: Path) -> list[Path]:
     """Remove the folder's pins; returns what was removed."""
-    removed = [p for p in Path(directory).glob(f"{PINNED_PREFIX}*.pt")]
+    removed = list(Path(directory).glob(f"{PINNED_PREFIX}*.pt"))
     for path in removed:
         path.unlink(missing_ok=True)
     return removed

@@ -46,6 +46,13 @@ def server(ros, folder: Path, *overrides):
     return node
 
 
+def stop(ros, node) -> None:
+    """Take a node out of the graph, as its process ending would."""
+    ros.executor.remove_node(node)
+    node.destroy_node()
+    ros.nodes.remove(node)
+
+
 def detect_message(client) -> str:
     image = array_to_image_msg(np.zeros((48, 64, 3), np.uint8), "rgb8")
     reply = call_service(client, DetectInstances.Request(image=image, target_labels=["duct_tape"]))
@@ -90,9 +97,7 @@ def test_a_pin_holds_through_new_checkpoints_pruning_and_a_restart_until_follow(
     # pruned by the trainer (its newest kept), then the server restarts: the pin is served again
     for old in ("child_000001.pt", "child_000002.pt"):
         (folder / old).unlink()
-    ros.executor.remove_node(node)
-    node.destroy_node()
-    ros.nodes.remove(node)
+    stop(ros, node)
     node = server(ros, folder)
     assert node.model.version == 1 and node._pinned == folder / "pinned_child_000001.pt"
 
@@ -147,9 +152,7 @@ def test_the_start_parameter_pins_and_a_pin_that_does_not_load_stops_the_server(
     trainer_checkpoints(folder, 3)
     node = server(ros, folder, Parameter("serve_checkpoint", value="2"))
     assert node.model.version == 2 and node._pinned == folder / "pinned_child_000002.pt"
-    ros.executor.remove_node(node)
-    node.destroy_node()
-    ros.nodes.remove(node)
+    stop(ros, node)
     for overrides, reason in (([Parameter("serve_checkpoint", value="../x.pt")], "neither a version number"),
                               ([Parameter("serve_checkpoint", value="9")], "no checkpoint 'child_000009.pt'")):
         with pytest.raises(ValueError, match=reason):

@@ -272,10 +272,7 @@ class DetectionServer(Node):
             fix = ("choose another" if choice else
                    f"remove '{source}' to follow the trainer's newest, or set serve_checkpoint")
             raise ValueError(f"the checkpoint pinned does not load: {error}; {fix}") from None
-        self._pinned = pin(source)  # the parameter's choice is kept as the folder's pin too
-        with self._swap_lock:
-            child = self._serve(child, self._pinned)
-        self._log_serving(child, self._pinned)
+        self._pin(source, child)  # the parameter's choice is kept as the folder's pin too
         self.get_logger().info(f"pinned to '{pinned_source(self._pinned)}': the trainer's checkpoints are not "
                                f"served until serve_checkpoint is called with an empty choice")
         return True
@@ -294,13 +291,12 @@ class DetectionServer(Node):
         response.checkpoint = self._served_name(model)
         response.pinned = self._pinned is not None
         response.newest_version = self._newest_announced
-        said = f"serve_checkpoint '{request.checkpoint.strip()}': {response.message}"
-        if request.query_only:
-            pass
-        elif response.success:  # rclpy refuses one call site logging at two severities
-            self.get_logger().info(said)
-        else:
-            self.get_logger().warning(said)
+        if not request.query_only:
+            said = f"serve_checkpoint '{request.checkpoint.strip()}': {response.message}"
+            if response.success:  # rclpy refuses one call site logging at two severities
+                self.get_logger().info(said)
+            else:
+                self.get_logger().warning(said)
         return response
 
     def _choose(self, choice: str) -> str:
@@ -309,13 +305,16 @@ class DetectionServer(Node):
         if not choice:
             return self._follow_newest()
         source = chosen_file(self.checkpoint_dir, choice)
-        child = self._open_child(source)
+        self._pin(source, self._open_child(source))
+        return f"pinned: {self._served_summary()}"
+
+    def _pin(self, source: Path, child: ChildModel) -> None:
+        """Copy ``source`` as the folder's pin and serve ``child`` (its model) from it."""
         with self._swap_lock:
             pinned = pin(source)  # a full disk raises here, before anything is swapped
             self._pinned = pinned
-            self._serve(child, pinned)
+            child = self._serve(child, pinned)
         self._log_serving(child, pinned)
-        return f"pinned: {self._served_summary()}"
 
     def _follow_newest(self) -> str:
         if self._pinned is None:
@@ -333,7 +332,7 @@ class DetectionServer(Node):
             unpin(self.checkpoint_dir)
             self._pinned = None
             if child is not None:
-                self._serve(child, path)
+                child = self._serve(child, path)
         if child is None:
             return f"following the trainer's newest; none loads yet: {self._served_summary()}"
         self._log_serving(child, path)
