@@ -1,15 +1,20 @@
-"""Benchmark: how fast ItemStore.load_all brings a whole teaching session into RAM.
+"""Benchmark: how fast ItemStore.load_all brings a whole teaching session into RAM, and how
+long a whole store takes to export as an item archive and to restore from it.
 
 Creates a store of ITEMS x VIEWS synthetic 640x480 records in a temp folder (smooth
 gradients, shapes and mild sensor noise, so file sizes are close to real camera frames),
-then times load_all at full size and scaled down, and writes bench/results/item_store.md. The files are still in the page cache
-right after writing, so this measures decoding, not the disk.
+then times load_all at full size and scaled down, the export and the restore into an empty
+store (with the longest an item's transaction held the store's write lock, which a live
+annotator waits on), and writes bench/results/item_store.md. The files are still in the page
+cache right after writing, so loading measures decoding, not the disk; the restore's fsyncs
+do reach the disk.
 
     .venv/bin/python bench/item_store_load.py [--items 40] [--views 120] [--single-thread] [--keep DIR]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import tempfile
 import time
@@ -19,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from quickseg_ros.item_archive import Archive, export_items, import_items
 from quickseg_ros.item_store import AnnotatedRecord, ItemStore
 
 HEIGHT, WIDTH = 480, 640
@@ -107,18 +113,64 @@ def main() -> None:
                 table.append(f"| `{name}` | {store.load_threads} | {len(loaded)} | {size:.0f} | {ram:.0f} | "
                              f"{seconds:.1f} | {len(loaded) / seconds:.0f} |")
                 del loaded
+        archive_table, longest_item_s = archive_rows(folder, records)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n".join([
-            "# Item store: loading a whole teaching session into RAM", "",
+            "# Item store: loading a whole teaching session into RAM, exporting and restoring it", "",
             f"{args.items} items x {args.views} views of 640x480 synthetic records (images JPEG q95, masks PNG), "
             "files in the page cache (decoding, not the disk, is measured). Produced by "
             "`python bench/item_store_load.py`.", "",
             "| call | threads | records | MB on disk | MB in RAM | seconds | records/s |",
-            "|---|---|---|---|---|---|---|", *table, ""]))
+            "|---|---|---|---|---|---|---|", *table, "",
+            "The whole store as an item archive (`quickseg_items export`), then restored from it into an empty "
+            "store (`quickseg_items import --restore`: every view checked and decoded first, then each item in "
+            "one transaction, its files fsynced):", "",
+            "| call | records | MB | seconds | records/s |", "|---|---|---|---|---|", *archive_table, "",
+            f"The longest an item's transaction held the store's write lock: {longest_item_s:.2f} s "
+            f"({args.views} views); a live annotator's next record waits that long at most.", ""]))
         print(f"wrote {args.out}")
     finally:
         if not args.keep:
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def archive_rows(folder: Path, records: int) -> tuple[list[str], float]:
+    """Export the store to an archive beside it and restore that into an empty store: table rows,
+    and the longest single item's import (the write lock's hold)."""
+    work = Path(tempfile.mkdtemp(prefix="item_archive_bench_"))
+    rows = []
+    try:
+        with ItemStore(folder) as store:
+            started = time.perf_counter()
+            report = export_items(store, work / "all.tar")
+            seconds = time.perf_counter() - started
+        megabytes = report.size_bytes / 1e6
+        print(f"export: {records} records, {megabytes:.0f} MB in {seconds:.1f} s")
+        rows.append(f"| `export_items` | {records} | {megabytes:.0f} | {seconds:.1f} | {records / seconds:.0f} |")
+        longest = 0.0
+        with Archive(work / "all.tar") as archive, ItemStore(work / "restored") as restored:
+            write_transaction = restored._write_transaction
+
+            @contextlib.contextmanager
+            def timed_transaction():  # held from BEGIN IMMEDIATE to COMMIT: what other writers wait for
+                nonlocal longest
+                began = time.perf_counter()
+                with write_transaction():
+                    yield
+                longest = max(longest, time.perf_counter() - began)
+
+            restored._write_transaction = timed_transaction
+            started = time.perf_counter()
+            imported = import_items(restored, archive, restore=True)
+            seconds = time.perf_counter() - started
+            added = sum(item.added for item in imported)
+            assert added == records and len(restored) == records, f"restored {added} of {records}"
+        print(f"restore: {added} records in {seconds:.1f} s, the longest item {longest:.2f} s")
+        rows.append(f"| `import_items(restore=True)` | {added} | {megabytes:.0f} | {seconds:.1f} | "
+                    f"{added / seconds:.0f} |")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return rows, longest
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ child_trainer:
   ros__parameters:
     checkpoint_dir: ""         # empty = $QUICKSEG_HOME/checkpoints
     store_dir: ""              # empty = $QUICKSEG_HOME/store; "none" = live annotated_images only
+    store_poll_s: 2.0          # seconds between looks for views reaching the store otherwise (an import); 0 = never
     start_checkpoint: ""       # a new child starts from this child start or tutor; empty = the shipped start of this shape
     # backbone, head_channels, width, height, optimizer, frozen_stages, weight_average_iterations:
     # the network, which a resumed child keeps from its checkpoint (with a warning); the training

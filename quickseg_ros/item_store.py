@@ -38,7 +38,7 @@ import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -99,6 +99,46 @@ class AnnotatedRecord:
     box_score: float
     class_id: int = 0  # 0: assigned by the store from the label
     record_id: int = 0  # 0: not stored yet; assigned by the store
+
+
+@dataclass(frozen=True)
+class EncodedRecord:
+    """A record as its files hold it: the JPEG and PNG bytes unchanged, and its row's fields. What
+    an item archive carries from one store to another (``item_archive``): moved as bytes, a view
+    loses nothing to a second JPEG encoding."""
+    camera: str
+    stamp: float
+    fusion_rule: str
+    mask_box: Box
+    tutor_box: Box
+    final_box: Box
+    mask_score: float
+    box_score: float
+    height: int
+    width: int
+    image_jpeg: bytes
+    mask_png: bytes
+
+    def decoded(self, label: str) -> AnnotatedRecord:
+        """The record its bytes hold, checked as ``ItemStore.add`` checks a record; RecordError
+        names what is wrong (bytes that do not decode, to another size, a mask not 0/255...)."""
+        image = cv2.imdecode(np.frombuffer(self.image_jpeg, np.uint8), _READ_RGB)
+        mask = cv2.imdecode(np.frombuffer(self.mask_png, np.uint8), cv2.IMREAD_UNCHANGED)
+        size = (self.height, self.width)
+        if image is None or image.shape != (*size, 3) or image.dtype != np.uint8:
+            raise RecordError(f"the image does not decode to a {self.width}x{self.height} colour image")
+        if mask is None or mask.shape != size or mask.dtype != np.uint8:
+            raise RecordError(f"the mask does not decode to a {self.width}x{self.height} one-channel image")
+        if _READ_RGB == cv2.IMREAD_COLOR:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        return _validated(AnnotatedRecord(image, mask, self.mask_box, self.tutor_box, self.final_box,
+                                          self.fusion_rule, label, self.camera, self.stamp, self.mask_score,
+                                          self.box_score))
+
+    @property
+    def identity(self) -> tuple:
+        """The same view in two stores: its camera, its frame's time and its files' checksums."""
+        return self.camera, self.stamp, zlib.crc32(self.image_jpeg), zlib.crc32(self.mask_png)
 
 
 def normalise_label(text: str) -> str:
@@ -333,6 +373,43 @@ class ItemStore:
         _log.info("item store %s: forgot '%s' (class %d, %d records)", self.root, label, class_id, len(record_ids))
         return class_id, len(record_ids)
 
+    def forgotten_entries(self) -> list[tuple[int, str, float, int]]:
+        """(class id, label, when it was forgotten, images it had) of every forgotten item."""
+        with self._lock:
+            return [tuple(row) for row in self._db.execute(
+                "SELECT id, label, forgotten_at, images FROM forgotten_classes ORDER BY id")]
+
+    def restore_forgotten(self, entries: Sequence[tuple[int, str, float, int]]) -> None:
+        """Take another store's forgotten items (``forgotten_entries``), as restoring its backup
+        must: their ids are never given here either. Raises RecordError for an id in use here."""
+        try:
+            with self._write_transaction():
+                for class_id, label, forgotten_at, images in entries:
+                    used = self._db.execute("SELECT label FROM classes WHERE id=? UNION ALL SELECT label FROM"
+                                            " forgotten_classes WHERE id=?", (class_id, class_id)).fetchone()
+                    if used:
+                        raise RecordError(f"class id {class_id} ('{label}') is '{used[0]}' here")
+                    self._db.execute("INSERT INTO forgotten_classes (id, label, forgotten_at, images)"
+                                     " VALUES (?, ?, ?, ?)", (int(class_id), label, float(forgotten_at), int(images)))
+                if entries:  # AUTOINCREMENT gives ids above its sequence (and the table's largest id)
+                    highest = max(int(entry[0]) for entry in entries)
+                    if not self._db.execute("UPDATE sqlite_sequence SET seq=MAX(seq, ?) WHERE name='classes'",
+                                            (highest,)).rowcount:
+                        self._db.execute("INSERT INTO sqlite_sequence(name, seq) VALUES ('classes', ?)", (highest,))
+        except sqlite3.Error as error:
+            raise _store_error(error, self.db_path) from error
+
+    def is_empty(self) -> bool:
+        """No item taught, none forgotten: a fresh store (what a backup is restored into)."""
+        with self._lock:
+            return not self._db.execute("SELECT 1 FROM classes UNION ALL SELECT 1 FROM forgotten_classes"
+                                        " UNION ALL SELECT 1 FROM records LIMIT 1").fetchone()
+
+    def last_record_id(self) -> int:
+        """The newest record's id (0 for none): a live reader's mark for ``new_records_since``."""
+        with self._lock:
+            return self._db.execute("SELECT COALESCE(MAX(id), 0) FROM records").fetchone()[0]
+
     def count_by_class(self) -> dict[int, int]:
         """Stored records per class id, 0 for a class taught without any record yet."""
         with self._lock:
@@ -355,9 +432,11 @@ class ItemStore:
         # Encoding is the slow part and needs no lock (cv2 releases the GIL).
         image_jpeg = _encode(cv2.cvtColor(record.image, cv2.COLOR_RGB2BGR), ".jpg", _JPEG_PARAMS)
         mask_png = _encode(record.mask, ".png", _PNG_PARAMS)
-        written: list[Path] = []
-        target = self.root
-        try:
+        height, width = record.mask.shape
+        encoded = EncodedRecord(record.camera, record.stamp, record.fusion_rule, record.mask_box, record.tutor_box,
+                                record.final_box, record.mask_score, record.box_score, height, width,
+                                image_jpeg, mask_png)
+        with self._writing() as write:
             with self._write_transaction():
                 if record.class_id:
                     gone = self._db.execute("SELECT label FROM forgotten_classes WHERE id=?",
@@ -368,39 +447,102 @@ class ItemStore:
                 if record.class_id not in (0, class_id):
                     raise RecordError(f"class_id {record.class_id} does not match label "
                                       f"{record.label!r}, which has class id {class_id}")
-                # Ids are picked and committed under one write lock, so they become visible
-                # in increasing order and new_records_since never skips one.
-                record_id = self._db.execute(
-                    "SELECT MAX(COALESCE((SELECT seq FROM sqlite_sequence WHERE name='records'), 0),"
-                    " COALESCE((SELECT MAX(id) FROM records), 0)) + 1").fetchone()[0]
-                image_path, mask_path = self._paths(class_id, record_id)
-                target = image_path.parent
-                self._make_class_dir(target)
-                for path, data in ((image_path, image_jpeg), (mask_path, mask_png)):
-                    target = path
-                    written.append(path)
-                    write_file_atomically(path, data)
-                target = self.db_path
-                height, width = record.mask.shape
-                self._db.execute(
-                    f"INSERT INTO records (id, {_RECORD_COLUMNS}) VALUES ({', '.join('?' * 16)})",
-                    (record_id, class_id, record.camera, record.stamp, record.fusion_rule,
-                     _box_text(record.mask_box), _box_text(record.tutor_box), _box_text(record.final_box),
-                     record.mask_score, record.box_score, height, width,
-                     len(image_jpeg), zlib.crc32(image_jpeg), len(mask_png), zlib.crc32(mask_png)))
+                record_id = self._insert_locked(class_id, encoded, write)
+        return dataclasses.replace(record, class_id=class_id, record_id=record_id)
+
+    def add_encoded(self, label: str, records: Sequence[EncodedRecord], class_id: int = 0,
+                    into_existing: bool = False) -> tuple[int, int, int]:
+        """Store one item's records as their bytes are, all of them or none (one transaction): in
+        a new class for the label, in the class the label has with ``into_existing``, or in the
+        class id ``class_id`` (a restore: a free id, never forgotten). A view the class holds
+        already (``EncodedRecord.identity``) is skipped, so importing twice adds nothing. Returns
+        (class id, records added, records skipped).
+
+        Every record is decoded and checked before anything is written (RecordError names the
+        first that fails). LabelError for a bad label, or one the store has without
+        ``into_existing``; StoreError when the disk refuses (nothing of the item is kept then)."""
+        label = normalise_label(label)
+        for index, record in enumerate(records):
+            try:
+                record.decoded(label)
+            except RecordError as error:
+                raise RecordError(f"record {index + 1} of '{label}': {error}") from None
+        with self._writing() as write:
+            with self._write_transaction():
+                taken = self._db.execute("SELECT id FROM classes WHERE label=?", (label,)).fetchone()
+                if taken and not into_existing:
+                    raise LabelError(f"'{label}' is an item here already (class {taken[0]})")
+                if taken and class_id not in (0, taken[0]):
+                    raise RecordError(f"'{label}' has class id {taken[0]} here, not {class_id}")
+                if taken:
+                    class_id = taken[0]
+                elif class_id:
+                    self._claim_class_id_locked(class_id, label)
+                else:
+                    class_id = self._class_id_locked(label)
+                held = set(self._db.execute("SELECT camera, stamp, image_crc, mask_crc FROM records"
+                                            " WHERE class_id=?", (class_id,)))
+                added = 0
+                for record in records:
+                    if record.identity in held:
+                        continue
+                    held.add(record.identity)
+                    self._insert_locked(class_id, record, write)
+                    added += 1
+        return class_id, added, len(records) - added
+
+    def _claim_class_id_locked(self, class_id: int, label: str) -> None:
+        if not 0 < class_id <= MAX_CLASS_ID:
+            raise RecordError(f"class id {class_id} is outside 1..{MAX_CLASS_ID}")
+        owner = self._db.execute("SELECT label FROM classes WHERE id=? UNION ALL SELECT label FROM forgotten_classes"
+                                 " WHERE id=?", (class_id, class_id)).fetchone()
+        if owner:
+            raise RecordError(f"class id {class_id} is '{owner[0]}' here (or was, before it was forgotten)")
+        self._db.execute("INSERT INTO classes(id, label) VALUES (?, ?)", (class_id, label))
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator["_Write"]:
+        """The files a write makes, listed as it makes them: removed again if it fails, its error
+        a StoreError naming the path the disk refused."""
+        write = _Write([], self.root)
+        try:
+            yield write
         except BaseException as error:
-            for path in written:
+            for path in write.files:
                 with contextlib.suppress(OSError):
                     path.unlink(missing_ok=True)
             if isinstance(error, (OSError, sqlite3.Error)):
-                raise _store_error(error, target) from error
+                raise _store_error(error, write.target) from error
             raise
-        return dataclasses.replace(record, class_id=class_id, record_id=record_id)
+
+    def _insert_locked(self, class_id: int, record: EncodedRecord, write: "_Write") -> int:
+        """Write a record's files and its row, inside a write transaction; returns its id."""
+        # Ids are picked and committed under one write lock, so they become visible
+        # in increasing order and new_records_since never skips one.
+        record_id = self._db.execute(
+            "SELECT MAX(COALESCE((SELECT seq FROM sqlite_sequence WHERE name='records'), 0),"
+            " COALESCE((SELECT MAX(id) FROM records), 0)) + 1").fetchone()[0]
+        image_path, mask_path = self._paths(class_id, record_id)
+        write.target = image_path.parent
+        self._make_class_dir(image_path.parent)
+        for path, data in ((image_path, record.image_jpeg), (mask_path, record.mask_png)):
+            write.target = path
+            write.files.append(path)
+            write_file_atomically(path, data)
+        write.target = self.db_path
+        self._db.execute(
+            f"INSERT INTO records (id, {_RECORD_COLUMNS}) VALUES ({', '.join('?' * 16)})",
+            (record_id, class_id, record.camera, record.stamp, record.fusion_rule,
+             _box_text(record.mask_box), _box_text(record.tutor_box), _box_text(record.final_box),
+             record.mask_score, record.box_score, record.height, record.width,
+             len(record.image_jpeg), zlib.crc32(record.image_jpeg), len(record.mask_png),
+             zlib.crc32(record.mask_png)))
+        return record_id
 
     def _make_class_dir(self, class_dir: Path) -> None:
         if not class_dir.is_dir():
             class_dir.mkdir(exist_ok=True)
-            _fsync_directory(self.files_dir)  # the new folder's entry must survive a power cut too
+            fsync_directory(self.files_dir)  # the new folder's entry must survive a power cut too
 
     def _paths(self, class_id: int, record_id: int) -> tuple[Path, Path]:
         class_dir = self.files_dir / f"{class_id:05d}"
@@ -419,19 +561,51 @@ class ItemStore:
         """Every intact record of one class, in record id order (max_size as load_all's)."""
         return self._load_rows("WHERE records.class_id = ?", (int(class_id),), max_size)
 
-    def new_records_since(self, last_record_id: int, max_size: Optional[int] = None) -> list[AnnotatedRecord]:
-        """Intact records with an id above last_record_id, in id order (for live readers)."""
-        if not isinstance(last_record_id, numbers.Integral) or last_record_id < 0:
-            raise ValueError(f"last_record_id must be a non-negative integer, got {last_record_id!r}")
-        return self._load_rows("WHERE records.id > ?", (int(last_record_id),), max_size)
+    def new_records_since(self, last_record_id: int, max_size: Optional[int] = None, through: Optional[int] = None,
+                          skip: Optional[Callable[[str, float], bool]] = None) -> list[AnnotatedRecord]:
+        """Intact records with an id above last_record_id (and at most ``through``), in id order
+        (for live readers). Records for which ``skip(camera, stamp)`` is true are not read: a
+        reader that had the frame already by a message decodes it no second time."""
+        for name, value in (("last_record_id", last_record_id), ("through", through)):
+            if value is not None and (not isinstance(value, numbers.Integral) or value < 0):
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        where, args = "WHERE records.id > ?", (int(last_record_id),)
+        if through is not None:
+            where, args = where + " AND records.id <= ?", args + (int(through),)
+        return self._load_rows(where, args, max_size, skip)
 
-    def _load_rows(self, where: str, args: tuple, max_size: Optional[int]) -> list[AnnotatedRecord]:
+    def encoded_records(self, class_id: int) -> tuple[list[EncodedRecord], int]:
+        """One class's records as their files hold them (checked against the size and CRC-32 in
+        their rows, not decoded), in record id order; and how many were damaged and left out."""
+        with self._lock:
+            rows = self._db.execute(f"SELECT records.id, {_RECORD_COLUMNS} FROM records WHERE class_id = ?"
+                                    " ORDER BY records.id", (int(class_id),)).fetchall()
+        encoded, damaged = [], 0
+        for (record_id, class_id, camera, stamp, fusion_rule, mask_box, tutor_box, final_box, mask_score,
+             box_score, height, width, image_size, image_crc, mask_size, mask_crc) in rows:
+            image_path, mask_path = self._paths(class_id, record_id)
+            try:
+                files = [_checked_bytes(path, size, crc) for path, size, crc in
+                         ((image_path, image_size, image_crc), (mask_path, mask_size, mask_crc))]
+            except (OSError, _DamagedFile) as problem:
+                _log.warning("item store %s: leaving out damaged record %d: %s", self.root, record_id, problem)
+                damaged += 1
+                continue
+            encoded.append(EncodedRecord(camera, stamp, fusion_rule, *(_parse_box(t) for t in (mask_box, tutor_box,
+                                                                                            final_box)),
+                                         mask_score, box_score, height, width, *files))
+        return encoded, damaged
+
+    def _load_rows(self, where: str, args: tuple, max_size: Optional[int],
+                   skip: Optional[Callable[[str, float], bool]] = None) -> list[AnnotatedRecord]:
         if max_size is not None and (not isinstance(max_size, numbers.Integral) or max_size < 1):
             raise ValueError(f"max_size must be a positive integer or None, got {max_size!r}")
         with self._lock:
             rows = self._db.execute(
                 f"SELECT records.id, {_RECORD_COLUMNS}, label FROM records JOIN classes ON classes.id = records.class_id"
                 f" {where} ORDER BY records.id", args).fetchall()
+        if skip is not None:  # columns 2 and 3: camera and stamp
+            rows = [row for row in rows if not skip(row[2], row[3])]
         if len(rows) <= 1:
             loaded = [self._load_row(row, max_size) for row in rows]
         else:  # file reads, CRC, PNG decoding and resizing all release the GIL
@@ -470,6 +644,12 @@ class ItemStore:
 
 class _DamagedFile(Exception):
     pass
+
+
+@dataclass
+class _Write:
+    files: list  # written so far
+    target: Path  # what the write is at: named if the disk refuses
 
 
 def _validated(record: AnnotatedRecord) -> AnnotatedRecord:
@@ -537,10 +717,15 @@ def _encode(pixels: np.ndarray, extension: str, params: list) -> bytes:
     return buffer.tobytes()
 
 
-def _read_file(path: Path, size: int, crc: int, shape: tuple, flags: int) -> np.ndarray:
+def _checked_bytes(path: Path, size: int, crc: int) -> bytes:
     data = path.read_bytes()
     if len(data) != size or zlib.crc32(data) != crc:
         raise _DamagedFile(f"{path} has {len(data)} bytes or a checksum other than stored ({size} bytes)")
+    return data
+
+
+def _read_file(path: Path, size: int, crc: int, shape: tuple, flags: int) -> np.ndarray:
+    data = _checked_bytes(path, size, crc)
     pixels = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if pixels is None or pixels.shape != shape or pixels.dtype != np.uint8:
         raise _DamagedFile(f"{path} does not decode to a {shape} uint8 image")
@@ -569,10 +754,10 @@ def write_file_atomically(path: Path, data: bytes) -> None:
         with contextlib.suppress(OSError):
             temp.unlink(missing_ok=True)
         raise
-    _fsync_directory(path.parent)  # makes the rename itself durable
+    fsync_directory(path.parent)  # makes the rename itself durable
 
 
-def _fsync_directory(folder: Path) -> None:
+def fsync_directory(folder: Path) -> None:
     fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(fd)

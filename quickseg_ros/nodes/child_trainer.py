@@ -2,7 +2,8 @@
 at 1:3, growing its classes as items arrive.
 
 Inputs: ``annotated_images`` (the tutor's single-item images; at start also everything in the
-item store, so a restarted trainer has them again) and ``training_scenes`` (clutter synthesis).
+item store, so a restarted trainer has them again, and then every view that reaches the store
+another way, polled: an imported item archive) and ``training_scenes`` (clutter synthesis).
 It tells the clutter generator how many scenes it has room for on ``~/scene_queue_free``.
 Outputs: ``~/status`` (quickseg_msgs/TrainerStatus, 1 Hz), ``~/checkpoint`` (the same type,
 transient-local: every new checkpoint is announced, and a late subscriber gets the newest),
@@ -141,6 +142,9 @@ class ChildTrainerNode(Node):
                                              "Scenes in the validation pool; an item taught later still enters it"))
         self.validation_interval_s = float(declare(self, "validation_interval_s", 30.0, "Seconds between "
                                                                                          "validation passes"))
+        self.store_poll_s = float(declare(self, "store_poll_s", 2.0, "Seconds between looks for views that reach "
+                                          "the store another way than annotated_images (an imported archive); "
+                                          "0 = the store is read at start only"))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096, "Larger images are refused"))
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
@@ -148,6 +152,8 @@ class ChildTrainerNode(Node):
             raise ValueError("checkpoint_interval_s > 0 and keep_checkpoints >= 1 are required")
         if not 0 < self.save_timeout_s <= 3600:  # also refuses NaN
             raise ValueError(f"save_timeout_s must be in (0, 3600], got {self.save_timeout_s}")
+        if not self.store_poll_s >= 0:
+            raise ValueError(f"store_poll_s must be 0 or more, got {self.store_poll_s}")
         if self.validation_scenes < 0:
             raise ValueError(f"validation_scenes must be 0 or more, got {self.validation_scenes}")
         if threads > 0:
@@ -178,6 +184,7 @@ class ChildTrainerNode(Node):
         self._validation = ValidationPool(self.validation_scenes)
         self._labels: dict[int, str] = dict(self.trainer.state.labels)
         self._seen: set = set()
+        self._store_mark = 0  # the newest store record read
         self.scenes_received = 0
         self.counts = collections.Counter()
         self._losses: collections.deque = collections.deque(maxlen=50)
@@ -326,6 +333,7 @@ class ChildTrainerNode(Node):
             return
         width, _ = self.config.train_size
         try:
+            self._store_mark = self.store.last_record_id()  # before the load: what lands meanwhile is polled
             with self._lock:
                 self._labels.update(self.store.labels())
             for record in self.store.load_all(max_size=2 * width):
@@ -334,6 +342,31 @@ class ChildTrainerNode(Node):
         except Exception as error:
             self.get_logger().error(f"reading the item store failed: {error}")
         self.get_logger().info(f"{len(self.mixer)} single-item images from the store")
+        if self.store_poll_s > 0:
+            threading.Thread(target=self._poll_store, name="store_poller", daemon=True).start()
+
+    def _poll_store(self) -> None:
+        """Views that reach the store another way than annotated_images (an imported archive)
+        join the single-item images; a frame that came as a message is not read again."""
+        width, _ = self.config.train_size
+        while not self._stop.wait(self.store_poll_s) and self.context.ok():
+            try:
+                newest = self.store.last_record_id()
+                if newest <= self._store_mark:
+                    continue
+                records = self.store.new_records_since(self._store_mark, max_size=2 * width, through=newest,
+                                                       skip=lambda camera, stamp: record_key(camera, stamp)
+                                                       in self._seen)
+                for record in records:
+                    self._add_single(record_key(record.camera, record.stamp), record.class_id, record.label,
+                                     record.image, record.mask)
+                self._store_mark = newest
+                if records:
+                    items = sorted({record.label for record in records})
+                    self.get_logger().info(f"{len(records)} single-item image(s) of {', '.join(items)} read from "
+                                           "the store")
+            except Exception as error:  # a damaged record or a busy disk must not end the polling
+                self.get_logger().error(f"reading the item store failed: {error}", throttle_duration_sec=10.0)
 
     def _publish(self, publisher, msg) -> None:
         """Publish unless ROS is shutting down (Ctrl-C, SIGTERM) under the training thread."""
