@@ -209,6 +209,35 @@ def test_second_instance_sees_new_records_without_reopening(tmp_path):
         assert reader.new_records_since(3) == []
 
 
+def test_a_live_reader_marks_the_newest_record_and_skips_frames_it_has_without_reading_them(tmp_path, monkeypatch):
+    with ItemStore(tmp_path) as writer, ItemStore(tmp_path) as reader:
+        assert reader.last_record_id() == 0
+        for k in range(4):
+            writer.add(make_record(k))
+        newest = reader.last_record_id()
+        writer.add(make_record(4))  # lands after the mark: the next poll's
+        decoded = []
+        real_read = item_store._read_file
+        monkeypatch.setattr(item_store, "_read_file", lambda path, *a: decoded.append(path.name) or real_read(path, *a))
+        had = {("cam1", 1.25), ("cam3", 3.25)}  # frames 1 and 3 came as messages already
+        polled = reader.new_records_since(0, through=newest, skip=lambda camera, stamp: (camera, stamp) in had)
+        assert [index_of(r) for r in polled] == [0, 2]
+        assert sorted(decoded) == ["00000001_image.jpg", "00000001_mask.png", "00000003_image.jpg", "00000003_mask.png"]
+        assert [index_of(r) for r in reader.new_records_since(newest)] == [4]
+        with pytest.raises(ValueError, match="through must be a non-negative integer"):
+            reader.new_records_since(0, through=-1)
+
+
+def test_forgotten_items_restored_from_another_store_keep_their_ids_out_of_use(tmp_path):
+    with ItemStore(tmp_path) as store:
+        store.restore_forgotten([(7, "crayons", 1.5e9, 60)])
+        assert store.forgotten() == {7: "crayons"} and not store.is_empty()
+        assert store.class_id_for("windex") == 8, "never a forgotten id"
+        with pytest.raises(RecordError, match=r"class id 8 \('glue'\) is 'windex' here"):
+            store.restore_forgotten([(8, "glue", 1.5e9, 3)])
+        assert store.forgotten() == {7: "crayons"}
+
+
 def test_reader_polls_a_writer_process(tmp_path):
     count = 15
     writer = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path), "100", str(count), "0.02"],
