@@ -186,6 +186,9 @@ class Archive:
             try:
                 self.items = _checked_items(manifest.get("items"))
                 self.forgotten = _checked_forgotten(manifest.get("forgotten", []))
+                both = sorted({i.class_id for i in self.items} & {entry[0] for entry in self.forgotten})
+                if both:  # a store never has them so: a restore would stop half-way on them
+                    raise ArchiveError(f"{MANIFEST}: class id(s) {both} are both an item's and a forgotten item's")
             except ArchiveError as error:
                 raise ArchiveError(f"'{self.path}': {error}") from None
         except BaseException:
@@ -361,7 +364,8 @@ def import_items(store: ItemStore, archive: Archive, labels: Optional[Sequence[s
     then each item is stored in one transaction. A view the class holds already is skipped, so
     an import run twice adds nothing the second time. StoreError for a disk that refuses: the
     items stored before it are whole, the one it refused is not there at all."""
-    chosen = [archive.item(label) for label in labels] if labels else list(archive.items)
+    # each item once, however often it is named
+    chosen = list({id(item): item for item in map(archive.item, labels)}.values()) if labels else list(archive.items)
     _check_fit(store, archive, chosen, merge, restore)
     total = sum(len(item.views) for item in chosen)
     progress = Progress("checking", total, unit="views") if show_progress else None

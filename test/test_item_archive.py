@@ -80,7 +80,7 @@ def test_another_cell_takes_the_items_under_its_own_ids_and_refuses_or_merges_a_
                                            r"composition_book, windex\)"):
             import_items(b, archive, ["expo_eraser"])
         assert store_files(b.root) == before_files and contents(b) == before, "refused: nothing written"
-        imported = import_items(b, archive, ["Duct Tape", "composition_book"])
+        imported = import_items(b, archive, ["Duct Tape", "composition_book", "duct_tape"])  # each once
         assert [(i.label, i.class_id, i.added) for i in imported] == [("duct_tape", 2, 6), ("composition_book", 3, 6)]
         merged = import_items(b, archive, ["windex"], merge=True)
         assert [(i.class_id, i.added, i.already_there) for i in merged] == [(1, 6, 0)]
@@ -165,6 +165,9 @@ def damaged(kind: str, good: Path, out: Path) -> Path:
     elif kind == "a score out of range":
         view["mask_score"] = 3.5
         write_tar(out, files, manifest)
+    elif kind == "an item's id also forgotten":
+        manifest["forgotten"][0]["class_id"] = manifest["items"][0]["class_id"]
+        write_tar(out, files, manifest)
     elif kind == "a newer format":
         manifest["version"] = 2
         write_tar(out, files, manifest)
@@ -183,6 +186,7 @@ def damaged(kind: str, good: Path, out: Path) -> Path:
     ("a mask that is not 0/255", "'composition_book' view 3: mask values must be 0 or 255, found 7"),
     ("a score out of range", r"'composition_book' view 3: mask_score must be in \[0, 1\], got 3.5"),
     ("a newer format", "is version 2 of the format; this code reads 1 to 1"),
+    ("an item's id also forgotten", r"class id\(s\) \[1\] are both an item's and a forgotten item's"),
 ])
 def test_a_damaged_or_hostile_archive_is_refused_and_nothing_is_written(tmp_path, kind, message):
     with taught_store(tmp_path / "a") as a:

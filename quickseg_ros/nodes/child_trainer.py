@@ -185,6 +185,7 @@ class ChildTrainerNode(Node):
         self._labels: dict[int, str] = dict(self.trainer.state.labels)
         self._seen: set = set()
         self._store_mark = 0  # the newest store record read
+        self._poller: Optional[threading.Thread] = None
         self.scenes_received = 0
         self.counts = collections.Counter()
         self._losses: collections.deque = collections.deque(maxlen=50)
@@ -343,7 +344,8 @@ class ChildTrainerNode(Node):
             self.get_logger().error(f"reading the item store failed: {error}")
         self.get_logger().info(f"{len(self.mixer)} single-item images from the store")
         if self.store_poll_s > 0:
-            threading.Thread(target=self._poll_store, name="store_poller", daemon=True).start()
+            self._poller = threading.Thread(target=self._poll_store, name="store_poller", daemon=True)
+            self._poller.start()
 
     def _poll_store(self) -> None:
         """Views that reach the store another way than annotated_images (an imported archive)
@@ -613,6 +615,8 @@ class ChildTrainerNode(Node):
                 self.get_logger().info(f"final checkpoint version {self.trainer.state.version}: {path}")
             except OSError as error:
                 self.get_logger().error(f"cannot write the final checkpoint: {error}")
+        if self._poller is not None:  # before the store closes under it
+            self._poller.join(timeout=10.0)
         if self.store is not None:
             self.store.close()
         return super().destroy_node()
