@@ -574,6 +574,16 @@ class ItemStore:
             where, args = where + " AND records.id <= ?", args + (int(through),)
         return self._load_rows(where, args, max_size, skip)
 
+    def poll_new_records(self, last_record_id: int, max_size: Optional[int] = None,
+                         skip: Optional[Callable[[str, float], bool]] = None) -> tuple[list[AnnotatedRecord], int]:
+        """A live reader's poll: the records after its mark (``new_records_since``, ``skip`` as
+        there) and its next mark, the newest record's id. The mark passes skipped records too:
+        a reader that kept its mark at the last record returned would read them again each poll."""
+        newest = self.last_record_id()
+        if newest <= last_record_id:
+            return [], last_record_id
+        return self.new_records_since(last_record_id, max_size, through=newest, skip=skip), newest
+
     def encoded_records(self, class_id: int) -> tuple[list[EncodedRecord], int]:
         """One class's records as their files hold them (checked against the size and CRC-32 in
         their rows, not decoded), in record id order; and how many were damaged and left out."""

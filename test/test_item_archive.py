@@ -107,6 +107,20 @@ def test_export_of_some_items_and_its_refusals(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "two.tar"], "no temp file left"
 
 
+def test_an_export_leaves_out_damaged_views_and_says_so_and_an_unwritable_place_is_refused(tmp_path):
+    with taught_store(tmp_path / "a") as a:
+        damaged_file = sorted((a.root / "files" / "00004").glob("*_image.jpg"))[2]
+        damaged_file.write_bytes(damaged_file.read_bytes()[:-10])  # altered from outside: its CRC tells
+        report = export_items(a, tmp_path / "a.tar")
+        assert report.damaged == 1 and report.items[-1] == ("windex", 4, 5)
+        with pytest.raises(ArchiveError, match="cannot write '.*no_such_folder/a.tar'"):
+            export_items(a, tmp_path / "no_such_folder" / "a.tar")
+    with Archive(tmp_path / "a.tar") as archive:
+        assert len(archive.checked_records(archive.item("windex"))) == 5
+    told = items_tool("export", "--store", tmp_path / "a", "-o", tmp_path / "b.tar")
+    assert told.returncode == 0 and "1 damaged view(s) left out" in told.stdout, told.stdout
+
+
 # ------------------------------------------------------------------------ damaged archives
 
 def members(path: Path) -> dict[str, bytes]:

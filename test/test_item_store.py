@@ -224,6 +224,10 @@ def test_a_live_reader_marks_the_newest_record_and_skips_frames_it_has_without_r
         assert [index_of(r) for r in polled] == [0, 2]
         assert sorted(decoded) == ["00000001_image.jpg", "00000001_mask.png", "00000003_image.jpg", "00000003_mask.png"]
         assert [index_of(r) for r in reader.new_records_since(newest)] == [4]
+        # the poll's mark passes the skipped records: the next poll reads only what is new
+        polled, mark = reader.poll_new_records(0, skip=lambda camera, stamp: (camera, stamp) in had)
+        assert [index_of(r) for r in polled] == [0, 2, 4] and mark == 5
+        assert reader.poll_new_records(mark) == ([], 5)
         with pytest.raises(ValueError, match="through must be a non-negative integer"):
             reader.new_records_since(0, through=-1)
 

@@ -273,6 +273,11 @@ class ChildTrainerNode(Node):
             self._labels.setdefault(class_id, label)
             self.mixer.add_single(image, mask, class_id)
 
+    def _add_record(self, record) -> None:
+        """A stored record (the store at start, or polled) as a single-item image."""
+        self._add_single(record_key(record.camera, record.stamp), record.class_id, record.label, record.image,
+                         record.mask)
+
     def _on_annotated(self, msg: AnnotatedImage) -> None:
         try:
             image, mask = annotated_image_arrays(msg, self.max_pixels)
@@ -338,8 +343,7 @@ class ChildTrainerNode(Node):
             with self._lock:
                 self._labels.update(self.store.labels())
             for record in self.store.load_all(max_size=2 * width):
-                self._add_single(record_key(record.camera, record.stamp), record.class_id, record.label,
-                                 record.image, record.mask)
+                self._add_record(record)
         except Exception as error:
             self.get_logger().error(f"reading the item store failed: {error}")
         self.get_logger().info(f"{len(self.mixer)} single-item images from the store")
@@ -353,16 +357,11 @@ class ChildTrainerNode(Node):
         width, _ = self.config.train_size
         while not self._stop.wait(self.store_poll_s) and self.context.ok():
             try:
-                newest = self.store.last_record_id()
-                if newest <= self._store_mark:
-                    continue
-                records = self.store.new_records_since(self._store_mark, max_size=2 * width, through=newest,
-                                                       skip=lambda camera, stamp: record_key(camera, stamp)
-                                                       in self._seen)
+                records, self._store_mark = self.store.poll_new_records(
+                    self._store_mark, max_size=2 * width,
+                    skip=lambda camera, stamp: record_key(camera, stamp) in self._seen)
                 for record in records:
-                    self._add_single(record_key(record.camera, record.stamp), record.class_id, record.label,
-                                     record.image, record.mask)
-                self._store_mark = newest
+                    self._add_record(record)
                 if records:
                     items = sorted({record.label for record in records})
                     self.get_logger().info(f"{len(records)} single-item image(s) of {', '.join(items)} read from "

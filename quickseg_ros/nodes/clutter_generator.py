@@ -151,13 +151,11 @@ class ClutterGenerator(Node):
         while not self._stop.is_set():
             try:
                 self._forget(self.store.forgotten())  # also when no annotator publishes it
-                newest = self.store.last_record_id()
                 # a frame that came as a message is in the bank already: not decoded a second time
-                for record in self.store.new_records_since(self._last_record_id, through=newest,
-                                                           skip=lambda camera, stamp: record_key(camera, stamp)
-                                                           in self._seen):
+                records, self._last_record_id = self.store.poll_new_records(
+                    self._last_record_id, skip=lambda camera, stamp: record_key(camera, stamp) in self._seen)
+                for record in records:
                     self._add_view(record_key(record.camera, record.stamp), record.class_id, record.image, record.mask)
-                self._last_record_id = newest
             except Exception as error:  # a damaged record must not stop the bank growing
                 self.get_logger().error(f"reading the item store failed: {error}", throttle_duration_sec=10.0)
             self._stop.wait(self.poll_s)
