@@ -29,10 +29,11 @@ from quickseg_ros.networks import cpu_model_name  # noqa: E402
 from quickseg_ros.tutor_data import load_views, read_rgb  # noqa: E402
 
 PAPER_MS = {3: 135, 4: 220, 5: 290}
-# The synthesis code before the item patch was cut to the item's turned outline and the base
-# enlarged in one warp (2026-12-17): measured in the same rounds, for a ratio the machine's
-# drifts (up to a third between runs of this benchmark) do not move.
-BASELINE_COMMIT = "b9407d5"
+# Earlier synthesis code, measured in the same rounds for ratios that the machine's drifts (up to
+# a third between runs of this benchmark) do not move: b9407d5, before the item patch was cut to
+# the item's turned outline and the base enlarged in one warp (2026-12-17); 2cf4cfa, before views
+# were stored turned to their smallest box (2026-12-24).
+BASELINE_COMMITS = "b9407d5,2cf4cfa"
 
 
 def load_baseline(commit: str):
@@ -44,21 +45,24 @@ def load_baseline(commit: str):
     except (OSError, subprocess.CalledProcessError) as error:
         print(f"no baseline: cannot read commit {commit} of quickseg_ros/clutter.py ({error})")
         return None
-    path = Path(tempfile.mkdtemp()) / "clutter_baseline.py"
+    path = Path(tempfile.mkdtemp()) / f"clutter_{commit}.py"
     path.write_text(source)
-    spec = importlib.util.spec_from_file_location("quickseg_ros.clutter_baseline", path)
+    spec = importlib.util.spec_from_file_location(f"quickseg_ros.clutter_{commit}", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
 
-def make_bank(views, items: list[str], scale: float) -> ItemBank:
+def make_bank(views, items: list[str], scale: float, module=None) -> ItemBank:
     """The views cut out along their masks, at ``scale`` (the clutter generator brings the
-    cameras' 640x480 crops to the scene's resolution)."""
-    bank = ItemBank()
+    cameras' 640x480 crops to the scene's resolution), by ``module``'s ItemView (a baseline's
+    own: how a view is stored is part of what is measured), else today's."""
+    bank = ItemBank() if module is None else module.ItemBank()
+    item_view = ItemView if module is None else module.ItemView
     for view in views:
-        item = ItemView.from_annotation(items.index(view.label) + 1, view.image, view.mask, scale=scale)
+        resized = {} if scale == 1.0 else {"scale": scale}  # b9407d5's from_annotation had no scale
+        item = item_view.from_annotation(items.index(view.label) + 1, view.image, view.mask, **resized)
         if item is not None:
             bank.add(item)
     return bank
@@ -69,8 +73,8 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     parser.add_argument("--scenes", type=int, default=600)
     parser.add_argument("--rounds", type=int, default=15)
-    parser.add_argument("--baseline", default=BASELINE_COMMIT,
-                        help="commit whose synthesis is measured beside today's ('' for none)")
+    parser.add_argument("--baseline", default=BASELINE_COMMITS,
+                        help="commits (comma-separated) whose synthesis is measured beside today's ('' for none)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "synthesis_speed.md")
     options = parser.parse_args()
     cv2.setNumThreads(1)
@@ -97,20 +101,24 @@ def main() -> None:
     # 640x480 as the paper; 320x240 is what the clutter generator makes for the trainer by default
     cases = [((640, 480), name, g) for name in settings for g in (3, 4, 5)]
     cases += [((320, 240), name, g) for name in list(settings)[-2:] for g in (3, 4, 5)]
-    baseline = load_baseline(options.baseline) if options.baseline else None
-    baseline_name = f"default, the code of {options.baseline} (baseline)"
-    if baseline is not None:
-        settings[baseline_name] = {}
-        cases += [((640, 480), baseline_name, g) for g in (3, 4, 5)]
+    baselines = {}  # row name -> (commit, module, its own bank of the views)
+    for commit in filter(None, options.baseline.split(",")):
+        module = load_baseline(commit)
+        if module is not None:
+            name = f"default, the code of {commit} (baseline)"
+            settings[name] = {}
+            baselines[name] = (commit, module, make_bank(views, items, 1.0, module))
+            cases += [((640, 480), name, g) for g in (3, 4, 5)]
     # Rounds: every case runs a share of its scenes in each round, so that a slow spell of this
     # shared machine slows every case alike; each case's figure is its median round.
     prepared = []
     for size, name, grid in cases:
-        module_synthesise, module_config = ((baseline.synthesise, baseline.ClutterConfig) if name == baseline_name
+        module = baselines[name][1] if name in baselines else None
+        module_synthesise, module_config = ((module.synthesise, module.ClutterConfig) if module is not None
                                             else (synthesise, ClutterConfig))
         config = module_config(grid_sizes=(grid,), size=size, **settings[name])
         sized_bases = [cv2.resize(b, size, interpolation=cv2.INTER_AREA) for b in bases]
-        sized_bank = banks[size[0] / 640]
+        sized_bank = baselines[name][2] if name in baselines else banks[size[0] / 640]
         for _ in range(5):
             module_synthesise(sized_bank, sized_bases, rng, config)  # warm-up
         prepared.append((module_synthesise, config, sized_bases, sized_bank))
@@ -149,21 +157,25 @@ def main() -> None:
     at_default = [s for z, n, g, ms, p, s, c, d, lo, hi in rows if z == (640, 480) and n == default]
     fastest = [p / lo for z, n, g, ms, p, s, c, d, lo, hi in rows if z == (640, 480) and n == default]
     against_baseline = ""
-    if baseline is not None:
+    for name, (commit, _, _) in baselines.items():
         # per round, today's default against the baseline's: the two ran seconds apart
         ratios = []
         for grid in (3, 4, 5):
-            today, before = cases.index(((640, 480), default, grid)), cases.index(((640, 480), baseline_name, grid))
+            today, before = cases.index(((640, 480), default, grid)), cases.index(((640, 480), name, grid))
             ratios.append(float(np.median(np.array(round_ms[before]) / np.array(round_ms[today]))))
-        against_baseline = (f" Against the code of {options.baseline}, in the same rounds (the median of the "
-                            "per-round ratios, 640x480, default settings): "
-                            + " / ".join(f"{r:.2f}x" for r in ratios) + " at M = 3 / 4 / 5.")
-        print(against_baseline.strip())
+        line = (f" Against the code of {commit}, in the same rounds (the median of the per-round ratios, 640x480, "
+                "default settings): " + " / ".join(f"{r:.2f}x" for r in ratios) + " at M = 3 / 4 / 5.")
+        print(line.strip())
+        against_baseline += line
     lines += ["", "Each item is warped once (RGB + alpha, rotation + scale) into the box that its turned outline "
               "needs: the convex hull of its mask, kept as a support function per degree, gives the box in four "
               "look-ups (the box around the turned crop, used before, is half as large again and its corners "
-              "hold no item; the warp's cost is in the pixels that sample the crop). Channels "
-              "are split and the mask thresholded by OpenCV, labels are painted in uint8 by a pixel-wise max "
+              "hold no item; the warp's cost is in the pixels that sample the crop). For the same reason each "
+              "view is stored turned, once, so that its smallest enclosing rectangle lies along the axes, when "
+              "that shrinks its box to 85 % of the pixels or less (44 % of the rendered views: their boxes are "
+              "58 % item, 72 % once turned); the paste turns it back. The mask is read off the alpha in one "
+              "vectorised compare (each RGBA pixel as an int32: alpha >= 128 is a negative number), "
+              "labels are painted in uint8 by a pixel-wise max "
               "(the upper object has the larger index) and looked up with "
               "cv2.LUT; colours are jittered by cv2.transform (a 3-channel cv2.LUT took a third of a scene's "
               "time before: 13.1 ms at M = 5 then). A varied base is cropped, flipped and enlarged in one "

@@ -11,6 +11,7 @@ objects only uncovers the others, so one removal pass is enough: nobody's visibi
 from __future__ import annotations
 
 import math
+import sys
 import threading
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
@@ -19,6 +20,10 @@ import cv2
 import numpy as np
 
 from .fusion import mask_box
+
+
+# A view is stored turned when that shrinks its box to this share of its pixels or less (see ItemView.turn)
+TURN_WHEN_BOX_SHRINKS_TO = 0.85
 
 
 @dataclass
@@ -35,12 +40,51 @@ class ItemView:
     # a placed item is warped only into the box that its turned outline needs, not the box
     # around the turned crop, whose corners hold no item (on the rendered items: 0.65 of the area).
     reach: list = field(init=False, repr=False)
+    # ``rgba`` holds the crop turned by this many degrees (getRotationMatrix2D's sense), so that the
+    # item's smallest enclosing rectangle lies along its axes: a paste costs per pixel of the crop
+    # it samples, and the rendered items' boxes are 58 % item, their turned boxes 72 %. ``place``
+    # turns it back (and puts the crop's centre where it was): the pasted item is the same, bar a
+    # resampling (one cubic turn, PSNR 50 dB on the rendered items). 0 = stored as given.
+    turn: float = field(init=False, repr=False)
+    offset: tuple = field(init=False, repr=False)  # the crop's centre from rgba's, in rgba's pixels
+    extent: int = field(init=False, repr=False)  # the crop's longer side: what the item's size is measured by
 
     def __post_init__(self):
         padded = cv2.copyMakeBorder(self.image, 2, 2, 2, 2, cv2.BORDER_REPLICATE)
         alpha = cv2.copyMakeBorder(self.mask * np.uint8(255), 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=0)
         self.rgba = np.ascontiguousarray(np.dstack([padded, alpha]))
-        self.reach = support_function(alpha)
+        self.turn, self.offset, self.extent = 0.0, (0.0, 0.0), max(self.mask.shape)
+        hull = convex_hull(alpha)
+        if hull is not None:
+            self._turn_to_smallest_box(hull)
+            if self.turn:
+                hull = convex_hull(self.rgba[:, :, 3])
+        self.reach = support_function(hull, self.rgba.shape[:2])
+
+    def _turn_to_smallest_box(self, hull: np.ndarray) -> None:
+        """Store ``rgba`` turned so that the hull's smallest enclosing rectangle lies along the axes,
+        when that saves enough pixels. The turned alpha is kept soft (not thresholded): ``place``
+        thresholds once, after its own warp, as for a view stored as given."""
+        angle = cv2.minAreaRect(hull.astype(np.float32))[2]
+        best = None
+        for turn in {angle, angle - 90.0, -angle, 90.0 - angle}:  # whichever sense minAreaRect means
+            matrix = cv2.getRotationMatrix2D((0.0, 0.0), turn, 1.0)
+            corners = hull @ matrix[:, :2].T
+            # the pad (2 pixels, as a view stored as given) and the cubic kernel's reach (2)
+            low, high = corners.min(axis=0) - 4.0, corners.max(axis=0) + 4.0
+            size = tuple(int(v) for v in np.ceil(high - low))
+            if best is None or size[0] * size[1] < best[0][0] * best[0][1]:
+                best = (size, turn, matrix, low)
+        size, turn, matrix, low = best
+        ph, pw = self.rgba.shape[:2]
+        if size[0] * size[1] > TURN_WHEN_BOX_SHRINKS_TO * ph * pw:
+            return
+        matrix[:, 2] = -low
+        # cubic: the paste's bilinear warp follows, and two bilinear passes would soften the print
+        turned = cv2.warpAffine(self.rgba, matrix, size, flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        centre = matrix @ (pw / 2, ph / 2, 1.0)
+        self.rgba, self.turn = turned, float(turn)
+        self.offset = (float(centre[0] - size[0] / 2), float(centre[1] - size[1] / 2))
 
     @classmethod
     def from_annotation(cls, class_id: int, image: np.ndarray, mask: np.ndarray,
@@ -58,15 +102,23 @@ class ItemView:
         return cls(class_id, np.ascontiguousarray(crop), crop_mask)
 
 
-def support_function(alpha: np.ndarray) -> list:
-    """For each whole degree k, the largest (x, y) . (cos k, sin k) over the nonzero pixels of
-    ``alpha``, taken from its centre (w / 2, h / 2), plus the most it can grow for a direction
-    within half a degree of k; all 0 for an empty ``alpha``. A list: placing reads four entries."""
-    points = cv2.findNonZero(alpha)
-    if points is None:
+def convex_hull(alpha: np.ndarray) -> Optional[np.ndarray]:
+    """The convex hull (N x 2 int points) of the nonzero pixels of ``alpha``; None for none. Taken
+    from the outer contours: the hull of every pixel, for a fraction of the points."""
+    contours, _ = cv2.findContours(alpha, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)  # nonzero = inside
+    if not contours:
+        return None
+    return cv2.convexHull(np.concatenate(contours)).reshape(-1, 2)
+
+
+def support_function(hull: Optional[np.ndarray], shape: tuple[int, int]) -> list:
+    """For each whole degree k, the largest (x, y) . (cos k, sin k) over the ``hull``'s points,
+    taken from the centre (w / 2, h / 2) of an image of ``shape``, plus the most it can grow for
+    a direction within half a degree of k; all 0 for no hull. A list: placing reads four entries."""
+    if hull is None:
         return [0.0] * 360
-    h, w = alpha.shape
-    hull = cv2.convexHull(points).reshape(-1, 2) - (w / 2, h / 2)
+    h, w = shape
+    hull = hull - (w / 2, h / 2)
     radians = np.radians(np.arange(360))
     reach = (hull @ np.stack([np.cos(radians), np.sin(radians)])).max(axis=0)
     slack = np.hypot(hull[:, 0], hull[:, 1]).max() * 2 * math.sin(math.radians(0.25))
@@ -198,7 +250,7 @@ class PastedObject:
     class_id: int
     x: int  # frame column of the patch's left edge
     y: int  # frame row of the patch's top edge
-    mask: np.ndarray  # uint8 0/1, the pasted pixels before occlusion
+    mask: np.ndarray  # uint8, nonzero on the pasted pixels before occlusion (255 from ``place``)
     image: np.ndarray  # RGB, valid where mask
     pasted_pixels: int
     alpha: Optional[np.ndarray] = None  # float32 0..1 to blend the patch with what lies beneath, or a hard paste
@@ -230,8 +282,13 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     squashed by ``squash`` (<= 1) about (cx, cy) where it is centred, warped straight into its
     patch of a width x height frame; its RGB mapped by ``colour_matrix`` (3x3)."""
     ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
-    h, w = view.mask.shape
-    scale = longer_side / max(h, w)
+    scale = longer_side / view.extent
+    if view.turn:  # stored turned: turned back, its crop's centre put at (cx, cy) (see ItemView.turn)
+        angle -= view.turn
+        radians = math.radians(angle)
+        a, b = scale * math.cos(radians), scale * math.sin(radians)
+        ox, oy = view.offset
+        cx, cy = cx - (a * ox + b * oy), cy - squash * (a * oy - b * ox)
     # The patch: the box that the item's turned outline needs (getRotationMatrix2D's convention:
     # a point q from the centre lands at scale x (q . (cos a, sin a), q . (-sin a, cos a))),
     # widened by how far bilinear sampling spreads an edge (a source pixel each way, turned and
@@ -252,8 +309,7 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     matrix = np.array([[a, b, cx - x0 - a * pw / 2 - b * ph / 2],
                        [-d, c, cy - y0 + d * pw / 2 - c * ph / 2]])
     warped = cv2.warpAffine(view.rgba, matrix, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
-    # OpenCV's own channel split and threshold: numpy's strided copies cost more than the warp
-    _, mask = cv2.threshold(cv2.extractChannel(warped, 3), 127, 1, cv2.THRESH_BINARY)
+    mask = alpha_above_half(warped)
     pixels = cv2.countNonZero(mask)
     if pixels == 0:
         return None
@@ -261,6 +317,16 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     if colour_matrix is not None:  # on RGB: cv2.transform of the RGBA with a 3x4 took 7x longer
         rgb = cv2.transform(rgb, colour_matrix)
     return PastedObject(view.class_id, x0, y0, mask, rgb, pixels)
+
+
+def alpha_above_half(rgba: np.ndarray) -> np.ndarray:
+    """uint8, 255 where the alpha of a contiguous RGBA uint8 image is 128 or more, else 0. Each
+    pixel read as a little-endian int32 has its alpha as the top byte, so alpha >= 128 is a
+    negative number: one vectorised compare, against a channel copy and a threshold that took
+    twice as long (and more than numpy's strided views)."""
+    if sys.byteorder == "little" and rgba.flags.c_contiguous:
+        return cv2.compare(rgba.view(np.int32).reshape(rgba.shape[:2]), 0, cv2.CMP_LT)
+    return cv2.threshold(cv2.extractChannel(rgba, 3), 127, 255, cv2.THRESH_BINARY)[1]
 
 
 def paint_instances(shape: tuple[int, int], objects: Sequence[PastedObject]) -> np.ndarray:
@@ -320,7 +386,7 @@ def cast_shadow(image: np.ndarray, obj: PastedObject) -> None:
         return
     # the mask, shifted into the widened patch (a sub-pixel shift: the blur smooths it anyway)
     shift = np.array([[1.0, 0.0, obj.x - x0 + dx], [0.0, 1.0, obj.y - y0 + dy]])
-    shadow = cv2.warpAffine(obj.mask.astype(np.float32), shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+    shadow = cv2.warpAffine((obj.mask > 0).astype(np.float32), shift, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
     shadow = cv2.GaussianBlur(shadow, (0, 0), sigma)
     keep = 1.0 - opacity * shadow  # float32, the share of light left
     patch = image[y0:y1, x0:x1]
@@ -396,12 +462,12 @@ def synthesise(bank: ItemBank, bases: Sequence[np.ndarray], rng: np.random.Gener
     cell_longer = config.cell_fill * max(cell_w, cell_h)
     objects = []
     for k, view in enumerate(views):
-        longer = (max(view.mask.shape) if config.size_from == "view" else cell_longer) * scales[k]
+        longer = (view.extent if config.size_from == "view" else cell_longer) * scales[k]
         obj = place(view, width, height, centres_x[k], centres_y[k], longer, angles[k], gains[k], squashes[k])
         if obj is None:
             continue
         if blended[k]:
-            obj.alpha = cv2.GaussianBlur(obj.mask.astype(np.float32), (0, 0), rng.uniform(0.5, 1.5))
+            obj.alpha = cv2.GaussianBlur((obj.mask > 0).astype(np.float32), (0, 0), rng.uniform(0.5, 1.5))
         if shadows[k] is not None:
             ux, uy, opacity = shadows[k]
             obj.shadow = (ux * longer, uy * longer, max(0.5, config.shadow_softness * longer), opacity)

@@ -364,10 +364,12 @@ def test_more_than_255_objects_are_labelled_in_uint16_and_counted_right():
 
 
 def whole_frame_placement(view, width, height, cx, cy, longer_side, angle, squash=1.0):
-    """The reference ``place`` must agree with: the view warped into the whole frame."""
+    """The reference ``place`` must agree with: the view warped into the whole frame, turned back
+    (if it is stored turned) about its crop's centre, which lands at (cx, cy)."""
     ph, pw = view.rgba.shape[:2]
-    matrix = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle, longer_side / max(view.mask.shape))
-    matrix[:, 2] += (cx - pw / 2, cy - ph / 2)
+    centre = (pw / 2 + view.offset[0], ph / 2 + view.offset[1])
+    matrix = cv2.getRotationMatrix2D(centre, angle - view.turn, longer_side / max(view.mask.shape))
+    matrix[:, 2] += (cx - centre[0], cy - centre[1])
     matrix[1] *= squash  # rows pulled towards cy: y -> cy + squash (y - cy)
     matrix[1, 2] += (1 - squash) * cy
     warped = cv2.warpAffine(view.rgba, matrix, (width, height), flags=cv2.INTER_LINEAR)
@@ -390,9 +392,10 @@ def test_a_placed_item_is_warped_into_a_patch_that_holds_all_of_it():
     cv2.circle(corner, (60, 8), 7, 1, -1)
     corner[45:, :3] = 1
     shapes += [arc, corner, np.ones((1, 1), np.uint8)]
-    checked = 0
+    checked, turned = 0, 0
     for mask in shapes:
         view = ItemView(1, rng.integers(0, 255, (*mask.shape, 3), dtype=np.uint8), mask)
+        turned += view.turn != 0
         for _ in range(60):
             angle = float(rng.choice([0.0, 45.0, -90.0, 179.5, rng.uniform(-180, 180)]))
             cx, cy = rng.uniform(-40, 200), rng.uniform(-40, 160)
@@ -405,7 +408,7 @@ def test_a_placed_item_is_warped_into_a_patch_that_holds_all_of_it():
                 assert not expected_mask.any()
                 continue
             rows, cols = obj.region()
-            got[rows, cols] = obj.mask
+            got[rows, cols] = obj.mask > 0
             np.testing.assert_array_equal(got, expected_mask)
             assert obj.pasted_pixels == int(expected_mask.sum())
             inside = obj.mask > 0
@@ -413,6 +416,72 @@ def test_a_placed_item_is_warped_into_a_patch_that_holds_all_of_it():
             assert np.abs(obj.image[inside].astype(int) - expected_rgb[rows, cols][inside]).max() <= 1
             checked += 1
     assert checked > 100
+    assert turned >= 2, "the diagonal bars are stored turned, the others as given"
+
+
+def textured_blob(rng, height, width, angle):
+    """A rectangle of rounded corners turned by ``angle`` degrees in a crop of its own, printed with
+    smooth random colours: an item photographed at a slant."""
+    mask = np.zeros((height, width), np.uint8)
+    box = cv2.boxPoints(((width / 2, height / 2), (0.8 * width, 0.35 * height), angle))
+    cv2.fillConvexPoly(mask, box.round().astype(np.int32), 1)
+    mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+    x, y, w, h = cv2.boundingRect(mask)
+    print_ = cv2.GaussianBlur(rng.integers(0, 255, (height, width, 3), dtype=np.uint8), (0, 0), 2.0)
+    return np.ascontiguousarray(print_[y:y + h, x:x + w]), np.ascontiguousarray(mask[y:y + h, x:x + w])
+
+
+def test_a_view_stored_turned_pastes_the_item_a_view_stored_as_given_pastes(monkeypatch):
+    import quickseg_ros.clutter as clutter
+
+    rng = np.random.default_rng(11)
+    for slant in (20.0, 35.0, -30.0, 60.0):
+        image, mask = textured_blob(rng, 140, 200, slant)
+        turned = ItemView(1, image, mask)
+        with monkeypatch.context() as patch:
+            patch.setattr(clutter, "TURN_WHEN_BOX_SHRINKS_TO", 0.0)  # never turned
+            given = ItemView(1, image, mask)
+        assert turned.turn != 0 and given.turn == 0
+        assert turned.rgba.shape[0] * turned.rgba.shape[1] <= 0.85 * given.rgba.size / 4
+        assert turned.extent == given.extent == max(mask.shape)
+        for angle in (0.0, 90.0, float(rng.uniform(-180, 180)), float(rng.uniform(-180, 180))):
+            scale = float(rng.uniform(0.6, 1.4))
+            squash = float(rng.choice([1.0, 0.7]))
+            a = place(turned, 320, 240, 160, 120, turned.extent * scale, angle, squash=squash)
+            b = place(given, 320, 240, 160, 120, given.extent * scale, angle, squash=squash)
+            frames = []
+            for obj in (a, b):  # into the frame, where the two patches' boxes may differ
+                frame, pixels = np.zeros((240, 320, 3), np.uint8), np.zeros((240, 320), bool)
+                rows, cols = obj.region()
+                frame[rows, cols], pixels[rows, cols] = obj.image, obj.mask > 0
+                frames.append((frame, pixels))
+            (frame_a, mask_a), (frame_b, mask_b) = frames
+            # the same pixels, but for the outline's rounding after two warps
+            assert (mask_a & mask_b).sum() / (mask_a | mask_b).sum() > 0.97, (slant, angle)
+            both = mask_a & mask_b
+            error = frame_a[both].astype(float) - frame_b[both]
+            assert 10 * np.log10(255 ** 2 / np.mean(error ** 2)) > 35, (slant, angle)
+            assert np.abs(error).max() < 40
+
+
+def test_items_keep_their_upright_pose_under_a_small_rotation_jitter_when_stored_turned():
+    # rotation_deg = 0: every item is pasted as the camera saw it, whichever way it is stored
+    image, mask = textured_blob(np.random.default_rng(12), 140, 200, 30.0)
+    view = ItemView(1, image, mask)
+    assert view.turn != 0
+    bank = ItemBank()
+    bank.add(view)
+    config = ClutterConfig(size=(320, 240), grid_sizes=(1,), vary_bases=False, size_from="view", scale_range=(1, 1),
+                           rotation_deg=0.0, position_jitter=0.0, item_colour_jitter=0.0, max_empty_cell_fraction=0.0)
+    scene = synthesise(bank, BASES, np.random.default_rng(0), config)
+    pasted = (scene.class_labels == 1).astype(np.uint8)
+    x, y, w, h = cv2.boundingRect(pasted)
+    assert abs(w - mask.shape[1]) <= 2 and abs(h - mask.shape[0]) <= 2, "the crop's box, not the turned one"
+    # at the frame's centre, where the crop's centre was put
+    assert abs(x + w / 2 - 160) <= 1.5 and abs(y + h / 2 - 120) <= 1.5
+    expected = np.zeros_like(pasted)
+    expected[y:y + h, x:x + w] = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
+    assert (pasted & expected).sum() / (pasted | expected).sum() > 0.95
 
 
 @pytest.mark.parametrize("mirror, upside_down, flip_code", [(False, False, None), (True, False, 1),
