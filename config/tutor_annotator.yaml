@@ -18,4 +18,5 @@ tutor_annotator:
     batch_size: 5              # one frame per camera per tutor call
     queue_size: 60             # one revolution of 5 cameras x 12 steps
     stale_after_s: 3.0
+    store_poll_s: 2.0          # seconds between looks for items changed in the store otherwise (an import); 0 = never
     torch_threads: 0           # 0 = torch default

@@ -1,8 +1,8 @@
 """Item archives: a backup restored exactly (class ids, forgotten items, the views' bytes), items
 given to another cell's store (new ids, a name it has refused or merged, an import run twice
 adding nothing), damaged and hostile archives refused with nothing written, a full disk and a kill
-leaving whole items and no half archive, the shell tool's exit status, and a running trainer
-taking an imported item's views from the store."""
+leaving whole items and no half archive, the shell tool's exit status, a running trainer taking
+an imported item's views from the store, and a running annotator publishing the item table anew."""
 import io
 import json
 import os
@@ -342,4 +342,34 @@ def test_a_running_trainer_takes_an_imported_items_views_from_the_store(ros, tmp
     with pytest.raises(ValueError, match="store_poll_s must be 0 or more"):
         ChildTrainerNode(context=ros.context, namespace="bad", parameter_overrides=[
             Parameter("checkpoint_dir", value=str(tmp_path / "c2")), Parameter("store_dir", value="none"),
+            Parameter("store_poll_s", value=-1.0)])
+
+
+def test_a_running_annotator_publishes_its_item_table_again_after_an_import(ros, tmp_path):
+    from conftest import wait_until
+    from rclpy.parameter import Parameter
+
+    from quickseg_msgs.msg import ItemTable
+    from quickseg_ros.nodes.tutor_annotator import TutorAnnotator
+    from quickseg_ros.ros_helpers import latched_qos
+
+    with taught_store(tmp_path / "a") as a:
+        export_items(a, tmp_path / "a.tar", ["windex"])
+    with ItemStore(tmp_path / "cell") as cell:
+        cell.add(make_record(300, 48, 64, label="duct_tape"))
+    ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "cell")),
+        Parameter("store_poll_s", value=0.2)]))
+    tables = []
+    ros.node("planner").create_subscription(ItemTable, "/items", tables.append, latched_qos())
+    assert wait_until(lambda: tables and list(tables[-1].labels) == ["duct_tape"], timeout=30)
+    time.sleep(0.6)  # three looks at an unchanged store: nothing published again
+    assert len(tables) == 1
+    with Archive(tmp_path / "a.tar") as archive, ItemStore(tmp_path / "cell") as cell:
+        import_items(cell, archive)
+    assert wait_until(lambda: list(tables[-1].labels) == ["duct_tape", "windex"], timeout=30), tables[-1]
+    assert list(tables[-1].class_ids) == [1, 2] and len(tables) == 2
+    with pytest.raises(ValueError, match="store_poll_s must be 0 or more"):
+        TutorAnnotator(context=ros.context, namespace="bad", parameter_overrides=[
+            Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "other")),
             Parameter("store_poll_s", value=-1.0)])

@@ -75,10 +75,14 @@ class TutorAnnotator(Node):
         self.queue_size = int(declare(self, "queue_size", 60, "Frames waiting for the tutor; older ones are "
                                                               "dropped (and counted) beyond this"))
         self.stale_after_s = float(declare(self, "stale_after_s", 3.0, "A camera silent this long is stale"))
+        self.store_poll_s = float(declare(self, "store_poll_s", 2.0, "Seconds between looks for items changed in the "
+                                                                     "store by another process (an import); 0 = never"))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         self.store_dir = Path(store_dir) if store_dir else data_home() / "store"
         if self.batch_size < 1 or self.queue_size < 1 or self.max_pixels < 1:
             raise ValueError("batch_size, queue_size and max_pixels must be positive")
+        if not self.store_poll_s >= 0:
+            raise ValueError(f"store_poll_s must be 0 or more, got {self.store_poll_s}")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera")
         if threads > 0:
@@ -129,6 +133,8 @@ class TutorAnnotator(Node):
         judge_parameter_changes(self)  # they are read at start: a run-time change is refused
         self.diagnostics = Diagnostics(self, self._health)
         self.create_timer(1.0, self._watch_cameras)
+        if self.store_poll_s > 0:  # with the services: a look never runs beside a teach, forget or rename
+            self.create_timer(self.store_poll_s, self._watch_store, callback_group=services)
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._run, name="tutor_annotator", daemon=True)
         self._worker.start()
@@ -258,8 +264,23 @@ class TutorAnnotator(Node):
         self.get_logger().info(response.message)
         return response
 
+    def _watch_store(self) -> None:
+        """Publish the item table again when the store's items changed behind this node's back:
+        ``quickseg_items import`` writes the store itself, and the table's readers (a planner's item
+        list, the generator, the trainer and the server for forgotten items) would wait for a restart."""
+        try:
+            table = (self.store.labels(), self.store.forgotten())
+        except StoreError as error:
+            self.get_logger().warning(f"cannot read the item store's items: {error}", throttle_duration_sec=60.0)
+            return
+        if table != self._published_table:
+            self.get_logger().info(f"the store's items changed outside this node (an import?): "
+                                   f"{len(table[0])} items, {len(table[1])} forgotten; item table published")
+            self._publish_items()
+
     def _publish_items(self) -> None:
         labels, forgotten = self.store.labels(), self.store.forgotten()
+        self._published_table = (labels, forgotten)
         msg = ItemTable(class_ids=list(labels), labels=list(labels.values()),
                         forgotten_class_ids=list(forgotten), forgotten_labels=list(forgotten.values()))
         msg.header.stamp = self.get_clock().now().to_msg()
