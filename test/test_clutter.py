@@ -495,3 +495,16 @@ def test_enlarge_is_a_bilinear_resize_with_its_flip(mirror, upside_down, flip_co
     got = enlarge(image, 320, 240, mirror, upside_down)
     assert got.shape == (240, 320, 3)
     assert np.abs(got.astype(int) - expected).max() <= 1
+
+
+def test_the_pasted_mask_is_the_alpha_from_128_up_whether_or_not_the_patch_is_contiguous():
+    from quickseg_ros.clutter import alpha_above_half
+
+    rng = np.random.default_rng(13)
+    rgba = rng.integers(0, 256, (37, 53, 4), dtype=np.uint8)
+    rgba[0, :4, 3] = (127, 128, 0, 255)  # either side of the edge
+    expected = np.where(rgba[:, :, 3] >= 128, 255, 0).astype(np.uint8)
+    np.testing.assert_array_equal(alpha_above_half(rgba), expected)  # the int32 compare
+    strided = rgba[:, ::2]  # not contiguous: the channel copy and threshold
+    assert not strided.flags.c_contiguous
+    np.testing.assert_array_equal(alpha_above_half(strided), expected[:, ::2])
