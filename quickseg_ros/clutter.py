@@ -283,10 +283,10 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     patch of a width x height frame; its RGB mapped by ``colour_matrix`` (3x3)."""
     ph, pw = view.rgba.shape[:2]  # the padded view: its centre is the item's centre
     scale = longer_side / view.extent
-    if view.turn:  # stored turned: turned back, its crop's centre put at (cx, cy) (see ItemView.turn)
-        angle -= view.turn
-        radians = math.radians(angle)
-        a, b = scale * math.cos(radians), scale * math.sin(radians)
+    angle -= view.turn  # a view stored turned is turned back (see ItemView.turn)
+    radians = math.radians(angle)  # math, not numpy: its scalar calls cost more than they compute
+    a, b = scale * math.cos(radians), scale * math.sin(radians)
+    if view.turn:  # and its crop's centre put at (cx, cy)
         ox, oy = view.offset
         cx, cy = cx - (a * ox + b * oy), cy - squash * (a * oy - b * ox)
     # The patch: the box that the item's turned outline needs (getRotationMatrix2D's convention:
@@ -302,8 +302,6 @@ def place(view: ItemView, width: int, height: int, cx: float, cy: float, longer_
     y1 = min(height, math.ceil(cy + squash * scale * reach[(k + 90) % 360] + margin))
     if x1 <= x0 or y1 <= y0:
         return None
-    radians = math.radians(angle)  # math, not numpy: its scalar calls cost more than they compute
-    a, b = scale * math.cos(radians), scale * math.sin(radians)
     c, d = squash * a, squash * b  # the second row, squashed
     # the padded view's centre (pw / 2, ph / 2) to (cx, cy), in the patch's own coordinates
     matrix = np.array([[a, b, cx - x0 - a * pw / 2 - b * ph / 2],

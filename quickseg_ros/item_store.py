@@ -385,10 +385,9 @@ class ItemStore:
         try:
             with self._write_transaction():
                 for class_id, label, forgotten_at, images in entries:
-                    used = self._db.execute("SELECT label FROM classes WHERE id=? UNION ALL SELECT label FROM"
-                                            " forgotten_classes WHERE id=?", (class_id, class_id)).fetchone()
+                    used = self._class_id_owner_locked(class_id)
                     if used:
-                        raise RecordError(f"class id {class_id} ('{label}') is '{used[0]}' here")
+                        raise RecordError(f"class id {class_id} ('{label}') is '{used}' here")
                     self._db.execute("INSERT INTO forgotten_classes (id, label, forgotten_at, images)"
                                      " VALUES (?, ?, ?, ?)", (int(class_id), label, float(forgotten_at), int(images)))
                 if entries:  # AUTOINCREMENT gives ids above its sequence (and the table's largest id)
@@ -494,11 +493,16 @@ class ItemStore:
     def _claim_class_id_locked(self, class_id: int, label: str) -> None:
         if not 0 < class_id <= MAX_CLASS_ID:
             raise RecordError(f"class id {class_id} is outside 1..{MAX_CLASS_ID}")
-        owner = self._db.execute("SELECT label FROM classes WHERE id=? UNION ALL SELECT label FROM forgotten_classes"
-                                 " WHERE id=?", (class_id, class_id)).fetchone()
+        owner = self._class_id_owner_locked(class_id)
         if owner:
-            raise RecordError(f"class id {class_id} is '{owner[0]}' here (or was, before it was forgotten)")
+            raise RecordError(f"class id {class_id} is '{owner}' here (or was, before it was forgotten)")
         self._db.execute("INSERT INTO classes(id, label) VALUES (?, ?)", (class_id, label))
+
+    def _class_id_owner_locked(self, class_id: int) -> Optional[str]:
+        """The label of the item, taught or forgotten, that holds ``class_id`` here; None if free."""
+        row = self._db.execute("SELECT label FROM classes WHERE id=? UNION ALL SELECT label FROM forgotten_classes"
+                               " WHERE id=?", (class_id, class_id)).fetchone()
+        return row[0] if row else None
 
     @contextlib.contextmanager
     def _writing(self) -> Iterator["_Write"]:

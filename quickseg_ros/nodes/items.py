@@ -17,7 +17,8 @@
                                         --merge adds views to an item of the same name here, --restore
                                         puts a backup back with its class ids (an empty store). A
                                         running cell takes them at once: the clutter generator and the
-                                        trainer read new views from the store.
+                                        trainer read new views from the store, and the annotator
+                                        publishes its item table again.
 
 Exit status: 0 done, 1 refused (the reason is printed), 2 no annotator answering (or no store,
 or an archive that cannot be read or written).
