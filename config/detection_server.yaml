@@ -1,4 +1,7 @@
 # Instance-detection server (executable detection_server): DetectInstances for grasp planners.
+# Taken at run time too (quickseg_param set detection_server NAME VALUE, or ros2 param set), for the
+# next request: every setting from stream_rate_hz to test_time_flip, and depth_sync_s. The others
+# are read at start.
 detection_server:
   ros__parameters:
     tutor_checkpoint: ""       # empty = the shipped tutor

@@ -1002,6 +1002,17 @@ class ChildModel:
         ``radius`` cells (0: not)."""
         return self._with(edge_radius=radius)
 
+    def with_settings(self, detection_scale: float, smoothing_sigma: float, test_time_flip: bool,
+                      edge_radius: int) -> "ChildModel":
+        """The same network with these detection settings (``load``'s): itself where they are
+        its own already."""
+        size = detection_input_size(self.train_size, check_detection_scale(detection_scale))
+        wanted = (size, check_smoothing_sigma(smoothing_sigma), bool(test_time_flip), check_edge_radius(edge_radius))
+        if wanted == (self.input_size, self.smoothing_sigma, self.test_time_flip, self.edge_radius):
+            return self
+        return self._with(input_size=size, smoothing_sigma=wanted[1], test_time_flip=wanted[2],
+                          edge_radius=wanted[3])
+
     def probabilities(self, image: np.ndarray, at_input_size: bool = False) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> (C, H, W) float32 class probabilities at the image's size, or
         at the network's input size with ``at_input_size`` (4x cheaper at 640x480: what the

@@ -31,6 +31,11 @@ an image, from ``depth_topic`` (the depth frame nearest the colour frame in time
 the answer 2D with the reason; a request's own unusable depth is refused. Streaming with depth
 also publishes ``detections/picks`` (geometry_msgs/PoseArray, for RViz and planners): each 3D
 pick as a suction tool's pose, its z axis into the surface.
+
+A cell is tuned while it runs: the detection settings (LIVE_PARAMETERS: the detection scale,
+smoothing, edges, flip, instance split and size, thresholds) are taken from `ros2 param set`
+for the next request, the served model rebuilt on the same network; a bad value is refused
+with the reason and changes nothing. The others are read at start, and a change is refused.
 """
 from __future__ import annotations
 
@@ -79,6 +84,40 @@ def target_labels(requested) -> list[str]:
         raise ValueError(f"target_labels: {error}") from None
 
 
+# What a running server takes from `ros2 param set` or a parameter client: the next request is
+# answered by it (the served model rebuilt on the same network, for the detection settings).
+# The others say where it reads and what it serves, and are read at start.
+LIVE_PARAMETERS = ("detection_scale", "reference_distance_m", "smoothing_sigma", "edge_radius", "test_time_flip",
+                   "min_instance_pixels", "box_threshold", "instance_split", "tutor_mosaic", "max_pixels",
+                   "frame_stale_s", "depth_sync_s", "stream_rate_hz")
+
+
+def checked_settings(values: dict) -> dict:
+    """The live parameters' values (LIVE_PARAMETERS: value), each checked: a ValueError saying
+    which one cannot be used and why, else the values as the server uses them."""
+    settings = dict(values)
+    settings["detection_scale"] = check_detection_scale(float(settings["detection_scale"]))
+    settings["smoothing_sigma"] = check_smoothing_sigma(float(settings["smoothing_sigma"]))
+    settings["edge_radius"] = check_edge_radius(settings["edge_radius"])
+    settings["instance_split"] = check_instance_split(str(settings["instance_split"]))
+    for name, unit in (("reference_distance_m", "metres"), ("depth_sync_s", "seconds")):
+        if not (np.isfinite(settings[name]) and settings[name] >= 0):
+            raise ValueError(f"{name} must be 0 or a positive number of {unit}, got {settings[name]:g}")
+    for name in ("frame_stale_s", "stream_rate_hz"):
+        if not (np.isfinite(settings[name]) and settings[name] > 0):
+            raise ValueError(f"{name} must be a positive number, got {settings[name]:g}")
+    for name in ("min_instance_pixels", "max_pixels"):
+        if int(settings[name]) < 1:
+            raise ValueError(f"{name} must be at least 1, got {settings[name]}")
+        settings[name] = int(settings[name])
+    if not 0.0 <= settings["box_threshold"] <= 1.0:
+        raise ValueError(f"box_threshold must be in [0, 1], got {settings['box_threshold']:g}")
+    settings["box_threshold"] = float(settings["box_threshold"])
+    for name in ("test_time_flip", "tutor_mosaic"):
+        settings[name] = bool(settings[name])
+    return settings
+
+
 class LoadedModel:
     """One child checkpoint with the detectors built on it: swapped in whole. Requests at
     another camera distance get detectors of their own on the same network, one per input size
@@ -113,44 +152,30 @@ class DetectionServer(Node):
         self.camera = declare(self, "camera", "cam0", "Camera whose latest frame serves requests without an "
                                                       "image, and the streaming input; empty = none")
         self.stream = bool(declare(self, "stream", False, "Detect continuously on the camera's frames"))
-        self.stream_rate_hz = float(declare(self, "stream_rate_hz", 2.0, "Most streamed detections per second"))
-        self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096,
-                                      "Images with more pixels are refused before any allocation"))
-        self.min_pixels = int(declare(self, "min_instance_pixels", 80, "Smallest instance reported"))
-        self.box_threshold = float(declare(self, "box_threshold", 0.3, "Tutor box score threshold"))
-        self.mosaic = bool(declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked "
-                                                               "regions (CPU); false: one masked image per class"))
+        declare(self, "stream_rate_hz", 2.0, "Most streamed detections per second")
+        declare(self, "max_pixels", 4096 * 4096, "Images with more pixels are refused before any allocation")
+        declare(self, "min_instance_pixels", 80, "Smallest instance reported")
+        declare(self, "box_threshold", 0.3, "Tutor box score threshold")
+        declare(self, "tutor_mosaic", True, "One tutor pass on a mosaic of the classes' masked regions (CPU); "
+                                            "false: one masked image per class")
         # connected_components by default: on both benchmarks' test sets its mask AP50 beat the
         # tutor's boxes' in every run but one, in half the time (bench/results/child.md, "Instances")
-        split = declare(self, "instance_split", "connected_components", "How a class's mask becomes "
-                        "instances: connected_components (each connected piece one instance, no tutor "
-                        "pass) or tutor_boxes (the paper's: the tutor's boxes on the masked regions "
-                        "split touching items of one class)")
-        self.instance_split = check_instance_split(str(split))  # refused at start, not at each model
-        self.frame_stale_s = float(declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale"))
-        self.detection_scale = float(declare(self, "detection_scale", 1.0,
-                                             "How many times smaller items look to this camera than to the "
-                                             "turntable cameras (focal length / distance ratio): the child's "
-                                             "input is enlarged by it"))
-        check_detection_scale(self.detection_scale)  # refused at start (ValueError), not at each model
-        self.reference_distance_m = float(declare(self, "reference_distance_m", 0.0,
-                                                  "Distance from the camera to the items at which detection_scale "
-                                                  "holds; a request's camera_distance_m scales it in proportion. "
-                                                  "0 = requests must not give one"))
-        if not (np.isfinite(self.reference_distance_m) and self.reference_distance_m >= 0):
-            raise ValueError(f"reference_distance_m must be 0 or a positive number of metres, "
-                             f"got {self.reference_distance_m:g}")
-        smoothing = declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input "
-                            "pixels, smoothing its class probabilities before the labels are taken; 0 = none")
-        self.smoothing_sigma = check_smoothing_sigma(float(smoothing))
-        edge_radius = declare(self, "edge_radius", EDGE_RADIUS, "The child's class probabilities follow the "
-                              "image's colour edges over this many cells of its stride (a guided filter) on their "
-                              "way to its input size; 0 = plain bilinear (bench/results/child.md)")
-        self.edge_radius = check_edge_radius(edge_radius)
-        self.test_time_flip = bool(declare(self, "test_time_flip", False,
-                                           "The child also sees each image mirrored, the two passes' class "
-                                           "probabilities averaged: a little more accuracy for a second child "
-                                           "pass (bench/results/child.md)"))
+        declare(self, "instance_split", "connected_components", "How a class's mask becomes instances: "
+                "connected_components (each connected piece one instance, no tutor pass) or tutor_boxes (the "
+                "paper's: the tutor's boxes on the masked regions split touching items of one class)")
+        declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale")
+        declare(self, "detection_scale", 1.0, "How many times smaller items look to this camera than to the "
+                "turntable cameras (focal length / distance ratio): the child's input is enlarged by it")
+        declare(self, "reference_distance_m", 0.0, "Distance from the camera to the items at which "
+                "detection_scale holds; a request's camera_distance_m scales it in proportion. 0 = requests "
+                "must not give one")
+        declare(self, "smoothing_sigma", SMOOTHING_SIGMA, "Gaussian sigma, in the child's input pixels, "
+                "smoothing its class probabilities before the labels are taken; 0 = none")
+        declare(self, "edge_radius", EDGE_RADIUS, "The child's class probabilities follow the image's colour "
+                "edges over this many cells of its stride (a guided filter) on their way to its input size; "
+                "0 = plain bilinear (bench/results/child.md)")
+        declare(self, "test_time_flip", False, "The child also sees each image mirrored, the two passes' class "
+                "probabilities averaged: a little more accuracy for a second child pass (bench/results/child.md)")
         self.depth_topic = str(declare(self, "depth_topic", "", "Depth registered to the camera's image (16UC1 mm "
                                        "or 32FC1 m, e.g. cam0/aligned_depth_to_color/image_raw): picks in 3D "
                                        "for requests without an image; empty = none"))
@@ -158,17 +183,18 @@ class DetectionServer(Node):
                                              "picks; empty = <camera>/camera_info"))
         if not self.camera_info_topic and self.camera:
             self.camera_info_topic = f"{self.camera}/camera_info"
-        self.depth_sync_s = float(declare(self, "depth_sync_s", 0.05, "Largest time between a colour frame's "
-                                          "stamp and the depth frame's paired with it"))
-        if not (np.isfinite(self.depth_sync_s) and self.depth_sync_s >= 0):
-            raise ValueError(f"depth_sync_s must be 0 or a positive number of seconds, got {self.depth_sync_s:g}")
+        declare(self, "depth_sync_s", 0.05, "Largest time between a colour frame's stamp and the depth frame's "
+                "paired with it")
+        # refused at start (ValueError) as at run time, not at each model
+        self._settings = checked_settings({name: self.get_parameter(name).value for name in LIVE_PARAMETERS})
+        self._take(self._settings)
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir else data_home() / "checkpoints"
         # the tutor only splits instances: without its split it is not loaded (memory, start time)
-        self.tutor = (TutorModel.load(Path(tutor) if tutor else SHIPPED_TUTOR)
-                      if self.instance_split == "tutor_boxes" else None)
+        self._tutor_path = Path(tutor) if tutor else SHIPPED_TUTOR
+        self.tutor = TutorModel.load(self._tutor_path) if self.instance_split == "tutor_boxes" else None
         self.model: Optional[LoadedModel] = None
         self._lock = threading.Lock()
         self._latest_frame: Optional[tuple[float, Image]] = None
@@ -177,7 +203,7 @@ class DetectionServer(Node):
         self.served, self.failed = 0, 0
         self.request_rate = RateMeter()
         self._pending: Optional[tuple[Path, str, int]] = None  # the file here, the path and version announced
-        self._warmed_up = False
+        self._warmed: set[tuple] = set()  # (child input size, flip, instance split) warmed up
         self._load_wanted = threading.Event()
         self._item_table: Optional[tuple[dict[int, str], frozenset]] = None  # (labels, forgotten ids)
         self._swap_lock = threading.Lock()  # the loader and the item table both swap models
@@ -214,7 +240,7 @@ class DetectionServer(Node):
         self.overlay_pub = self.create_publisher(Image, "detections/overlay", reliable_qos(5))
         self.picks_pub = (self.create_publisher(PoseArray, "detections/picks", reliable_qos(5))
                           if self.stream and self.camera and self.depth_topic else None)
-        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
+        judge_parameter_changes(self, live=LIVE_PARAMETERS, apply=self._retune)  # the others: read at start
         self.diagnostics = Diagnostics(self, self._health)
         self._loader = threading.Thread(target=self._load_loop, name="model_loader", daemon=True)
         self._loader.start()
@@ -356,12 +382,15 @@ class DetectionServer(Node):
         is served. Called under _swap_lock."""
         if self._item_table is not None:
             child = child.with_item_table(*self._item_table)
+        # as the settings are now: a checkpoint opened before a retune is served after it
+        child = child.with_settings(self.detection_scale, self.smoothing_sigma, self.test_time_flip, self.edge_radius)
         loaded = LoadedModel(child, self._detector_for, path)
-        if not self._warmed_up:
-            # before serving, or the first requests would pay for preparing the networks' input
-            # shapes; those preparations are the process's, so later children need none
+        shapes = (child.input_size, child.test_time_flip, self.instance_split)  # the networks' input shapes
+        if shapes not in self._warmed:
+            # before serving, or the first requests would pay for preparing the networks for these
+            # shapes; those preparations are the process's, so later children of the same need none
             loaded.detector.warm_up((640, 480))
-            self._warmed_up = True
+            self._warmed.add(shapes)
         previous = self.model
         self.model = loaded  # one assignment: requests see old or new, whole
         if previous is not None:  # freed when its last request finishes; then its memory goes back
@@ -392,6 +421,47 @@ class DetectionServer(Node):
                                 tutor_box_finder(self.tutor, self.box_threshold) if self.tutor else None,
                                 child.labels, min_pixels=self.min_pixels, mosaic=self.mosaic,
                                 split=self.instance_split)
+
+    # ------------------------------------------------------------------ settings
+    def _take(self, settings: dict) -> None:
+        """The live parameters' checked values (checked_settings) as the attributes read by requests."""
+        self.detection_scale, self.reference_distance_m = settings["detection_scale"], settings["reference_distance_m"]
+        self.smoothing_sigma, self.edge_radius = settings["smoothing_sigma"], settings["edge_radius"]
+        self.test_time_flip, self.min_pixels = settings["test_time_flip"], settings["min_instance_pixels"]
+        self.box_threshold, self.instance_split = settings["box_threshold"], settings["instance_split"]
+        self.mosaic, self.max_pixels = settings["tutor_mosaic"], settings["max_pixels"]
+        self.frame_stale_s, self.depth_sync_s = settings["frame_stale_s"], settings["depth_sync_s"]
+        self.stream_rate_hz = settings["stream_rate_hz"]
+
+    def _retune(self, changes: dict) -> Optional[str]:
+        """Take run-time changes of live parameters (judge_parameter_changes' apply): all of one
+        request, or none and the reason. The served model is rebuilt with them at once, on the
+        same network (a request in flight finishes as it began), and so is every checkpoint
+        served later. The tutor is loaded for the tutor_boxes split, and let go without it."""
+        try:
+            settings = checked_settings({**self._settings, **changes})
+        except ValueError as error:
+            return str(error)
+        tutor = self.tutor
+        if settings["instance_split"] == "tutor_boxes" and tutor is None:
+            try:
+                tutor = TutorModel.load(self._tutor_path)
+            except CheckpointError as error:
+                return f"instance_split tutor_boxes needs the tutor, which does not load: {error}"
+        with self._swap_lock:
+            before, self._settings = self._settings, settings
+            self._take(settings)
+            self.tutor = tutor if settings["instance_split"] == "tutor_boxes" else None
+            current = self.model
+            if current is not None:
+                self._serve(current.child, current.path)
+        changed = ", ".join(f"{name} {before[name]} -> {settings[name]}" for name in changes
+                            if before[name] != settings[name])
+        served = self.model
+        self.get_logger().info(f"retuned: {changed or 'nothing changed'}" + (
+            f"; serving child version {served.version} at {served.child.input_size[0]}x{served.child.input_size[1]}"
+            if served is not None else ""))
+        return None
 
     def _on_checkpoint(self, msg: TrainerStatus) -> None:
         if not msg.checkpoint_path:
@@ -549,8 +619,7 @@ class DetectionServer(Node):
 
     def _stream_loop(self) -> None:
         last_stamp = None
-        period = 1.0 / max(self.stream_rate_hz, 1e-3)
-        while not self._stop.wait(period):
+        while not self._stop.wait(1.0 / self.stream_rate_hz):  # read each time: it is live
             with self._lock:
                 latest = self._latest_frame
             model = self.model
