@@ -43,6 +43,7 @@ setup(
             "quickseg_detect = quickseg_ros.nodes.detect:main",
             "quickseg_score = quickseg_ros.nodes.score:main",
             "quickseg_models = quickseg_ros.nodes.models:main",
+            "quickseg_param = quickseg_ros.nodes.param:main",
             "quickseg_demo = quickseg_ros.demo:main",
             "train_tutor = quickseg_ros.tutor_training:main",
             "pretrain_child = quickseg_ros.child_pretraining:main",
