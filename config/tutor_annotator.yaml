@@ -1,4 +1,7 @@
 # Tutor annotator (executable tutor_annotator): labels single-item frames while teaching.
+# Taken at run time too (quickseg_param set tutor_annotator NAME VALUE, or ros2 param set), for the
+# next frames: mask_priority, box_priority, mask_threshold, refine_* and gate_*. The others are read
+# at start.
 tutor_annotator:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3, cam4]

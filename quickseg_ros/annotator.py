@@ -55,14 +55,29 @@ class Annotator:
                  gate: GateConfig = GateConfig(), mask_threshold: float = MASK_THRESHOLD,
                  refine: Optional[RefineConfig] = RefineConfig(), refine_workers: int = 2):
         self.tutor = tutor
-        self.mask_priority, self.box_priority = mask_priority, box_priority
+        if not (np.isfinite(mask_priority) and np.isfinite(box_priority)):
+            raise ValueError(f"the fusion priorities must be numbers, got p_m {mask_priority}, p_b {box_priority}")
+        self.mask_priority, self.box_priority = float(mask_priority), float(box_priority)
         self.gate, self.mask_threshold = gate, check_mask_threshold(mask_threshold)
         self.refine = refine
         if refine_workers < 1:
             raise ValueError(f"refine_workers must be >= 1, got {refine_workers}")
+        self.refine_workers = refine_workers
         # GrabCut runs on one core and releases the GIL: the five cameras' frames in parallel
         self._pool = ThreadPoolExecutor(refine_workers, thread_name_prefix="refine") \
             if refine is not None and refine_workers > 1 else None
+
+    def with_settings(self, mask_priority: float, box_priority: float, gate: GateConfig, mask_threshold: float,
+                      refine: Optional[RefineConfig]) -> "Annotator":
+        """An annotator of the same tutor with these settings (ValueError where one is unusable).
+        It shares this one's refinement threads, so a batch still running here keeps them."""
+        other = Annotator(self.tutor, mask_priority, box_priority, gate, mask_threshold, refine=None,
+                          refine_workers=self.refine_workers)
+        other.refine = refine
+        other._pool = self._pool
+        if refine is not None and other._pool is None and self.refine_workers > 1:
+            other._pool = ThreadPoolExecutor(self.refine_workers, thread_name_prefix="refine")
+        return other
 
     def _refined(self, images: Sequence[np.ndarray], masks: list[np.ndarray]) -> list[np.ndarray]:
         if self.refine is None:

@@ -133,6 +133,12 @@ class GateConfig:
     min_box_agreement: float = 0.3
     min_mask_score: float = 0.5
 
+    def __post_init__(self):
+        shares = (self.max_area_fraction, self.min_box_agreement, self.min_mask_score)
+        if self.min_pixels < 0 or not all(0.0 <= v <= 1.0 for v in shares) or self.max_area_fraction == 0.0:
+            raise ValueError(f"GateConfig: min_pixels must be >= 0, max_area_fraction in (0, 1], min_box_agreement "
+                             f"and min_mask_score in [0, 1], got {self}")
+
 
 def quality_gate(fused: Fused, mask_score: float, config: GateConfig = GateConfig()) -> Optional[str]:
     """None when the annotation may enter the training set, else the reason to reject it."""

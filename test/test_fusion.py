@@ -92,6 +92,14 @@ def test_quality_gate_reasons():
     assert quality_gate(good, 0.3, config) == "tutor unsure: mask score 0.30 < 0.50"
 
 
+@pytest.mark.parametrize("field, value", [("min_pixels", -1), ("max_area_fraction", 0.0), ("max_area_fraction", 1.5),
+                                          ("min_box_agreement", -0.1), ("min_mask_score", 2.0)])
+def test_a_gate_that_could_never_or_always_pass_is_refused_with_the_ranges(field, value):
+    with pytest.raises(ValueError, match=r"GateConfig: min_pixels must be >= 0, max_area_fraction in \(0, 1\]"):
+        GateConfig(**{field: value})
+    GateConfig(min_pixels=0, max_area_fraction=1.0, min_box_agreement=0.0, min_mask_score=1.0)  # the ends pass
+
+
 def test_best_tutor_box_prefers_overlap_with_the_mask():
     boxes, scores = [(20, 10, 5, 5), (4, 2, 10, 8)], [0.9, 0.6]
     assert best_tutor_box(boxes, scores, MASK) == ((4, 2, 10, 8), 0.6)

@@ -364,6 +364,81 @@ def test_a_test_time_flip_is_configured_at_start_and_the_flipped_child_serves(ro
     assert reply.success and (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)
 
 
+def test_a_running_server_is_retuned_by_its_detection_parameters_and_refuses_bad_values_and_the_rest(ros,
+                                                                                                       tmp_path):
+    # `ros2 param set` on a running server: the next request is answered at the new settings, on
+    # the same network; a bad value, or a parameter read at start, is refused and changes nothing
+    from rclpy.parameter_client import AsyncParameterClient
+    from quickseg_ros.nodes.detection_server import LIVE_PARAMETERS
+
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)  # trained at 64x48
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value="")]))
+    planner = ros.node("planner")
+    detect = planner.create_client(DetectInstances, "/detect_instances")
+    image = array_to_image_msg(np.random.default_rng(5).integers(0, 255, (48, 64, 3), np.uint8), "rgb8")
+    assert call_service(detect, DetectInstances.Request(image=image)).message.endswith("its input 64x48")
+    network = node.model.child.model
+    taken = set_remotely(ros, "detection_server", detection_scale=1.5, test_time_flip=True, edge_radius=0,
+                         smoothing_sigma=1.0, min_instance_pixels=5, tutor_mosaic=False)
+    assert [r.successful for r in taken] == [True] * 6, [r.reason for r in taken]
+    child, detector = node.model.child, node.model.detector
+    assert child.model is network and child.version == 1  # rebuilt on the network served, not reloaded
+    assert (child.input_size, child.test_time_flip, child.edge_radius, child.smoothing_sigma) == ((96, 72), True,
+                                                                                                  0, 1.0)
+    assert (detector.min_pixels, detector.mosaic) == (5, False)
+    reply = call_service(detect, DetectInstances.Request(image=image))
+    assert reply.success and reply.message.endswith("its input 96x72"), reply.message
+    assert (reply.result.class_labels.width, reply.result.class_labels.height) == (64, 48)
+
+    # refused, each with its reason, and nothing changed: the values and the model served
+    bad = set_remotely(ros, "detection_server", detection_scale=0.1, edge_radius=40, smoothing_sigma=-1.0,
+                       min_instance_pixels=0, box_threshold=1.5, instance_split="watershed", stream_rate_hz=0.0,
+                       reference_distance_m=-1.0, max_pixels=0, camera="cam1", checkpoint_dir=str(tmp_path))
+    reasons = [r.reason for r in bad]
+    assert not any(r.successful for r in bad), reasons
+    assert reasons[:9] == ["detection scale must be within [0.25, 4], got 0.1",
+                           "the edge radius must be a whole number of logit cells within [0, 16], got 40",
+                           "label smoothing sigma must be within [0, 32] pixels, got -1.0",
+                           "min_instance_pixels must be at least 1, got 0", "box_threshold must be in [0, 1], got 1.5",
+                           "instance_split must be one of tutor_boxes, connected_components, got 'watershed'",
+                           "stream_rate_hz must be a positive number, got 0",
+                           "reference_distance_m must be 0 or a positive number of metres, got -1",
+                           "max_pixels must be at least 1, got 0"], reasons
+    for name, reason in zip(("camera", "checkpoint_dir"), reasons[9:]):
+        assert reason == (f"{name}: read at start; restart detection_server with the new value (at run time it "
+                          f"takes {', '.join(LIVE_PARAMETERS)})")
+    # one request setting two at once takes both or, as here, neither
+    client = AsyncParameterClient(ros.node("atomic_client"), "detection_server")
+    assert client.wait_for_services(timeout_sec=10)
+    future = client.set_parameters_atomically([Parameter("detection_scale", value=2.0),
+                                               Parameter("edge_radius", value=99)])
+    assert wait_until(future.done, timeout=10) and not future.result().result.successful
+    assert node.get_parameter("detection_scale").value == 1.5 and node.get_parameter("camera").value == ""
+    assert node.model.child is child and node.model.child.input_size == (96, 72)
+
+    # a checkpoint announced later is served at the settings of now
+    trainer = ChildTrainer(ChildConfig(train_size=(64, 48)), {1: "windex"})
+    trainer.state.version = 1
+    newer = trainer.save(checkpoints)  # child_000002.pt
+    announce = planner.create_publisher(TrainerStatus, "/child_trainer/checkpoint", latched_qos())
+    announce.publish(TrainerStatus(model_version=2, checkpoint_path=str(newer)))
+    assert wait_until(lambda: node.model.version == 2, timeout=20)
+    child = node.model.child
+    assert (child.input_size, child.test_time_flip, child.edge_radius, child.smoothing_sigma) == ((96, 72), True,
+                                                                                                  0, 1.0)
+    # the paper's split loads the tutor when it is chosen, and lets it go when it is not
+    assert node.tutor is None
+    assert [r.successful for r in set_remotely(ros, "detection_server", instance_split="tutor_boxes")] == [True]
+    assert node.tutor is not None and node.model.detector.split == "tutor_boxes"
+    assert call_service(detect, DetectInstances.Request(image=image)).success
+    assert [r.successful for r in set_remotely(ros, "detection_server", instance_split="connected_components",
+                                               detection_scale=1.0)] == [True, True]
+    assert node.tutor is None and node.model.detector.split == "connected_components"
+    assert call_service(detect, DetectInstances.Request(image=image)).message.endswith("its input 64x48")
+
+
 def test_connected_components_split_is_the_default_serves_without_a_tutor_and_a_bad_split_is_refused(ros,
                                                                                                        tmp_path):
     import cv2
@@ -403,6 +478,63 @@ def test_connected_components_split_is_the_default_serves_without_a_tutor_and_a_
     with pytest.raises(ValueError, match="instance_split must be one of"):
         DetectionServer(context=ros.context, parameter_overrides=[
             Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("instance_split", value="watershed")])
+
+
+def test_a_running_annotator_labels_the_next_frames_by_its_labelling_parameters_set_at_run_time(ros, tmp_path):
+    # `ros2 param set` while an item is taught: the fusion, gate and refinement of the next frames
+    # change, on the same tutor; a bad value, or all of a request with one, is refused
+    from rclpy.parameter_client import AsyncParameterClient
+    from rclpy.qos import qos_profile_sensor_data
+    from quickseg_msgs.msg import AnnotatedImage
+    from test_faults import sample_frames
+
+    node = ros.add(TutorAnnotator(context=ros.context, parameter_overrides=[
+        Parameter("cameras", value=["cam0"]), Parameter("store_dir", value=str(tmp_path / "store"))]))
+    tutor = node.annotator.tutor
+    taken = set_remotely(ros, "tutor_annotator", mask_priority=0.5, mask_threshold=0.3, gate_min_pixels=150,
+                         refine_band=0)
+    assert [r.successful for r in taken] == [True] * 4, [r.reason for r in taken]
+    labelling = node.annotator
+    assert labelling.tutor is tutor and labelling.refine is None
+    assert (labelling.mask_priority, labelling.box_priority, labelling.mask_threshold) == (0.5, 0.5, 0.3)
+    assert labelling.gate.min_pixels == 150
+
+    bad = set_remotely(ros, "tutor_annotator", mask_threshold=1.0, gate_max_area_fraction=1.5, refine_band=-5,
+                       box_priority=float("nan"), cameras=["cam1"])
+    assert not any(r.successful for r in bad)
+    reasons = [r.reason for r in bad]
+    assert reasons[0] == "the mask threshold must be within (0, 1), got 1.0"
+    assert reasons[1].startswith("GateConfig: min_pixels must be >= 0, max_area_fraction in (0, 1]")
+    assert reasons[2].startswith("RefineConfig: band and iterations must be >= 1")
+    assert reasons[3] == "the fusion priorities must be numbers, got p_m 0.5, p_b nan"
+    assert reasons[4].startswith("cameras: read at start; restart tutor_annotator with the new value")
+    client = AsyncParameterClient(ros.node("atomic_client"), "tutor_annotator")
+    assert client.wait_for_services(timeout_sec=10)
+    future = client.set_parameters_atomically([Parameter("refine_band", value=20),
+                                               Parameter("gate_min_mask_score", value=2.0)])
+    assert wait_until(future.done, timeout=10) and not future.result().result.successful
+    assert node.annotator is labelling and node.get_parameter("refine_band").value == 0
+
+    # the frames of an item taught now come out fused by the new rule (p_m = p_b: the boxes' intersection)
+    teacher = ros.node("teacher")
+    annotated = []
+    teacher.create_subscription(AnnotatedImage, "/annotated_images", annotated.append, reliable_qos(20))
+    camera = teacher.create_publisher(Image, "/cam0/image_raw", qos_profile_sensor_data)
+    teach = teacher.create_client(TeachItem, "/teach_item")
+    assert call_service(teach, TeachItem.Request(label="windex", start=True)).success
+    frames = [image for image, _ in sample_frames("windex")]
+    deadline = time.monotonic() + 60
+    k = 0
+    while not annotated and time.monotonic() < deadline:
+        camera.publish(array_to_image_msg(frames[k % len(frames)], "rgb8"))
+        k += 1
+        time.sleep(0.3)
+    assert annotated, f"no frame stored: {dict(node.counts)}, rejected {dict(node.rejections)}"
+    assert (annotated[0].mask_priority, annotated[0].box_priority, annotated[0].fusion_rule) == (0.5, 0.5,
+                                                                                                  "intersection")
+    # and the refinement comes back, with threads to run it
+    assert [r.successful for r in set_remotely(ros, "tutor_annotator", refine_band=20)] == [True]
+    assert node.annotator.refine.band == 20 and node.annotator._pool is not None
 
 
 def test_mask_refinement_is_configured_at_start_and_a_bad_band_is_refused(ros, tmp_path):
@@ -594,12 +726,13 @@ def test_parameters_read_at_start_are_refused_at_run_time_by_every_node(ros, det
     ros.add(ClutterGenerator(context=ros.context, parameter_overrides=[
         Parameter("store_dir", value=str(tmp_path / "store")), Parameter("rate_hz", value=1.0)]))
     for node_name, name, value in (("platform_stepper", "revolution_s", 5.0), ("camera_driver", "rate_hz", 9.0),
-                                   ("detection_server", "detection_scale", 2.0),
-                                   ("tutor_annotator", "mask_threshold", 0.5),
+                                   ("detection_server", "checkpoint_dir", "/elsewhere"),
+                                   ("tutor_annotator", "queue_size", 30),
                                    ("clutter_generator", "min_visible_fraction", 0.5)):
         (result,) = set_remotely(ros, node_name, **{name: value})
-        assert not result.successful and result.reason == \
-            f"{name}: read at start; restart {node_name} with the new value", node_name
+        assert not result.successful and result.reason.startswith(  # the server names what it takes live
+            f"{name}: read at start; restart {node_name} with the new value"), node_name
+        assert node_name in ("detection_server", "tutor_annotator") or not result.reason.endswith(")"), result.reason
     # a parameters file loaded again sets each parameter to what it is: nothing to refuse
     again = set_remotely(ros, "clutter_generator", min_visible_fraction=0.3, grid_sizes=[3, 4, 5], rate_hz=1.0)
     assert all(r.successful for r in again), [r.reason for r in again]

@@ -29,7 +29,7 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainerStatus
 from quickseg_msgs.srv import ForgetItem, ListItems, RenameItem, TeachItem
 
-from ..annotator import MASK_THRESHOLD, Annotator
+from ..annotator import MASK_THRESHOLD, Annotator, check_mask_threshold
 from ..fusion import GateConfig
 from ..image_conversion import ImageConversionError
 from ..item_store import AnnotatedRecord, ItemStore, LabelError, RecordError, StoreError, normalise_label
@@ -44,6 +44,28 @@ from .messages import annotated_image_msg, rgb_from_msg, stamp_seconds
 TEACHING_FILE = "teaching.json"  # the label being taught, so teaching survives a restart
 
 
+# What a running annotator takes from `ros2 param set` or quickseg_param: how the next frames are
+# labelled (fusion, gate, refinement). The others are read at start.
+LIVE_PARAMETERS = ("mask_priority", "box_priority", "mask_threshold", "gate_min_pixels", "gate_max_area_fraction",
+                   "gate_min_box_agreement", "gate_min_mask_score", "refine_band", "refine_iterations",
+                   "refine_min_agreement")
+
+
+def labelling_settings(values: dict) -> dict:
+    """Annotator's settings (its keyword arguments) from the live parameters' values; a
+    ValueError saying which cannot be used. refine_band 0 turns the refinement off."""
+    gate = GateConfig(min_pixels=int(values["gate_min_pixels"]),
+                      max_area_fraction=float(values["gate_max_area_fraction"]),
+                      min_box_agreement=float(values["gate_min_box_agreement"]),
+                      min_mask_score=float(values["gate_min_mask_score"]))
+    band = int(values["refine_band"])
+    refine = None if band == 0 else RefineConfig(band=band, iterations=int(values["refine_iterations"]),
+                                                 min_agreement=float(values["refine_min_agreement"]))
+    mask_threshold = check_mask_threshold(float(values["mask_threshold"]))
+    return dict(mask_priority=float(values["mask_priority"]), box_priority=float(values["box_priority"]), gate=gate,
+                mask_threshold=mask_threshold, refine=refine)
+
+
 class TutorAnnotator(Node):
     def __init__(self, **kwargs):
         super().__init__("tutor_annotator", **kwargs)
@@ -51,23 +73,19 @@ class TutorAnnotator(Node):
                                     "Camera names; frames come from <camera>/image_raw"))
         store_dir = declare(self, "store_dir", "", "Item store folder; empty = $QUICKSEG_HOME/store (~/.quickseg)")
         tutor_path = declare(self, "tutor_checkpoint", "", "Tutor checkpoint; empty = the shipped tutor")
-        self.mask_priority = float(declare(self, "mask_priority", 1.0, "Fusion priority p_m of the tutor's mask"))
-        self.box_priority = float(declare(self, "box_priority", 0.5, "Fusion priority p_b of the tutor's box"))
-        gate = GateConfig(
-            min_pixels=int(declare(self, "gate_min_pixels", GateConfig.min_pixels, "Smallest accepted mask")),
-            max_area_fraction=float(declare(self, "gate_max_area_fraction", GateConfig.max_area_fraction,
-                                            "Masks over more of the frame than this are rejected")),
-            min_box_agreement=float(declare(self, "gate_min_box_agreement", GateConfig.min_box_agreement,
-                                            "Least IoU of the mask's box and the tutor's box")),
-            min_mask_score=float(declare(self, "gate_min_mask_score", GateConfig.min_mask_score,
-                                         "Least mean tutor probability inside the mask")))
-        band = int(declare(self, "refine_band", RefineConfig.band,
-                           "Pixels either side of the tutor's mask edge that GrabCut may move it; 0 = no refinement"))
-        refine = RefineConfig(band=band, iterations=int(declare(self, "refine_iterations", RefineConfig.iterations,
-                                                                "GrabCut iterations")),
-                              min_agreement=float(declare(self, "refine_min_agreement", RefineConfig.min_agreement,
-                                                          "A refined mask with less IoU with the tutor's is not "
-                                                          "taken"))) if band != 0 else None
+        declare(self, "mask_priority", 1.0, "Fusion priority p_m of the tutor's mask")
+        declare(self, "box_priority", 0.5, "Fusion priority p_b of the tutor's box")
+        declare(self, "gate_min_pixels", GateConfig.min_pixels, "Smallest accepted mask")
+        declare(self, "gate_max_area_fraction", GateConfig.max_area_fraction,
+                "Masks over more of the frame than this are rejected")
+        declare(self, "gate_min_box_agreement", GateConfig.min_box_agreement,
+                "Least IoU of the mask's box and the tutor's box")
+        declare(self, "gate_min_mask_score", GateConfig.min_mask_score, "Least mean tutor probability inside the mask")
+        declare(self, "refine_band", RefineConfig.band,
+                "Pixels either side of the tutor's mask edge that GrabCut may move it; 0 = no refinement")
+        declare(self, "refine_iterations", RefineConfig.iterations, "GrabCut iterations")
+        declare(self, "refine_min_agreement", RefineConfig.min_agreement,
+                "A refined mask with less IoU with the tutor's is not taken")
         self.max_pixels = int(declare(self, "max_pixels", 4096 * 4096,
                                       "Frames with more pixels are refused before any allocation"))
         self.batch_size = int(declare(self, "batch_size", 5, "Frames per tutor call (one per camera)"))
@@ -90,11 +108,10 @@ class TutorAnnotator(Node):
 
             torch.set_num_threads(threads)
         self.store = ItemStore(self.store_dir)
-        # checked by the Annotator, built just below
-        mask_threshold = float(declare(self, "mask_threshold", MASK_THRESHOLD,
-                                       "Tutor probability above which a pixel is the item, before the refinement"))
-        self.annotator = Annotator(TutorModel.load(Path(tutor_path) if tutor_path else SHIPPED_TUTOR),
-                                   self.mask_priority, self.box_priority, gate, mask_threshold, refine=refine)
+        declare(self, "mask_threshold", MASK_THRESHOLD,
+                "Tutor probability above which a pixel is the item, before the refinement")
+        labelling = labelling_settings({name: self.get_parameter(name).value for name in LIVE_PARAMETERS})
+        self.annotator = Annotator(TutorModel.load(Path(tutor_path) if tutor_path else SHIPPED_TUTOR), **labelling)
 
         self._lock = threading.Lock()
         self._queue: collections.deque = collections.deque()
@@ -130,7 +147,7 @@ class TutorAnnotator(Node):
         self.create_service(ForgetItem, "forget_item", self._forget_item, callback_group=services)
         self.create_service(RenameItem, "rename_item", self._rename_item, callback_group=services)
         self.create_subscription(TrainerStatus, "child_trainer/checkpoint", self._on_checkpoint, latched_qos())
-        judge_parameter_changes(self)  # they are read at start: a run-time change is refused
+        judge_parameter_changes(self, live=LIVE_PARAMETERS, apply=self._relabel)  # the others: read at start
         self.diagnostics = Diagnostics(self, self._health)
         self.create_timer(1.0, self._watch_cameras)
         if self.store_poll_s > 0:  # with the services: a look never runs beside a teach, forget or rename
@@ -351,7 +368,8 @@ class TutorAnnotator(Node):
                 self._reject(f"bad image: {str(error).split(':')[0]}")
         if not frames:
             return
-        annotations = self.annotator.annotate([f[3] for f in frames])
+        annotator = self.annotator  # this batch's settings, whatever a retune swaps in meanwhile
+        annotations = annotator.annotate([f[3] for f in frames])
         self.annotate_rate.tick(len(frames))
         with self._lock:
             self.counts["annotated"] += len(frames)
@@ -378,8 +396,22 @@ class TutorAnnotator(Node):
                 self._reject("store write failed")
                 continue
             self._stored()
-            self.annotated_pub.publish(annotated_image_msg(record, msg.header, self.mask_priority,
-                                                           self.box_priority))
+            self.annotated_pub.publish(annotated_image_msg(record, msg.header, annotator.mask_priority,
+                                                           annotator.box_priority))
+
+    def _relabel(self, changes: dict) -> Optional[str]:
+        """Take run-time changes of the labelling parameters (judge_parameter_changes' apply):
+        all of one request, or none and the reason. The next batch of frames is labelled with
+        them; a batch under way finishes as it began. The views stored before keep their labels."""
+        values = {name: self.get_parameter(name).value for name in LIVE_PARAMETERS}
+        try:
+            annotator = self.annotator.with_settings(**labelling_settings({**values, **changes}))
+        except ValueError as error:
+            return str(error)
+        self.annotator = annotator
+        self.get_logger().info("labelling retuned: " + ", ".join(f"{name} {values[name]} -> {value}"
+                                                                  for name, value in changes.items()))
+        return None
 
     # ------------------------------------------------------------------ health
     def stale_cameras(self) -> list[str]:
