@@ -29,7 +29,7 @@ from sensor_msgs.msg import Image
 from quickseg_msgs.msg import AnnotatedImage, ItemTable, TrainerStatus
 from quickseg_msgs.srv import ForgetItem, ListItems, RenameItem, TeachItem
 
-from ..annotator import MASK_THRESHOLD, Annotator, check_mask_threshold
+from ..annotator import MASK_THRESHOLD, Annotator
 from ..fusion import GateConfig
 from ..image_conversion import ImageConversionError
 from ..item_store import AnnotatedRecord, ItemStore, LabelError, RecordError, StoreError, normalise_label
@@ -61,9 +61,8 @@ def labelling_settings(values: dict) -> dict:
     band = int(values["refine_band"])
     refine = None if band == 0 else RefineConfig(band=band, iterations=int(values["refine_iterations"]),
                                                  min_agreement=float(values["refine_min_agreement"]))
-    mask_threshold = check_mask_threshold(float(values["mask_threshold"]))
     return dict(mask_priority=float(values["mask_priority"]), box_priority=float(values["box_priority"]), gate=gate,
-                mask_threshold=mask_threshold, refine=refine)
+                mask_threshold=float(values["mask_threshold"]), refine=refine)  # the Annotator checks these
 
 
 class TutorAnnotator(Node):
