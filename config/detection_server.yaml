@@ -23,6 +23,9 @@ detection_server:
     # p50 against 215 / 107 on 2 AVX2 cores (tote / piles, bench/results/child.md, "Instances")
     instance_split: connected_components
     frame_stale_s: 2.0
+    # a request without an image that gives frame_not_before (after a pick: a frame taken since)
+    # waits this long for a camera frame stamped at or after it, and for its depth
+    fresh_frame_wait_s: 2.0
     # items look this many times smaller to this camera than to the turntable cameras:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);
     # the child's input is enlarged by it (the rendered tote: 1.75, bench/results/child.md)

@@ -3,6 +3,7 @@ project(quickseg_msgs)
 
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
@@ -23,7 +24,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/ForgetItem.srv"
   "srv/RenameItem.srv"
   "srv/ServeCheckpoint.srv"
-  DEPENDENCIES std_msgs sensor_msgs geometry_msgs
+  DEPENDENCIES builtin_interfaces std_msgs sensor_msgs geometry_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

@@ -309,9 +309,9 @@ def arm_shutdown_watchdog(name: str, seconds: float = SHUTDOWN_WATCHDOG_S) -> No
     faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
 
 
-def run_node(factory, name: str, args=None) -> None:
+def run_node(factory, name: str, args=None, threads: Optional[int] = None) -> None:
     """Init, build the node (exit 2 with the reason on bad configuration), spin until
-    SIGINT/SIGTERM, clean up."""
+    SIGINT/SIGTERM on ``threads`` executor threads (default one per core), clean up."""
     import sys
 
     import rclpy
@@ -326,7 +326,7 @@ def run_node(factory, name: str, args=None) -> None:
         sys.exit(2)
     from rclpy.executors import MultiThreadedExecutor
 
-    executor = MultiThreadedExecutor()
+    executor = MultiThreadedExecutor(num_threads=threads)
     executor.add_node(node)
     spin_until_shutdown(executor)
     arm_shutdown_watchdog(name)

@@ -47,6 +47,8 @@ def test_usage_errors_an_unreadable_image_and_no_server_are_said_plainly(tmp_pat
     (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
     broken = run(tmp_path / "broken.png")
     assert broken.returncode == 2 and f"cannot read an image from '{tmp_path / 'broken.png'}'" in broken.stderr
+    fresh = run(tmp_path / "a.png", "--fresh")
+    assert fresh.returncode == 2 and "--fresh goes with --camera" in fresh.stderr
     alone = run("--camera", "--timeout", "1", "--ros-args", "-r", "__ns:=/no_cell_here")
     assert alone.returncode == 2
     assert "no /no_cell_here/detect_instances service within 1 s: is the detection_server running" in alone.stderr
@@ -135,3 +137,42 @@ def server_camera_info(path):
 
     calibration = load_calibration(path)
     return camera_info_msg(calibration, calibration.width, calibration.height, Header())
+
+
+def test_fresh_asks_for_a_frame_the_camera_takes_after_the_command_starts(ros, tmp_path):
+    import threading
+    import time
+
+    from sensor_msgs.msg import Image
+
+    checkpoints = tmp_path / "checkpoints"
+    ChildTrainer(ChildConfig(train_size=(64, 48)), {1: "windex"}).save(checkpoints)
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value="cam0"),
+        Parameter("frame_stale_s", value=120.0), Parameter("fresh_frame_wait_s", value=1.0)]))
+    camera_node = ros.node("camera")
+    camera = camera_node.create_publisher(Image, "/cam0/image_raw", 10)
+
+    def frame() -> Image:
+        msg = array_to_image_msg(np.full((48, 64, 3), 90, np.uint8), "rgb8")
+        msg.header.stamp = camera_node.get_clock().now().to_msg()
+        return msg
+    assert wait_until(lambda: (camera.publish(frame()), node._latest_frame is not None)[1], timeout=20)
+    # the camera has gone quiet: its last frame answers a plain request, not a fresh one
+    assert run("--camera").returncode == 0
+    stale = run("--camera", "--fresh")
+    assert stale.returncode == 1 and "frame stamped at or after" in stale.stdout + stale.stderr, stale
+    running = threading.Event()
+
+    def stream():
+        while not running.is_set():
+            camera.publish(frame())
+            time.sleep(0.1)
+    streamer = threading.Thread(target=stream)
+    streamer.start()
+    try:
+        answered = run("--camera", "--fresh")
+    finally:
+        running.set()
+        streamer.join()
+    assert answered.returncode == 0, answered.stdout + answered.stderr

@@ -290,6 +290,77 @@ def test_streaming_mode_publishes_detections_and_an_overlay_for_the_cameras_fram
     assert reply.success and reply.result.header.frame_id == "cam3_optical_frame"  # the latest camera frame
 
 
+def test_a_request_for_a_fresh_frame_waits_for_one_stamped_after_its_time_and_its_depth(ros, tmp_path):
+    # after a pick the planner asks for a frame taken since: an older frame, which still shows the
+    # item picked, must not answer; a frame that does not come in time refuses the request
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import CameraInfo
+
+    checkpoints = tmp_path / "checkpoints"
+    tiny_child(checkpoints)
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value="cam3"),
+        Parameter("depth_topic", value="cam3/depth"), Parameter("fresh_frame_wait_s", value=20.0)]))
+    probe = ros.node("planner")
+    camera = probe.create_publisher(Image, "/cam3/image_raw", 10)
+    depth_pub = probe.create_publisher(Image, "/cam3/depth", 10)
+    info_pub = probe.create_publisher(CameraInfo, "/cam3/camera_info", 10)
+    detect = probe.create_client(DetectInstances, "/detect_instances")
+    assert detect.wait_for_service(timeout_sec=10)
+
+    def frame(sec: int) -> Image:
+        msg = array_to_image_msg(np.full((48, 64, 3), 90, np.uint8), "rgb8")
+        msg.header.stamp.sec = sec
+        return msg
+
+    def depth(sec: int) -> Image:
+        msg = array_to_image_msg(np.full((48, 64), 800, np.uint16), "16UC1")
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, 10_000_000  # 10 ms after its colour frame
+        return msg
+
+    def published_until(publish, done, timeout=20.0) -> bool:  # best effort: sent again until taken
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not done():
+            publish()
+            time.sleep(0.1)
+        return done()
+
+    info = CameraInfo(width=64, height=48, k=[60.0, 0, 32, 0, 60.0, 24, 0, 0, 1], distortion_model="plumb_bob",
+                      d=[0.0] * 5)
+    assert published_until(lambda: (info_pub.publish(info), camera.publish(frame(100))),
+                           lambda: node._latest_frame is not None and node._camera_info is not None)
+    # the latest frame (stamped 100) answers a plain request, without depth, which has not come
+    reply = call_service(detect, DetectInstances.Request())
+    assert reply.success and reply.result.header.stamp.sec == 100, reply.message
+    assert "2D only: no depth frame has come on 'cam3/depth'" in reply.message, reply.message
+
+    pending = detect.call_async(DetectInstances.Request(frame_not_before=Time(sec=200)))
+    time.sleep(1.0)
+    assert not pending.done()  # waiting: frame 100 is from before the pick
+    assert not published_until(lambda: camera.publish(frame(150)), pending.done, timeout=1.5)  # nor 150
+    assert node._latest_frame[1].header.stamp.sec == 150
+    camera.publish(frame(201))
+    time.sleep(1.0)
+    assert not pending.done()  # its colour frame has come, its depth not yet
+    assert published_until(lambda: (camera.publish(frame(201)), depth_pub.publish(depth(201))), pending.done)
+    reply = pending.result()
+    assert reply.success and reply.result.header.stamp.sec == 201, reply.message
+    assert "2D only" not in reply.message, reply.message  # the depth 10 ms after it was paired
+
+    # a frame that does not come in time: refused with the reason (the wait is a live setting)
+    assert [r.successful for r in set_remotely(ros, "detection_server", fresh_frame_wait_s=0.5)] == [True]
+    started = time.monotonic()
+    reply = call_service(detect, DetectInstances.Request(frame_not_before=Time(sec=1000)))
+    assert not reply.success and reply.message == (
+        "no 'cam3' frame stamped at or after 1000.000 came within 0.5 s (fresh_frame_wait_s; the latest is "
+        "stamped 201.000)"), reply.message
+    assert time.monotonic() - started < 10
+    # a request with its own image takes no camera frame: frame_not_before is not used
+    own = DetectInstances.Request(image=frame(5), frame_not_before=Time(sec=1000))
+    reply = call_service(detect, own)
+    assert reply.success and reply.result.header.stamp.sec == 5, reply.message
+
+
 def test_detection_scale_enlarges_the_served_childs_input_and_a_bad_scale_is_refused_at_start(ros, tmp_path):
     checkpoints = tmp_path / "checkpoints"
     tiny_child(checkpoints)  # trained at 64x48

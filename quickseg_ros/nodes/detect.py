@@ -5,6 +5,8 @@
     quickseg_detect tote.png --targets windex  only these items, by the names they were taught by
     quickseg_detect a.jpg b.jpg -o pictures/   also writes pictures/a_detections.png, ... (image | detections)
     quickseg_detect --camera                   the server's camera's latest frame (no picture)
+    quickseg_detect --camera --fresh           a frame the camera takes after this command starts
+                                               (the server waits up to its fresh_frame_wait_s)
     quickseg_detect tote.png --depth tote_depth.png --camera-info cam0.yaml
                                                each pick in 3D too: depth registered to the image
                                                (16-bit PNG in mm, or .npy in metres) and the camera's
@@ -111,6 +113,8 @@ def main(args=None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("images", nargs="*", type=Path, help="image files (any OpenCV reads: PNG, JPEG, ...)")
     parser.add_argument("--camera", action="store_true", help="no image: the server's camera's latest frame")
+    parser.add_argument("--fresh", action="store_true",
+                        help="with --camera: a frame stamped after this command starts (frame_not_before)")
     parser.add_argument("--targets", default="", metavar="LABELS", help="only these items, comma-separated")
     parser.add_argument("--depth", nargs="+", type=Path, default=[], metavar="FILE",
                         help="depth registered to each image, in order (16-bit PNG in mm, or .npy in metres)")
@@ -122,6 +126,8 @@ def main(args=None) -> None:
     options = parser.parse_args(remove_ros_args(["quickseg_detect"] + argv)[1:])
     if bool(options.images) == options.camera:
         parser.error("give image files or --camera (not both)")
+    if options.fresh and not options.camera:
+        parser.error("--fresh goes with --camera (an image file is as fresh as it is)")
     if options.depth and len(options.depth) != len(options.images):
         parser.error(f"--depth gives {len(options.depth)} file(s) for {len(options.images)} image(s): one for each")
     if bool(options.depth) != (options.camera_info is not None):
@@ -167,6 +173,9 @@ def main(args=None) -> None:
     rclpy.init(args=["quickseg_detect"] + argv)
     node = rclpy.create_node("quickseg_detect")
     status = 0
+    if options.fresh:  # stamped on the graph's clock, as the camera stamps its frames
+        for _, _, request in requests:
+            request.frame_not_before = node.get_clock().now().to_msg()
     try:
         server = ShellService(node, DetectInstances, "detect_instances", "quickseg_detect", "detection_server",
                               options.timeout)

@@ -2,7 +2,9 @@
 planners, and an optional streaming mode.
 
 A request carries an image, or none (width = height = 0) to use the latest frame of the
-configured ``camera``; ``target_labels`` filters the items, ``min_score`` the instances. In
+configured ``camera`` (or, with ``frame_not_before``, the first stamped at or after that time:
+after a pick, a frame taken since, waited for up to ``fresh_frame_wait_s``, and its depth with
+it); ``target_labels`` filters the items, ``min_score`` the instances. In
 streaming mode (``stream: true``) the node detects on the camera's frames (the newest one,
 at most ``stream_rate_hz``) and publishes ``detections`` (InstanceArray) and
 ``detections/overlay`` (rgb8, for RViz).
@@ -89,7 +91,7 @@ def target_labels(requested) -> list[str]:
 # The others say where it reads and what it serves, and are read at start.
 LIVE_PARAMETERS = ("detection_scale", "reference_distance_m", "smoothing_sigma", "edge_radius", "test_time_flip",
                    "min_instance_pixels", "box_threshold", "instance_split", "tutor_mosaic", "max_pixels",
-                   "frame_stale_s", "depth_sync_s", "stream_rate_hz")
+                   "frame_stale_s", "fresh_frame_wait_s", "depth_sync_s", "stream_rate_hz")
 
 
 def checked_settings(values: dict) -> dict:
@@ -100,7 +102,8 @@ def checked_settings(values: dict) -> dict:
     settings["smoothing_sigma"] = check_smoothing_sigma(float(settings["smoothing_sigma"]))
     settings["edge_radius"] = check_edge_radius(settings["edge_radius"])
     settings["instance_split"] = check_instance_split(str(settings["instance_split"]))
-    for name, unit in (("reference_distance_m", "metres"), ("depth_sync_s", "seconds")):
+    for name, unit in (("reference_distance_m", "metres"), ("depth_sync_s", "seconds"),
+                       ("fresh_frame_wait_s", "seconds")):
         if not (np.isfinite(settings[name]) and settings[name] >= 0):
             raise ValueError(f"{name} must be 0 or a positive number of {unit}, got {settings[name]:g}")
     for name in ("frame_stale_s", "stream_rate_hz"):
@@ -164,6 +167,8 @@ class DetectionServer(Node):
                 "connected_components (each connected piece one instance, no tutor pass) or tutor_boxes (the "
                 "paper's: the tutor's boxes on the masked regions split touching items of one class)")
         declare(self, "frame_stale_s", 2.0, "A camera frame older than this is stale")
+        declare(self, "fresh_frame_wait_s", 2.0, "How long a request without an image that asks for a frame "
+                "stamped after a time (frame_not_before) waits for one")
         declare(self, "detection_scale", 1.0, "How many times smaller items look to this camera than to the "
                 "turntable cameras (focal length / distance ratio): the child's input is enlarged by it")
         declare(self, "reference_distance_m", 0.0, "Distance from the camera to the items at which "
@@ -197,6 +202,7 @@ class DetectionServer(Node):
         self.tutor = TutorModel.load(self._tutor_path) if self.instance_split == "tutor_boxes" else None
         self.model: Optional[LoadedModel] = None
         self._lock = threading.Lock()
+        self._frame_came = threading.Condition(self._lock)  # a camera or depth frame: for fresh-frame requests
         self._latest_frame: Optional[tuple[float, Image]] = None
         self._depth_frames: deque = deque(maxlen=8)  # the latest depth Images, to pair by stamp
         self._camera_info: Optional[CameraInfo] = None
@@ -431,6 +437,7 @@ class DetectionServer(Node):
         self.box_threshold, self.instance_split = settings["box_threshold"], settings["instance_split"]
         self.mosaic, self.max_pixels = settings["tutor_mosaic"], settings["max_pixels"]
         self.frame_stale_s, self.depth_sync_s = settings["frame_stale_s"], settings["depth_sync_s"]
+        self.fresh_frame_wait_s = settings["fresh_frame_wait_s"]
         self.stream_rate_hz = settings["stream_rate_hz"]
 
     def _retune(self, changes: dict) -> Optional[str]:
@@ -498,10 +505,12 @@ class DetectionServer(Node):
     def _on_frame(self, msg: Image) -> None:
         with self._lock:
             self._latest_frame = (time.monotonic(), msg)
+            self._frame_came.notify_all()
 
     def _on_depth(self, msg: Image) -> None:
         with self._lock:
             self._depth_frames.append(msg)
+            self._frame_came.notify_all()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         with self._lock:
@@ -514,7 +523,8 @@ class DetectionServer(Node):
             targets = target_labels(request.target_labels)
             response.result, size, depth_note = self.detect(request.image, targets, float(request.min_score), model,
                                                             float(request.camera_distance_m), request.depth,
-                                                            request.camera_info)
+                                                            request.camera_info,
+                                                            frame_not_before=stamp_seconds(request.frame_not_before))
             response.success = True
             instances = response.result.instances
             pinned = " (pinned)" if model is not None and model.path == self._pinned else ""
@@ -544,11 +554,13 @@ class DetectionServer(Node):
 
     def detect(self, image_msg: Image, target_labels: list[str], min_score: float, model: Optional[LoadedModel],
                camera_distance_m: float = 0.0, depth_msg: Optional[Image] = None,
-               camera_info: Optional[CameraInfo] = None,
-               camera_frame: bool = False) -> tuple[InstanceArray, tuple[int, int], Optional[str]]:
+               camera_info: Optional[CameraInfo] = None, camera_frame: bool = False,
+               frame_not_before: float = 0.0) -> tuple[InstanceArray, tuple[int, int], Optional[str]]:
         """The detections, the child's input size they were made at, and why the picks are 2D
         only ("" where they are in 3D; None where no depth was given or configured).
-        ``camera_frame``: ``image_msg`` is the camera's (streaming), its depth from the topics."""
+        ``camera_frame``: ``image_msg`` is the camera's (streaming), its depth from the topics.
+        ``frame_not_before``: without an image, a camera frame stamped at or after this time
+        (seconds; 0 = the latest), waited for up to fresh_frame_wait_s."""
         if model is None:
             raise ValueError("no child model yet: teach an item and let the trainer write a checkpoint")
         if not 0.0 <= min_score <= 1.0:
@@ -564,19 +576,14 @@ class DetectionServer(Node):
             if depth_msg is not None and _has_pixels(depth_msg):
                 raise DepthError("the request gives depth but no image: send the image it is registered to, "
                                  "or neither (the server's depth_topic is then used)")
-            with self._lock:
-                latest = self._latest_frame
             if not self.camera:
                 raise ValueError("the request has no image and no camera is configured")
-            if latest is None:
-                raise ValueError(f"the request has no image and no frame has come from '{self.camera}'")
-            age = time.monotonic() - latest[0]
-            if age > self.frame_stale_s:
-                raise ValueError(f"the request has no image and the latest '{self.camera}' frame is "
-                                 f"{age:.1f} s old (stale)")
-            image_msg, camera_frame = latest[1], True
+            deadline = time.monotonic() + self.fresh_frame_wait_s if frame_not_before else None
+            image_msg, camera_frame = self._camera_frame(frame_not_before, deadline), True
+        else:
+            deadline = None
         if camera_frame:
-            depth, depth_note = self._depth_from_topics(image_msg)
+            depth, depth_note = self._depth_from_topics(image_msg, deadline)
         else:
             depth, depth_note = self._depth_from_request(depth_msg, camera_info, image_msg)
         image = rgb_from_msg(image_msg, self.max_pixels)
@@ -595,18 +602,47 @@ class DetectionServer(Node):
             raise DepthError("the request's depth needs its camera_info (the camera's K) to place picks in 3D")
         return _registered_depth(depth_msg, camera_info, image_msg, self.max_pixels), ""
 
-    def _depth_from_topics(self, image_msg: Image):
+    def _camera_frame(self, not_before: float, deadline: Optional[float]) -> Image:
+        """The camera's latest frame, no older than frame_stale_s; or, with ``not_before``, the
+        first stamped at or after it, waited for until ``deadline`` (time.monotonic()). A
+        ValueError says why there is none."""
+        with self._lock:
+            while not_before:
+                latest = self._latest_frame
+                if latest is not None and stamp_seconds(latest[1].header.stamp) >= not_before:
+                    return latest[1]
+                if self._stop.is_set() or not self._frame_came.wait(max(0.0, deadline - time.monotonic())):
+                    seen = ("no frame has come" if latest is None else
+                            f"the latest is stamped {stamp_seconds(latest[1].header.stamp):.3f}")
+                    raise ValueError(f"no '{self.camera}' frame stamped at or after {not_before:.3f} came within "
+                                     f"{self.fresh_frame_wait_s:g} s (fresh_frame_wait_s; {seen})")
+            latest = self._latest_frame
+        if latest is None:
+            raise ValueError(f"the request has no image and no frame has come from '{self.camera}'")
+        age = time.monotonic() - latest[0]
+        if age > self.frame_stale_s:
+            raise ValueError(f"the request has no image and the latest '{self.camera}' frame is {age:.1f} s old "
+                             f"(stale)")
+        return latest[1]
+
+    def _depth_from_topics(self, image_msg: Image, deadline: Optional[float] = None):
         """The depth frame nearest ``image_msg`` in time and the latest camera_info, as
-        ((depth in metres, camera), ""), or (None, why not); (None, None) with no depth_topic."""
+        ((depth in metres, camera), ""), or (None, why not); (None, None) with no depth_topic.
+        With a ``deadline`` (time.monotonic()), a depth frame within depth_sync_s of the image
+        is waited for until then (a fresh frame's depth may come just after it)."""
         if not self.depth_topic:
             return None, None
+        stamp = stamp_seconds(image_msg.header.stamp)
         with self._lock:
+            while deadline is not None and not self._stop.is_set() and not any(
+                    abs(stamp_seconds(frame.header.stamp) - stamp) <= self.depth_sync_s for frame in self._depth_frames):
+                if not self._frame_came.wait(max(0.0, deadline - time.monotonic())):
+                    break
             frames, info = list(self._depth_frames), self._camera_info
         if not frames:
             return None, f"no depth frame has come on '{self.depth_topic}'"
         if info is None:
             return None, f"no camera_info has come on '{self.camera_info_topic}'"
-        stamp = stamp_seconds(image_msg.header.stamp)
         nearest = min(frames, key=lambda frame: abs(stamp_seconds(frame.header.stamp) - stamp))
         apart = abs(stamp_seconds(nearest.header.stamp) - stamp)
         if apart > self.depth_sync_s:
@@ -668,6 +704,8 @@ class DetectionServer(Node):
 
     def destroy_node(self):
         self._stop.set()
+        with self._lock:
+            self._frame_came.notify_all()  # requests waiting for a frame give up now
         self._load_wanted.set()
         self._loader.join(timeout=5.0)
         if self._streamer is not None:
@@ -706,7 +744,9 @@ def _registered_depth(depth_msg: Image, info: CameraInfo, image_msg: Image,
 
 
 def main(args=None) -> None:
-    run_node(DetectionServer, "detection_server", args)
+    # a request waiting for a fresh frame holds an executor thread: with one thread per core (the
+    # default) two of them would leave none to take the camera's frames in
+    run_node(DetectionServer, "detection_server", args, threads=8)
 
 
 if __name__ == "__main__":
