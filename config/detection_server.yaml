@@ -26,6 +26,9 @@ detection_server:
     # a request without an image that gives frame_not_before (after a pick: a frame taken since)
     # waits this long for a camera frame stamped at or after it, and for its depth
     fresh_frame_wait_s: 2.0
+    # [x, y, width, height]: only this rectangle of the images is looked at (the tote, where the
+    # camera sees more), for requests that give no roi; [0, 0, 0, 0] = the whole image
+    region: [0, 0, 0, 0]
     # items look this many times smaller to this camera than to the turntable cameras:
     # (turntable focal px / distance to the item) / (this camera's focal px / distance);
     # the child's input is enlarged by it (the rendered tote: 1.75, bench/results/child.md)

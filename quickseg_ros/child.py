@@ -756,6 +756,15 @@ def detection_input_size(train_size: tuple[int, int], scale: float, multiple: in
     return tuple(max(multiple, int(round(side * scale / multiple)) * multiple) for side in train_size)
 
 
+def region_input_size(input_size: tuple[int, int], image_size: tuple[int, int], region_size: tuple[int, int],
+                      multiple: int = 8) -> tuple[int, int]:
+    """The child's input (width, height) for a region of ``region_size`` pixels cut from an image
+    of ``image_size`` that it would see whole at ``input_size``: the same share of it, so that the
+    items keep the size they have in the child's input, each side rounded to ``multiple``."""
+    return tuple(max(multiple, int(round(side * part / whole / multiple)) * multiple)
+                 for side, part, whole in zip(input_size, region_size, image_size))
+
+
 # Gaussian smoothing of the class probabilities, sigma in the child's input pixels (the
 # training scale, whatever the detection scale): a pixel's label takes its neighbours' into
 # account, as a CRF would, for 3-4 ms. On the 10-minute children +0.9 mIoU on both test sets
@@ -993,6 +1002,10 @@ class ChildModel:
         """The same network and settings, its input the training size enlarged by ``detection_scale``."""
         return self._with(input_size=detection_input_size(self.train_size, detection_scale))
 
+    def at_input_size(self, size: tuple[int, int]) -> "ChildModel":
+        """The same network and settings, at the input (width, height) ``size``."""
+        return self._with(input_size=tuple(int(v) for v in size))
+
     def with_test_time_flip(self) -> "ChildModel":
         """The same network and settings, with the test-time flip on."""
         return self._with(test_time_flip=True)
@@ -1053,13 +1066,18 @@ class ScaledDetectors(Generic[Detector]):
 
     def at(self, detection_scale: float) -> tuple[ChildModel, Detector, tuple[int, int]]:
         """The child whose input is the training size x ``detection_scale``, its detector, and that size."""
-        size = detection_input_size(self.child.train_size, detection_scale)
+        return self.at_size(detection_input_size(self.child.train_size, detection_scale))
+
+    def at_size(self, size: tuple[int, int]) -> tuple[ChildModel, Detector, tuple[int, int]]:
+        """The child whose input is (width, height) ``size`` (a scale's, or a region's of the
+        image: see region_input_size), its detector, and that size."""
+        size = tuple(int(v) for v in size)
         if size == self.child.input_size:
             return self.child, self.detector, size
         with self._lock:  # a scaled child only where a detector is built: not on every request
             entry = self._scaled.pop(size, None)
             if entry is None:
-                scaled = self.child.at_scale(detection_scale)
+                scaled = self.child.at_input_size(size)
                 entry = (scaled, self._build(scaled))
             self._scaled[size] = entry
             while self.keep is not None and len(self._scaled) > self.keep:

@@ -238,6 +238,35 @@ def split_class_pieces(class_mask: np.ndarray, boxes: np.ndarray, scores: np.nda
 INSTANCE_SPLITS = ("tutor_boxes", "connected_components")
 
 
+def check_region(region: Box, image_size: tuple[int, int], smallest: int = 32) -> Box:
+    """``region`` (x, y, width, height) if it lies within an image of ``image_size`` (width,
+    height) and is at least ``smallest`` pixels each way; else a ValueError saying why."""
+    x, y, w, h = (int(v) for v in region)
+    width, height = image_size
+    if x < 0 or y < 0 or x + w > width or y + h > height:
+        raise ValueError(f"the region x {x}, y {y}, {w}x{h} does not lie within the {width}x{height} image")
+    if w < smallest or h < smallest:
+        raise ValueError(f"the region {w}x{h} is smaller than {smallest}x{smallest} pixels")
+    return x, y, w, h
+
+
+def placed_in_frame(detection: Detection, x: int, y: int, frame_size: tuple[int, int]) -> Detection:
+    """The detection of a crop whose top-left corner is at (x, y), in the whole frame of
+    ``frame_size`` (width, height): its label images placed there, 0 around them, and its
+    instances' boxes and picks in the frame's pixels. A pick's clearance stays the crop's: its
+    edge counts as the border, so no cup is sent across it."""
+    width, height = frame_size
+    class_labels = np.zeros((height, width), detection.class_labels.dtype)
+    instance_labels = np.zeros((height, width), detection.instance_labels.dtype)
+    h, w = detection.class_labels.shape
+    class_labels[y:y + h, x:x + w] = detection.class_labels
+    instance_labels[y:y + h, x:x + w] = detection.instance_labels
+    instances = [DetectedInstance(i.class_id, i.label, i.instance_id, i.score,
+                                  (i.box[0] + x, i.box[1] + y, i.box[2], i.box[3]), i.pixels,
+                                  (i.pick[0] + x, i.pick[1] + y), i.pick_clearance) for i in detection.instances]
+    return Detection(instances, class_labels, instance_labels, detection.inference_ms)
+
+
 def check_instance_split(split: str) -> str:
     """``split`` if it names an instance split (InstanceDetector's), else a ValueError saying which do."""
     if split not in INSTANCE_SPLITS:

@@ -49,6 +49,9 @@ def test_usage_errors_an_unreadable_image_and_no_server_are_said_plainly(tmp_pat
     assert broken.returncode == 2 and f"cannot read an image from '{tmp_path / 'broken.png'}'" in broken.stderr
     fresh = run(tmp_path / "a.png", "--fresh")
     assert fresh.returncode == 2 and "--fresh goes with --camera" in fresh.stderr
+    for roi in ("1,2,3", "a,b,c,d", "0,-1,40,40"):
+        bad = run(tmp_path / "a.png", "--roi", roi)
+        assert bad.returncode == 2 and "--roi takes x,y,width,height" in bad.stderr, roi
     alone = run("--camera", "--timeout", "1", "--ros-args", "-r", "__ns:=/no_cell_here")
     assert alone.returncode == 2
     assert "no /no_cell_here/detect_instances service within 1 s: is the detection_server running" in alone.stderr
@@ -82,6 +85,11 @@ def test_against_a_real_server_it_prints_what_the_service_answers_and_draws_it(r
     assert refused.returncode == 1 and "refused: " in refused.stdout and "min_score" in refused.stdout
     camera = run("--camera")
     assert camera.returncode == 1 and "no image and no camera" in camera.stdout
+    # --roi is the request's region: the answer names the child input of that share of the image
+    region = run(image_file, "--roi", "0,0,320,240")
+    assert region.returncode == 0 and "its input 80x64" in region.stdout, region.stdout + region.stderr
+    outside = run(image_file, "--roi", "400,0,320,240")
+    assert outside.returncode == 1 and "does not lie within the 640x480 image" in outside.stdout
 
 
 def test_with_depth_and_a_calibration_it_prints_each_pick_in_3d(ros, tmp_path):

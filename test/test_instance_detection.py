@@ -3,8 +3,10 @@ import cv2
 import numpy as np
 import pytest
 
-from quickseg_ros.instance_detection import (InstanceDetector, boxes_per_tile, connected_pieces, masked_mosaic,
-                                          most_likely_class, pick_point, shelf_pack, split_class_pieces)
+from quickseg_ros.child import region_input_size
+from quickseg_ros.instance_detection import (InstanceDetector, boxes_per_tile, check_region, connected_pieces,
+                                          masked_mosaic, most_likely_class, pick_point, placed_in_frame, shelf_pack,
+                                          split_class_pieces)
 
 
 def split_class_mask(class_mask, boxes, scores, min_pixels):
@@ -322,3 +324,49 @@ def test_the_pick_point_is_the_same_whether_the_distances_come_a_bit_low_or_high
         nudged = np.where(exact < top, np.nextafter(exact, direction, dtype=np.float32), exact).astype(np.float32)
         monkeypatch.setattr(detection, "clearance_map", lambda _mask, nudged=nudged: nudged)
         assert pick_point(mask)[:2] == expected, direction
+
+
+def test_a_regions_detection_placed_in_the_frame_is_the_whole_frames_there_and_nothing_around():
+    # items inside and outside a region: the region's detection, placed back in the frame, has the
+    # inside items where a whole-frame detection has them, and nothing of the others
+    image = np.full((60, 80, 3), 200, np.uint8)
+    probabilities = np.zeros((2, 60, 80), np.float32)
+    probabilities[0] = 1.0
+    probabilities[1, 30:45, 40:60], probabilities[0, 30:45, 40:60] = 0.9, 0.1  # inside x 32.., y 20..
+    probabilities[1, 5:15, 5:15], probabilities[0, 5:15, 5:15] = 0.8, 0.2  # outside
+    corner = [0, 0]  # where the image the made-up child is shown lies in the frame
+
+    def child(shown):
+        x0, y0 = corner
+        return probabilities[:, y0:y0 + shown.shape[0], x0:x0 + shown.shape[1]]
+    detector = InstanceDetector(child, None, {1: "windex"}, min_pixels=10, split="connected_components")
+    whole = detector.detect(image)
+    x, y, w, h = check_region((32, 20, 40, 36), (80, 60))
+    corner[:] = [x, y]
+    placed = placed_in_frame(detector.detect(image[y:y + h, x:x + w]), x, y, (80, 60))
+    inside = next(i for i in whole.instances if i.box[0] >= x)
+    (found,) = placed.instances
+    assert (found.box, found.pick, found.pixels, found.pick_clearance) == (inside.box, inside.pick, inside.pixels,
+                                                                          inside.pick_clearance)
+    assert placed.class_labels.shape == (60, 80) and placed.instance_labels.shape == (60, 80)
+    assert np.array_equal(placed.class_labels[y:y + h, x:x + w], whole.class_labels[y:y + h, x:x + w])
+    assert not placed.class_labels[:y].any() and not placed.class_labels[:, :x].any()
+    assert int((placed.instance_labels == found.instance_id).sum()) == found.pixels
+
+
+@pytest.mark.parametrize("region, reason", [((-1, 0, 40, 40), "does not lie within the 80x60 image"),
+                                            ((50, 0, 40, 40), "does not lie within"),
+                                            ((0, 30, 40, 40), "does not lie within"),
+                                            ((0, 0, 31, 40), "is smaller than 32x32")])
+def test_a_region_outside_the_image_or_too_small_is_refused_with_the_reason(region, reason):
+    with pytest.raises(ValueError, match=reason):
+        check_region(region, (80, 60))
+    assert check_region((48, 28, 32, 32), (80, 60)) == (48, 28, 32, 32)
+
+
+def test_a_regions_child_input_is_its_share_of_the_whole_images():
+    # the child sees the whole 640x480 frame at 560x416: a 320x240 region at 280x208, items the same size
+    assert region_input_size((560, 416), (640, 480), (320, 240)) == (280, 208)
+    assert region_input_size((560, 416), (640, 480), (640, 480)) == (560, 416)
+    assert region_input_size((320, 240), (640, 480), (100, 33)) == (48, 16)  # to 8 px, 8 at least
+    assert region_input_size((320, 240), (640, 480), (10, 10)) == (8, 8)

@@ -510,12 +510,8 @@ def test_a_running_server_is_retuned_by_its_detection_parameters_and_refuses_bad
     assert call_service(detect, DetectInstances.Request(image=image)).message.endswith("its input 64x48")
 
 
-def test_connected_components_split_is_the_default_serves_without_a_tutor_and_a_bad_split_is_refused(ros,
-                                                                                                       tmp_path):
-    import cv2
-    from quickseg_ros.image_conversion import image_msg_to_array
-
-    # a small child taught red squares (class 1) on grey, so that what it finds is known
+def red_square_child(checkpoints) -> None:
+    """A small child taught red squares (class 1, windex) on grey, so that what it finds is known."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     trainer = ChildTrainer(ChildConfig(backbone="resnet18_half", head_channels=16, train_size=(64, 48),
@@ -526,8 +522,60 @@ def test_connected_components_split_is_the_default_serves_without_a_tutor_and_a_
             x, y = rng.integers(0, 44), rng.integers(0, 28)
             images[i, y:y + 20, x:x + 20], labels[i, y:y + 20, x:x + 20] = (220, 30, 30), 1
         trainer.train_step(images, labels)
-    checkpoints = tmp_path / "checkpoints"
     trainer.save(checkpoints)
+
+
+def test_a_region_limits_what_is_looked_at_by_request_or_by_the_servers_parameter(ros, tmp_path):
+    # two totes in view, or a camera that sees past the tote: only the region is looked at, and
+    # what is found there comes in the whole image's pixels
+    from sensor_msgs.msg import RegionOfInterest
+    from quickseg_ros.image_conversion import image_msg_to_array
+
+    checkpoints = tmp_path / "checkpoints"
+    red_square_child(checkpoints)
+    node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
+        Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
+        Parameter("min_instance_pixels", value=20)]))
+    detect = ros.node("planner").create_client(DetectInstances, "/detect_instances")
+    image = np.full((48, 64, 3), 128, np.uint8)
+    image[4:20, 4:20] = image[26:44, 40:58] = (220, 30, 30)  # one item left, one right
+    frame = array_to_image_msg(image, "rgb8")
+    whole = call_service(detect, DetectInstances.Request(image=frame))
+    assert whole.success and len(whole.result.instances) == 2, whole.message
+    right = next(i for i in whole.result.instances if i.x >= 32)
+
+    def answer(**request):
+        reply = call_service(detect, DetectInstances.Request(image=frame, **request))
+        assert reply.success, reply.message
+        return reply, image_msg_to_array(reply.result.class_labels)
+    reply, classes = answer(roi=RegionOfInterest(x_offset=32, y_offset=0, width=32, height=48))
+    (found,) = reply.result.instances
+    assert reply.message.endswith("its input 32x48"), reply.message  # half the frame, at the same scale
+    assert (found.x, found.y, found.width, found.height) == (right.x, right.y, right.width, right.height)
+    assert 32 <= found.pick_x < 64 and (classes.shape, classes[:, :32].any()) == ((48, 64), False)
+    # the server's own region, for requests that give none (a live setting); a request's roi wins
+    assert [r.successful for r in set_remotely(ros, "detection_server", region=[0, 0, 32, 48])] == [True]
+    reply, classes = answer()
+    assert [i.x < 32 for i in reply.result.instances] == [True] and not classes[:, 32:].any()
+    reply, _ = answer(roi=RegionOfInterest(x_offset=32, y_offset=0, width=32, height=48))
+    assert [i.x >= 32 for i in reply.result.instances] == [True]
+    # refused with the reason: a region off the image, too small, or not a rectangle
+    for roi, reason in ((RegionOfInterest(x_offset=40, width=32, height=48), "does not lie within the 64x48 image"),
+                        (RegionOfInterest(width=16, height=48), "is smaller than 32x32 pixels")):
+        reply = call_service(detect, DetectInstances.Request(image=frame, roi=roi))
+        assert not reply.success and reason in reply.message, reply.message
+    bad = set_remotely(ros, "detection_server", region=[0, 0, 32])
+    assert not bad[0].successful and bad[0].reason.startswith("region must be [x, y, width, height]")
+    assert node.region == (0, 0, 32, 48)
+
+
+def test_connected_components_split_is_the_default_serves_without_a_tutor_and_a_bad_split_is_refused(ros,
+                                                                                                       tmp_path):
+    import cv2
+    from quickseg_ros.image_conversion import image_msg_to_array
+
+    checkpoints = tmp_path / "checkpoints"
+    red_square_child(checkpoints)
     node = ros.add(DetectionServer(context=ros.context, parameter_overrides=[
         Parameter("checkpoint_dir", value=str(checkpoints)), Parameter("camera", value=""),
         Parameter("min_instance_pixels", value=20)]))  # instance_split left at its default

@@ -7,6 +7,7 @@
     quickseg_detect --camera                   the server's camera's latest frame (no picture)
     quickseg_detect --camera --fresh           a frame the camera takes after this command starts
                                                (the server waits up to its fresh_frame_wait_s)
+    quickseg_detect tote.png --roi 100,40,440,400   only that rectangle: x, y, width, height
     quickseg_detect tote.png --depth tote_depth.png --camera-info cam0.yaml
                                                each pick in 3D too: depth registered to the image
                                                (16-bit PNG in mm, or .npy in metres) and the camera's
@@ -25,6 +26,7 @@ import rclpy
 from rclpy.utilities import remove_ros_args
 
 from quickseg_msgs.srv import DetectInstances
+from sensor_msgs.msg import RegionOfInterest
 from std_msgs.msg import Header
 
 from ..ros_helpers import ShellService, prepare_dds
@@ -120,6 +122,8 @@ def main(args=None) -> None:
                         help="depth registered to each image, in order (16-bit PNG in mm, or .npy in metres)")
     parser.add_argument("--camera-info", type=Path, default=None, metavar="YAML",
                         help="the camera's calibration for --depth (camera_calibration_parsers YAML)")
+    parser.add_argument("--roi", default="", metavar="X,Y,W,H",
+                        help="only this rectangle of the image, in pixels (roi; default the server's region)")
     parser.add_argument("-o", "--output", type=Path, default=None, metavar="DIR",
                         help="write <image>_detections.png for each image file here")
     add_request_options(parser)
@@ -128,6 +132,15 @@ def main(args=None) -> None:
         parser.error("give image files or --camera (not both)")
     if options.fresh and not options.camera:
         parser.error("--fresh goes with --camera (an image file is as fresh as it is)")
+    roi = RegionOfInterest()
+    if options.roi:
+        try:
+            values = [int(v) for v in options.roi.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 4 or min(values) < 0:
+            parser.error(f"--roi takes x,y,width,height: four whole numbers of pixels, got '{options.roi}'")
+        roi.x_offset, roi.y_offset, roi.width, roi.height = values
     if options.depth and len(options.depth) != len(options.images):
         parser.error(f"--depth gives {len(options.depth)} file(s) for {len(options.images)} image(s): one for each")
     if bool(options.depth) != (options.camera_info is not None):
@@ -156,7 +169,7 @@ def main(args=None) -> None:
                 print(f"quickseg_detect: cannot read an image from '{path}'", file=sys.stderr)
                 sys.exit(2)
         request = DetectInstances.Request(target_labels=targets, min_score=options.min_score,
-                                          camera_distance_m=options.distance)
+                                          camera_distance_m=options.distance, roi=roi)
         if image is not None:
             request.image = array_to_image_msg(image, "rgb8")
         if options.depth:

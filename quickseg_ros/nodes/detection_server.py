@@ -4,7 +4,8 @@ planners, and an optional streaming mode.
 A request carries an image, or none (width = height = 0) to use the latest frame of the
 configured ``camera`` (or, with ``frame_not_before``, the first stamped at or after that time:
 after a pick, a frame taken since, waited for up to ``fresh_frame_wait_s``, and its depth with
-it); ``target_labels`` filters the items, ``min_score`` the instances. In
+it); ``roi`` (or the ``region`` parameter) is the only part of the image looked at, at the scale
+of the whole; ``target_labels`` filters the items, ``min_score`` the instances. In
 streaming mode (``stream: true``) the node detects on the camera's frames (the newest one,
 at most ``stream_rate_hz``) and publishes ``detections`` (InstanceArray) and
 ``detections/overlay`` (rgb8, for RViz).
@@ -62,10 +63,10 @@ from quickseg_msgs.srv import DetectInstances, ServeCheckpoint
 from ..checkpoint_choice import ChoiceError, chosen_file, pin, pinned_file, pinned_source, unpin
 from ..child import (CHECKPOINT_NAME, EDGE_RADIUS, SMOOTHING_SIGMA, ChildModel, ScaledDetectors,
                      check_detection_scale, check_edge_radius, check_smoothing_sigma, checkpoint_files,
-                     scale_at_distance)
+                     region_input_size, scale_at_distance)
 from ..child_eval import overlay, tutor_box_finder
 from ..image_conversion import ImageConversionError, array_to_image_msg, image_msg_to_array
-from ..instance_detection import InstanceDetector, check_instance_split
+from ..instance_detection import InstanceDetector, check_instance_split, check_region, placed_in_frame
 from ..item_store import LabelError, normalise_label
 from ..memory import return_freed_memory
 from ..networks import weight_precision
@@ -91,7 +92,7 @@ def target_labels(requested) -> list[str]:
 # The others say where it reads and what it serves, and are read at start.
 LIVE_PARAMETERS = ("detection_scale", "reference_distance_m", "smoothing_sigma", "edge_radius", "test_time_flip",
                    "min_instance_pixels", "box_threshold", "instance_split", "tutor_mosaic", "max_pixels",
-                   "frame_stale_s", "fresh_frame_wait_s", "depth_sync_s", "stream_rate_hz")
+                   "frame_stale_s", "fresh_frame_wait_s", "depth_sync_s", "stream_rate_hz", "region")
 
 
 def checked_settings(values: dict) -> dict:
@@ -118,6 +119,12 @@ def checked_settings(values: dict) -> dict:
     settings["box_threshold"] = float(settings["box_threshold"])
     for name in ("test_time_flip", "tutor_mosaic"):
         settings[name] = bool(settings[name])
+    region = tuple(int(v) for v in settings["region"])
+    if len(region) != 4 or min(region) < 0 or (region[2] == 0) != (region[3] == 0):
+        raise ValueError(f"region must be [x, y, width, height] in pixels, or [0, 0, 0, 0] for the whole image, "
+                         f"got {list(region)}")
+    settings["region"] = None if region[2] == 0 else check_region(region, (region[0] + region[2],
+                                                                           region[1] + region[3]))
     return settings
 
 
@@ -140,6 +147,11 @@ class LoadedModel:
     def detector_at(self, detection_scale: float) -> tuple[InstanceDetector, tuple[int, int]]:
         """The detector whose child input is the training size x ``detection_scale``, and that size."""
         _, detector, size = self.detectors.at(detection_scale)
+        return detector, size
+
+    def detector_of_size(self, size: tuple[int, int]) -> tuple[InstanceDetector, tuple[int, int]]:
+        """The detector whose child input is (width, height) ``size``, and that size."""
+        _, detector, size = self.detectors.at_size(size)
         return detector, size
 
 
@@ -190,9 +202,10 @@ class DetectionServer(Node):
             self.camera_info_topic = f"{self.camera}/camera_info"
         declare(self, "depth_sync_s", 0.05, "Largest time between a colour frame's stamp and the depth frame's "
                 "paired with it")
+        declare(self, "region", [0, 0, 0, 0], "[x, y, width, height]: only this rectangle of the images is "
+                "looked at (the tote), for requests that give no roi; [0, 0, 0, 0] = the whole image")
         # refused at start (ValueError) as at run time, not at each model
-        self._settings = checked_settings({name: self.get_parameter(name).value for name in LIVE_PARAMETERS})
-        self._take(self._settings)
+        self._take(checked_settings({name: self.get_parameter(name).value for name in LIVE_PARAMETERS}))
         threads = int(declare(self, "torch_threads", 0, "torch intra-op threads; 0 = torch's default"))
         if threads > 0:
             torch.set_num_threads(threads)
@@ -438,15 +451,16 @@ class DetectionServer(Node):
         self.mosaic, self.max_pixels = settings["tutor_mosaic"], settings["max_pixels"]
         self.frame_stale_s, self.depth_sync_s = settings["frame_stale_s"], settings["depth_sync_s"]
         self.fresh_frame_wait_s = settings["fresh_frame_wait_s"]
-        self.stream_rate_hz = settings["stream_rate_hz"]
+        self.stream_rate_hz, self.region = settings["stream_rate_hz"], settings["region"]
 
     def _retune(self, changes: dict) -> Optional[str]:
         """Take run-time changes of live parameters (judge_parameter_changes' apply): all of one
         request, or none and the reason. The served model is rebuilt with them at once, on the
         same network (a request in flight finishes as it began), and so is every checkpoint
         served later. The tutor is loaded for the tutor_boxes split, and let go without it."""
+        values = {name: self.get_parameter(name).value for name in LIVE_PARAMETERS}  # as they are until taken
         try:
-            settings = checked_settings({**self._settings, **changes})
+            settings = checked_settings({**values, **changes})
         except ValueError as error:
             return str(error)
         tutor = self.tutor
@@ -456,16 +470,14 @@ class DetectionServer(Node):
             except CheckpointError as error:
                 return f"instance_split tutor_boxes needs the tutor, which does not load: {error}"
         with self._swap_lock:
-            before, self._settings = self._settings, settings
             self._take(settings)
             self.tutor = tutor if settings["instance_split"] == "tutor_boxes" else None
             current = self.model
             if current is not None:
                 self._serve(current.child, current.path)
-        changed = ", ".join(f"{name} {before[name]} -> {settings[name]}" for name in changes
-                            if before[name] != settings[name])
+        changed = ", ".join(f"{name} {values[name]} -> {value}" for name, value in changes.items())
         served = self.model
-        self.get_logger().info(f"retuned: {changed or 'nothing changed'}" + (
+        self.get_logger().info(f"retuned: {changed}" + (
             f"; serving child version {served.version} at {served.child.input_size[0]}x{served.child.input_size[1]}"
             if served is not None else ""))
         return None
@@ -524,7 +536,8 @@ class DetectionServer(Node):
             response.result, size, depth_note = self.detect(request.image, targets, float(request.min_score), model,
                                                             float(request.camera_distance_m), request.depth,
                                                             request.camera_info,
-                                                            frame_not_before=stamp_seconds(request.frame_not_before))
+                                                            frame_not_before=stamp_seconds(request.frame_not_before),
+                                                            region=_region_of(request.roi))
             response.success = True
             instances = response.result.instances
             pinned = " (pinned)" if model is not None and model.path == self._pinned else ""
@@ -555,12 +568,15 @@ class DetectionServer(Node):
     def detect(self, image_msg: Image, target_labels: list[str], min_score: float, model: Optional[LoadedModel],
                camera_distance_m: float = 0.0, depth_msg: Optional[Image] = None,
                camera_info: Optional[CameraInfo] = None, camera_frame: bool = False,
-               frame_not_before: float = 0.0) -> tuple[InstanceArray, tuple[int, int], Optional[str]]:
+               frame_not_before: float = 0.0,
+               region: Optional[tuple[int, int, int, int]] = None) -> tuple[InstanceArray, tuple[int, int],
+                                                                             Optional[str]]:
         """The detections, the child's input size they were made at, and why the picks are 2D
         only ("" where they are in 3D; None where no depth was given or configured).
         ``camera_frame``: ``image_msg`` is the camera's (streaming), its depth from the topics.
         ``frame_not_before``: without an image, a camera frame stamped at or after this time
-        (seconds; 0 = the latest), waited for up to fresh_frame_wait_s."""
+        (seconds; 0 = the latest), waited for up to fresh_frame_wait_s. ``region``: (x, y,
+        width, height), the only part of the image looked at (None: the server's region)."""
         if model is None:
             raise ValueError("no child model yet: teach an item and let the trainer write a checkpoint")
         if not 0.0 <= min_score <= 1.0:
@@ -587,7 +603,15 @@ class DetectionServer(Node):
         else:
             depth, depth_note = self._depth_from_request(depth_msg, camera_info, image_msg)
         image = rgb_from_msg(image_msg, self.max_pixels)
-        detection = detector.detect(image, target_labels or None, min_score)
+        region = region or self.region
+        if region is None:
+            detection = detector.detect(image, target_labels or None, min_score)
+        else:  # the child sees the region at the scale it would see the whole image at
+            frame_size = (image.shape[1], image.shape[0])
+            x, y, w, h = check_region(region, frame_size)
+            detector, size = model.detector_of_size(region_input_size(size, frame_size, (w, h)))
+            detection = placed_in_frame(detector.detect(image[y:y + h, x:x + w], target_labels or None, min_score),
+                                        x, y, frame_size)
         surfaces = None if depth is None else surface_picks(detection.instances, detection.instance_labels, *depth)
         return instance_array_msg(detection, image_msg.header, model.version, surfaces), size, depth_note
 
@@ -724,6 +748,14 @@ def pick_poses(result: InstanceArray) -> PoseArray:
             pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = x, y, z, w
             poses.poses.append(pose)
     return poses
+
+
+def _region_of(roi) -> Optional[tuple[int, int, int, int]]:
+    """A request's roi (sensor_msgs/RegionOfInterest) as (x, y, width, height); None where it
+    gives none (width = height = 0)."""
+    if roi.width == 0 and roi.height == 0:
+        return None
+    return int(roi.x_offset), int(roi.y_offset), int(roi.width), int(roi.height)
 
 
 def _has_pixels(msg: Image) -> bool:
