@@ -837,7 +837,10 @@ def test_a_checkpoint_written_before_the_optimiser_choice_resumes_with_sgd(tmp_p
     assert trainer.train_step(*batch) == pytest.approx(resumed.train_step(*batch), abs=1e-6)
 
 
-def test_the_weights_average_is_what_inference_reads_and_leaves_training_alone(tmp_path):
+def test_the_weights_average_is_what_inference_reads_and_leaves_training_alone(tmp_path, monkeypatch):
+    # fp32 throughout: where the CPU has bf16, load would hold the weights in it and the live
+    # network would run under autocast, two roundings of the same weights (0.03 apart in logits)
+    monkeypatch.setenv(BF16_ENV, "0")
     with pytest.raises(ValueError, match="weight_average_iterations must be in 0..100000, got -1"):
         replace(TINY, weight_average_iterations=-1)
     torch.manual_seed(4)
